@@ -1,0 +1,131 @@
+"""The one controller interface shared by every controller FMU.
+
+Every controller FMU (feedback linearisation, linear MPC, Laguerre MPC, NMPC)
+has exactly these input and output ports, so that controllers can be swapped
+without touching the robot or planner FMUs.  The port names are defined here
+once; the FMU adapters, the orchestrator and the tests all use these helpers.
+
+Array ports are FMI scalars named ``name[1]..name[N]`` (FMI 2 has no arrays);
+index ``[k+1]`` holds preview sample ``k`` (``k = 0`` is "now").
+
+Inputs
+------
+- own measured state ``x, y, phi, wR, wL`` [m, m, rad, rad/s, rad/s];
+- own reference and preview ``ref_<s>[k+1]`` for ``s`` in :data:`REF_SIGNALS`
+  and ``k = 0..PREVIEW-1``, sampled every ``step_size`` seconds from now;
+- for each neighbour slot ``j = 1..MAX_NEIGHBOURS``:
+  measured state ``nb<j>_<s>`` (5 states), current reference
+  ``nb<j>_ref_<s>`` (5 states) and the neighbour's latest published plan of
+  predicted tracking errors ``nb<j>_plan_e<s>[k+1]`` with its time stamp
+  ``nb<j>_plan_t0`` [s] (time of sample ``[1]``).
+
+Outputs
+-------
+``tauR, tauL`` [N.m]; the controller's own plan (``plan_t0``,
+``plan_e<s>[k+1]``: predicted tracking error, state minus reference);
+diagnostics ``solve_time`` [s], ``iterations``, ``status`` (see
+:class:`Status`), ``saturated``.
+
+Parameters common to all controllers: robot parameters, ``step_size`` [s],
+``horizon`` (Np), ``n_neighbours``, ``formation_cost`` (Boolean),
+``delay_steps`` (0 under Gauss-Seidel stepping, 1 under Jacobi: the torque
+computed from the state at t is applied from t + step_size on).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+#: number of preview samples (k = 0..PREVIEW-1); largest usable horizon is PREVIEW-1
+PREVIEW = 21
+MAX_HORIZON = PREVIEW - 1
+MAX_ROBOTS = 8
+MAX_NEIGHBOURS = MAX_ROBOTS - 1
+MAX_OBSTACLES = 32
+
+STATE_SIGNALS = ("x", "y", "phi", "wR", "wL")
+STATE_UNITS = ("m", "m", "rad", "rad/s", "rad/s")
+REF_SIGNALS = STATE_SIGNALS + ("tauR", "tauL")
+REF_UNITS = STATE_UNITS + ("N.m", "N.m")
+
+
+class Status(IntEnum):
+    """Value of a controller's ``status`` output."""
+
+    OK = 0  #: solved (or control law evaluated) normally
+    SATURATED = 1  #: solved, but the command was clipped to the limits
+    FALLBACK = 2  #: solver failed; shifted previous plan used, saturated
+    NOT_STARTED = -1  #: no step computed yet
+
+
+def ref_port(signal: str, k: int) -> str:
+    return f"ref_{signal}[{k + 1}]"
+
+
+def nb_state_port(j: int, signal: str) -> str:
+    return f"nb{j + 1}_{signal}"
+
+
+def nb_ref_port(j: int, signal: str) -> str:
+    return f"nb{j + 1}_ref_{signal}"
+
+
+def nb_plan_port(j: int, signal: str, k: int) -> str:
+    return f"nb{j + 1}_plan_e{signal}[{k + 1}]"
+
+
+def nb_plan_t0_port(j: int) -> str:
+    return f"nb{j + 1}_plan_t0"
+
+
+def plan_port(signal: str, k: int) -> str:
+    return f"plan_e{signal}[{k + 1}]"
+
+
+def planner_ref_port(robot: int, signal: str, k: int) -> str:
+    """Planner output carrying robot ``robot`` (0-based) reference sample ``k``."""
+    return f"r{robot + 1}_ref_{signal}[{k + 1}]"
+
+
+@dataclass
+class ControllerInputs:
+    """What a controller sees at one sampling instant (all SI units).
+
+    Attributes
+    ----------
+    t : float
+        Time [s] of the measurement.
+    state : (5,) array
+        Own measured state.
+    ref : (PREVIEW, 7) array
+        Own reference, columns :data:`REF_SIGNALS`, row k at ``t + k * step_size``.
+    nb_state, nb_ref : (M, 5) arrays
+        Neighbours' measured states and current references (M = n_neighbours).
+    nb_plan_t0 : (M,) array
+        Time of each neighbour plan's first sample [s] (NaN: no plan yet).
+    nb_plan : (M, PREVIEW, 5) array
+        Neighbours' predicted tracking errors.
+    """
+
+    t: float
+    state: np.ndarray
+    ref: np.ndarray
+    nb_state: np.ndarray
+    nb_ref: np.ndarray
+    nb_plan_t0: np.ndarray
+    nb_plan: np.ndarray
+
+
+@dataclass
+class ControllerOutputs:
+    """What a controller returns from one step."""
+
+    tau: np.ndarray  #: (2,) wheel torques [N.m], within the limits
+    plan_t0: float  #: time of the plan's first sample [s]
+    plan: np.ndarray  #: (PREVIEW, 5) predicted tracking error
+    status: Status = Status.OK
+    iterations: int = 0
+    saturated: bool = False
+    extra: dict = field(default_factory=dict)
