@@ -44,6 +44,8 @@ MAX_HORIZON = PREVIEW - 1
 MAX_ROBOTS = 8
 MAX_NEIGHBOURS = MAX_ROBOTS - 1
 MAX_OBSTACLES = 32
+#: value of a ``plan_t0`` port before its controller has published a plan
+NO_PLAN = -1.0
 
 STATE_SIGNALS = ("x", "y", "phi", "wR", "wL")
 STATE_UNITS = ("m", "m", "rad", "rad/s", "rad/s")
@@ -104,7 +106,8 @@ class ControllerInputs:
     nb_state, nb_ref : (M, 5) arrays
         Neighbours' measured states and current references (M = n_neighbours).
     nb_plan_t0 : (M,) array
-        Time of each neighbour plan's first sample [s] (NaN: no plan yet).
+        Time of each neighbour plan's first sample [s]; negative: no plan yet
+        (FMI values must be finite, so "no plan" is :data:`NO_PLAN`).
     nb_plan : (M, PREVIEW, 5) array
         Neighbours' predicted tracking errors.
     """

@@ -1,0 +1,102 @@
+"""Robot FMU: one differential-drive robot, eq. 34 (see docs/design.md).
+
+A thin adapter on :func:`wmr.robot.step`: the wheel torques applied over a
+communication step are the commanded plus the disturbance torques, held
+constant and not clipped (the controllers respect the limits).  The true state
+and a noisy measurement of it (seeded Gaussian noise, drawn once per
+communication point) are outputs.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from fmus.base import FormationSlave
+from wmr import robot
+from wmr.params import RobotParams
+
+_DEFAULTS = RobotParams()
+
+#: physical parameters: (name, unit, description)
+_PHYSICAL = (
+    ("mass", "kg", "Total mass m [kg]"),
+    ("inertia", "kg.m2", "Yaw moment of inertia I about the centre of mass [kg.m2]"),
+    ("half_track", "m", "Distance b from the longitudinal axis to each wheel [m]"),
+    ("wheel_radius", "m", "Radius r of each driven wheel [m]"),
+    ("com_offset", "m", "Distance d from the wheel-axle midpoint to the centre of mass [m]"),
+    ("body_radius", "m", "Radius of the disc around the centre of mass that the robot occupies [m]"),
+)
+
+#: (state name, unit, description) in the order of wmr.robot.STATE_NAMES
+_STATE = (
+    ("x", "m", "x position of the centre of mass [m]"),
+    ("y", "m", "y position of the centre of mass [m]"),
+    ("phi", "rad", "heading [rad]"),
+    ("wR", "rad/s", "right wheel speed [rad/s]"),
+    ("wL", "rad/s", "left wheel speed [rad/s]"),
+)
+
+#: (parameter name, unit, description) of the measurement noise standard deviations
+_NOISE = (
+    ("position_std", "m", "Standard deviation of the x and y measurement noise [m]"),
+    ("heading_std", "rad", "Standard deviation of the heading measurement noise [rad]"),
+    ("wheel_speed_std", "rad/s", "Standard deviation of the wheel-speed measurement noise [rad/s]"),
+)
+
+
+class Robot(FormationSlave):
+    """Differential-drive robot with torque inputs and true and measured state outputs."""
+
+    description = "Differential-drive wheeled mobile robot, dynamics of eq. 34 (RK4, torques held)"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._physical = [self.add_real(n, "parameter", u, d, getattr(_DEFAULTS, n))
+                          for n, u, d in _PHYSICAL]
+        self._x0 = np.array([self.add_real(f"{n}0", "parameter", u, f"Initial {d}")
+                             for n, u, d in _STATE])
+        self._std = np.array([self.add_real(n, "parameter", u, d) for n, u, d in _NOISE])
+        self.add_integer("noise_seed", "parameter", "Seed of the measurement-noise generator")
+        self._tau = np.array([
+            self.add_real(f"tau{s}", "input", "N.m", f"Commanded {side} wheel torque [N.m]")
+            for s, side in (("R", "right"), ("L", "left"))])
+        self._dist = np.array([
+            self.add_real(f"dist_tau{s}", "input", "N.m",
+                          f"Disturbance torque added to the {side} wheel torque [N.m]")
+            for s, side in (("R", "right"), ("L", "left"))])
+        self._true = np.array([self.add_real(n, "output", u, f"True {d}") for n, u, d in _STATE])
+        self._v = self.add_real("v", "output", "m/s",
+                                "True linear speed of the wheel-axle midpoint [m/s]")
+        self._omega = self.add_real("omega", "output", "rad/s", "True yaw rate [rad/s]")
+        self._meas = np.array([self.add_real(f"{n}_meas", "output", u, f"Measured {d}")
+                               for n, u, d in _STATE])
+        self.params: RobotParams | None = None
+        self.x = np.zeros(robot.NX)
+        self.rng: np.random.Generator | None = None
+        self._meas_std = np.zeros(robot.NX)
+
+    def setup(self) -> None:
+        """Robot parameters, initial state, noise generator and initial outputs."""
+        physical = {name: float(self.r[i]) for (name, _, _), i in zip(_PHYSICAL, self._physical)}
+        self.params = RobotParams(**physical)
+        std = self.r[self._std]
+        if (std < 0).any():
+            raise ValueError(f"noise standard deviations must be >= 0, got {std.tolist()}")
+        self._meas_std = std[[0, 0, 1, 2, 2]]
+        self.rng = np.random.default_rng(self.iv["noise_seed"])
+        self.x = self.r[self._x0].copy()
+        self._write_outputs()
+
+    def step(self, t: float, h: float) -> None:
+        """Integrate eq. 34 over [t, t + h] with the input torques held."""
+        u = self.r[self._tau] + self.r[self._dist]
+        self.x = robot.step(self.x, u, h, self.params)
+        self._write_outputs()
+
+    def _write_outputs(self) -> None:
+        """True state, body velocity and one fresh noisy measurement."""
+        self.r[self._true] = self.x
+        v, omega = robot.body_velocity(self.x, self.params)
+        self.r[self._v] = v
+        self.r[self._omega] = omega
+        noise = self.rng.normal(0.0, self._meas_std) if self._meas_std.any() else 0.0
+        self.r[self._meas] = self.x + noise

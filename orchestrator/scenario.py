@@ -1,0 +1,710 @@
+"""Scenario files: load a TOML scenario into validated, frozen records.
+
+A scenario file has these tables (every key is optional with the paper's value
+as default, except the ``[[robots]]`` entries and ``[planner] start / goal``)::
+
+    [simulation]     step_size, stop_time (omit: automatic), settle_time, stepping
+    [robot]          every field of wmr.params.RobotParams (shared by all robots)
+    [[robots]]       name, offset = [x, y], initial_pose = [x, y, phi]   (1 to 8)
+    [planner]        start = [x, y, phi], goal = [x, y], every field of PlannerConfig
+    [[obstacles]]    center = [x, y], radius                             (0 to 32)
+    [[disturbances]] robot, start, stop, torque = [tauR, tauL]
+    [noise]          position_std, heading_std, wheel_speed_std, seed
+    [controller]     every field of wmr.config.ControllerConfig
+
+The ``[robot]``, ``[planner]`` and ``[controller]`` tables are read from the
+fields of their dataclasses, so fields added to those records later are
+accepted without touching this module.  Every problem is reported as a
+:class:`ScenarioError` whose message is one line,
+``file: dotted.key: expected ..., got ...``, with 1-based indices
+(``robots[2].initial_pose``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import json
+import math
+import re
+import tomllib
+import types
+import typing
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+
+from wmr.config import ConfigError, ControllerConfig, PlannerConfig, check_positive, check_vector
+from wmr.params import RobotParams
+
+#: most robots a scenario may hold (size of the planner FMU's offset arrays)
+MAX_ROBOTS = 8
+#: most obstacles a scenario may hold (size of the planner FMU's obstacle arrays)
+MAX_OBSTACLES = 32
+#: co-simulation stepping modes (docs/design.md, "Stepping")
+STEPPING_MODES = ("jacobi", "gauss-seidel")
+#: robot names become FMU instance names
+ROBOT_NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"
+#: largest noise seed (FMI 2 Integer is a signed 32-bit integer)
+MAX_SEED = 2**31 - 1
+#: folder of the built-in scenarios; ``load_scenario("paper")`` reads ``paper.toml`` there
+BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
+
+_NO_VALUE = object()
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_TOML_LOCATION = re.compile(r"^(?P<message>.*) \(at (?P<where>line \d+, column \d+|end of document)\)$", re.S)
+
+
+# --------------------------------------------------------------------------- errors
+class ScenarioError(ValueError):
+    """A scenario file is unreadable or holds an invalid value.
+
+    Parameters
+    ----------
+    file : str
+        The scenario file (or the ``source`` given to :func:`scenario_from_dict`).
+    key : str
+        Dotted key of the offending value, e.g. ``robots[2].initial_pose``;
+        ``<file>`` when the file itself cannot be read, ``line L, column C``
+        for a TOML syntax error.
+    expected : str
+        What a valid value looks like.
+    got : object, optional
+        The offending value; left out of the message when not given.
+
+    Notes
+    -----
+    ``str(e)`` is ``f"{file}: {key}: expected {expected}"`` followed by
+    ``f", got {got!r}"`` when a value is given; control characters are
+    escaped so that the message is always one line.
+    """
+
+    def __init__(self, file: str, key: str, expected: str, got: object = _NO_VALUE):
+        self.file = str(file)
+        self.key = str(key)
+        self.expected = str(expected)
+        self.has_value = got is not _NO_VALUE
+        self.got = got if self.has_value else None
+        message = f"{self.file}: {self.key}: expected {self.expected}"
+        if self.has_value:
+            message += f", got {got!r}"
+        super().__init__(_one_line(message))
+
+    def __reduce__(self):
+        extra = (self.got,) if self.has_value else ()
+        return (type(self), (self.file, self.key, self.expected) + extra)
+
+
+def _one_line(text: str) -> str:
+    """Escape every character that could break ``text`` over several lines."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+def _key_part(name: object) -> str:
+    """Render one key of a dotted path, quoting it as TOML does when it is not a bare key."""
+    name = str(name)
+    return name if _BARE_KEY.fullmatch(name) else json.dumps(name)
+
+
+def _reraise(error: ConfigError, file: str, prefix: str) -> ScenarioError:
+    """Turn a record's :class:`ConfigError` into a :class:`ScenarioError` under ``prefix``."""
+    return ScenarioError(file, f"{prefix}.{error.key}", error.expected, error.got)
+
+
+# --------------------------------------------------------------------------- records
+@dataclass(frozen=True)
+class SimulationConfig:
+    """The ``[simulation]`` table.
+
+    Attributes
+    ----------
+    step_size : float
+        Communication step Ts [s] (not in the paper; chosen).
+    stop_time : float or None
+        End of the simulation [s]; ``None`` lets the orchestrator compute it
+        from the planned path (arrival time + ``settle_time``).
+    settle_time : float
+        Time simulated after the virtual centre arrives when ``stop_time`` is automatic [s].
+    stepping : str
+        ``"jacobi"`` or ``"gauss-seidel"`` (docs/design.md, "Stepping").
+    """
+
+    step_size: float = 0.05
+    stop_time: float | None = None
+    settle_time: float = 5.0
+    stepping: str = "jacobi"
+
+    def __post_init__(self) -> None:
+        check_positive("step_size", self.step_size)
+        if self.stop_time is not None:
+            if not _is_number(self.stop_time) or not math.isfinite(self.stop_time) or self.stop_time < self.step_size:
+                raise ConfigError("stop_time", f"a time >= step_size ({self.step_size:g} s), or no key for automatic",
+                                  self.stop_time)
+            object.__setattr__(self, "stop_time", float(self.stop_time))
+        check_positive("settle_time", self.settle_time, allow_zero=True)
+        if self.stepping not in STEPPING_MODES:
+            raise ConfigError("stepping", _one_of(STEPPING_MODES), self.stepping)
+        object.__setattr__(self, "step_size", float(self.step_size))
+        object.__setattr__(self, "settle_time", float(self.settle_time))
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One ``[[robots]]`` entry.
+
+    Attributes
+    ----------
+    name : str
+        FMU instance name, matching ``[A-Za-z][A-Za-z0-9_]*``.
+    offset : tuple of float
+        Place ``(x_i, y_i)`` of the robot in the virtual structure [m] (Table 2).
+    initial_pose : tuple of float
+        Initial ``(x, y, phi)`` of the robot's centre of mass C [m, m, rad].
+    """
+
+    name: str
+    offset: tuple[float, float]
+    initial_pose: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not re.fullmatch(ROBOT_NAME_PATTERN, self.name):
+            raise ConfigError("name", f"a name matching {ROBOT_NAME_PATTERN} (it becomes an FMU instance name)",
+                              self.name)
+        _set_vector(self, "offset", 2)
+        _set_vector(self, "initial_pose", 3)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One ``[[obstacles]]`` entry: a static disc (Table 3).
+
+    Attributes
+    ----------
+    center : tuple of float
+        Centre ``(x, y)`` [m].
+    radius : float
+        Radius [m], > 0.
+    """
+
+    center: tuple[float, float]
+    radius: float
+
+    def __post_init__(self) -> None:
+        _set_vector(self, "center", 2)
+        check_positive("radius", self.radius)
+        object.__setattr__(self, "radius", float(self.radius))
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """One ``[[disturbances]]`` entry: a torque added to one robot's wheels.
+
+    Attributes
+    ----------
+    robot : str
+        Name of the disturbed robot.
+    start, stop : float
+        The torque acts for ``start <= t < stop`` [s].
+    torque : tuple of float
+        Added ``(tauR, tauL)`` [N.m].
+    """
+
+    robot: str
+    start: float
+    stop: float
+    torque: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.robot, str) or not self.robot:
+            raise ConfigError("robot", "the name of a robot", self.robot)
+        check_positive("start", self.start, allow_zero=True)
+        if not _is_number(self.stop) or not math.isfinite(self.stop) or self.stop <= self.start:
+            raise ConfigError("stop", f"a time > start ({self.start:g} s)", self.stop)
+        _set_vector(self, "torque", 2)
+        object.__setattr__(self, "start", float(self.start))
+        object.__setattr__(self, "stop", float(self.stop))
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """The ``[noise]`` table: seeded Gaussian measurement noise of the robot FMUs.
+
+    Attributes
+    ----------
+    position_std : float
+        Standard deviation on measured x and y [m].
+    heading_std : float
+        Standard deviation on measured phi [rad].
+    wheel_speed_std : float
+        Standard deviation on measured wheel speeds [rad/s].
+    seed : int
+        Seed of the noise generators, 0 to 2**31 - 1.
+    """
+
+    position_std: float = 0.0
+    heading_std: float = 0.0
+    wheel_speed_std: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("position_std", "heading_std", "wheel_speed_std"):
+            check_positive(name, getattr(self, name), allow_zero=True)
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError("seed", f"an integer from 0 to {MAX_SEED}", self.seed)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete, validated scenario.
+
+    Construction checks what involves several tables: the number of robots
+    and obstacles, unique robot names, disturbances naming known robots and
+    the clearance of the initial poses and of the planner's start and goal.
+    Problems raise :class:`ScenarioError` naming ``source``.
+    """
+
+    simulation: SimulationConfig
+    robot: RobotParams
+    robots: tuple[RobotSpec, ...]
+    planner: PlannerConfig
+    obstacles: tuple[Obstacle, ...]
+    disturbances: tuple[Disturbance, ...]
+    noise: NoiseConfig
+    controller: ControllerConfig
+    source: str
+
+    def __post_init__(self) -> None:
+        for name in ("robots", "obstacles", "disturbances"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        _check_counts(self)
+        _check_names(self)
+        _check_disturbances(self)
+        _check_obstacle_clearance(self)
+        _check_robot_clearance(self)
+        _check_planner_points(self)
+
+    def with_overrides(self, *, controller_kind: str | None = None, formation_cost: bool | None = None,
+                       stop_time: float | None = None, step_size: float | None = None) -> Scenario:
+        """Return a copy with some settings replaced (``None`` keeps the scenario's value).
+
+        Parameters
+        ----------
+        controller_kind : str, optional
+            Replaces ``controller.kind``.
+        formation_cost : bool, optional
+            Replaces ``controller.formation_cost``.
+        stop_time : float, optional
+            Replaces ``simulation.stop_time`` [s].
+        step_size : float, optional
+            Replaces ``simulation.step_size`` [s].
+
+        Returns
+        -------
+        Scenario
+            The new scenario, validated again.
+
+        Raises
+        ------
+        ScenarioError
+            If an override is invalid, e.g. ``controller.kind`` or a
+            ``simulation.stop_time`` shorter than the step.
+        """
+        controller = _replace(self.controller, "controller", self.source,
+                              kind=controller_kind, formation_cost=formation_cost)
+        simulation = _replace(self.simulation, "simulation", self.source, stop_time=stop_time, step_size=step_size)
+        return dataclasses.replace(self, controller=controller, simulation=simulation)
+
+
+def formation_radius(s: Scenario) -> float:
+    """Radius of the formation, eq. 55: the largest distance of a robot from the virtual centre.
+
+    Parameters
+    ----------
+    s : Scenario
+
+    Returns
+    -------
+    float
+        ``max_i |(x_i, y_i)|`` over the robots' offsets [m].
+    """
+    return max(math.hypot(*spec.offset) for spec in s.robots)
+
+
+def _replace(record, prefix: str, file: str, **changes):
+    """``dataclasses.replace`` for the given non-None changes, reporting errors as ScenarioError."""
+    changes = {name: value for name, value in changes.items() if value is not None}
+    try:
+        return dataclasses.replace(record, **changes)
+    except ConfigError as error:
+        raise _reraise(error, file, prefix) from error
+
+
+# --------------------------------------------------------------------------- small checks
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _one_of(options) -> str:
+    return "one of " + ", ".join(repr(o) for o in options)
+
+
+def _set_vector(record, name: str, n: int) -> None:
+    """Check that ``record.name`` holds ``n`` finite numbers and store it as a tuple of floats."""
+    value = getattr(record, name)
+    check_vector(name, value, n)
+    object.__setattr__(record, name, tuple(float(v) for v in value))
+
+
+def _check_counts(s: Scenario) -> None:
+    if not 1 <= len(s.robots) <= MAX_ROBOTS:
+        raise ScenarioError(s.source, "robots", f"1 to {MAX_ROBOTS} [[robots]] tables", len(s.robots))
+    if len(s.obstacles) > MAX_OBSTACLES:
+        raise ScenarioError(s.source, "obstacles", f"at most {MAX_OBSTACLES} [[obstacles]] tables", len(s.obstacles))
+
+
+def _check_names(s: Scenario) -> None:
+    seen: dict[str, int] = {}
+    for i, spec in enumerate(s.robots, 1):
+        if spec.name in seen:
+            raise ScenarioError(s.source, f"robots[{i}].name",
+                                f"a name not already used (robots[{seen[spec.name]}] is {spec.name!r})", spec.name)
+        seen[spec.name] = i
+
+
+def _check_disturbances(s: Scenario) -> None:
+    names = [spec.name for spec in s.robots]
+    for i, disturbance in enumerate(s.disturbances, 1):
+        if disturbance.robot not in names:
+            raise ScenarioError(s.source, f"disturbances[{i}].robot", "the name of a robot: " + _one_of(names),
+                                disturbance.robot)
+
+
+def _check_obstacle_clearance(s: Scenario) -> None:
+    """No robot's initial disc (radius body_radius) may intersect an obstacle."""
+    for i, spec in enumerate(s.robots, 1):
+        for k, obstacle in enumerate(s.obstacles, 1):
+            clearance = obstacle.radius + s.robot.body_radius
+            distance = math.dist(spec.initial_pose[:2], obstacle.center)
+            if distance < clearance:
+                raise ScenarioError(
+                    s.source, f"robots[{i}].initial_pose",
+                    f"a position at least {clearance:g} m (radius + body_radius) from the centre "
+                    f"{_point(obstacle.center)} of obstacles[{k}] (it is {distance:.3g} m)", spec.initial_pose)
+
+
+def _check_robot_clearance(s: Scenario) -> None:
+    """No two robots' initial discs may overlap."""
+    clearance = 2.0 * s.robot.body_radius
+    for j, second in enumerate(s.robots, 1):
+        for i, first in enumerate(s.robots[: j - 1], 1):
+            distance = math.dist(first.initial_pose[:2], second.initial_pose[:2])
+            if distance < clearance:
+                raise ScenarioError(
+                    s.source, f"robots[{j}].initial_pose",
+                    f"a position at least {clearance:g} m (2 * body_radius) from robots[{i}] ({first.name}) "
+                    f"at {_point(first.initial_pose)} (it is {distance:.3g} m)", second.initial_pose)
+
+
+def _check_planner_points(s: Scenario) -> None:
+    """The virtual centre's start and goal must lie outside every obstacle."""
+    for name in ("start", "goal"):
+        point = getattr(s.planner, name)
+        for k, obstacle in enumerate(s.obstacles, 1):
+            if math.dist(point[:2], obstacle.center) < obstacle.radius:
+                raise ScenarioError(
+                    s.source, f"planner.{name}",
+                    f"a point outside obstacles[{k}] (centre {_point(obstacle.center)}, radius {obstacle.radius:g} m)",
+                    point)
+
+
+def _point(values) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in values[:2]) + ")"
+
+
+# --------------------------------------------------------------------------- field-driven parsing
+@dataclass(frozen=True)
+class _Kind:
+    """The TOML type a dataclass field accepts: ``float``, ``int``, ``bool``, ``str`` or ``vector``."""
+
+    name: str
+    length: int = 0
+
+    def describe(self) -> str:
+        return {
+            "float": "a number",
+            "int": "an integer",
+            "bool": "true or false",
+            "str": "a string",
+            "vector": f"a list of {self.length} numbers",
+        }[self.name]
+
+
+def _field_default(f: dataclasses.Field):
+    return f.default if f.default is not dataclasses.MISSING else None
+
+
+def _field_type(cls, f: dataclasses.Field):
+    """The field's annotation with ``X | None`` reduced to ``X``; the default's type if unresolvable."""
+    try:
+        hint = typing.get_type_hints(cls)[f.name]
+    except Exception:  # an annotation that cannot be evaluated: fall back on the default
+        return type(_field_default(f))
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        hint = args[0] if len(args) == 1 else hint
+    return hint
+
+
+def _kind_of(cls, f: dataclasses.Field) -> _Kind:
+    """Decide from a field's type and default which TOML values it accepts."""
+    hint = _field_type(cls, f)
+    if hint is tuple or typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        default = _field_default(f)
+        if args and Ellipsis not in args:
+            return _Kind("vector", len(args))
+        if isinstance(default, tuple):
+            return _Kind("vector", len(default))
+    for simple in (bool, int, float, str):
+        if hint is simple:
+            return _Kind(simple.__name__)
+    raise TypeError(f"{cls.__name__}.{f.name}: field type {hint!r} cannot be read from a scenario file")
+
+
+@functools.cache
+def _field_kinds(cls) -> dict[str, tuple[_Kind, bool]]:
+    """Map every init field of ``cls`` to (its kind, whether the key is required)."""
+    kinds = {}
+    for f in dataclasses.fields(cls):
+        if f.init:
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            kinds[f.name] = (_kind_of(cls, f), required)
+    return kinds
+
+
+def _convert(kind: _Kind, value, file: str, key: str):
+    """Check ``value`` against ``kind`` and return it in the record's type (ints become floats)."""
+    if kind.name == "float":
+        return _finite_float(value, file, key, kind.describe())
+    if kind.name == "vector":
+        return _vector(value, kind.length, file, key)
+    expected_type = {"int": int, "bool": bool, "str": str}[kind.name]
+    if not isinstance(value, expected_type) or (expected_type is int and isinstance(value, bool)):
+        raise ScenarioError(file, key, kind.describe(), value)
+    return value
+
+
+def _finite_float(value, file: str, key: str, expected: str) -> float:
+    if not _is_number(value):
+        raise ScenarioError(file, key, expected, value)
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise ScenarioError(file, key, "a finite number", value)
+    return number
+
+
+def _vector(value, n: int, file: str, key: str) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or len(value) != n or not all(_is_number(v) for v in value):
+        raise ScenarioError(file, key, f"a list of {n} numbers", value)
+    try:
+        numbers = tuple(float(v) for v in value)
+    except OverflowError:
+        numbers = (math.inf,)
+    if not all(math.isfinite(v) for v in numbers):
+        raise ScenarioError(file, key, f"a list of {n} finite numbers", value)
+    return numbers
+
+
+def _parse_table(table, cls, prefix: str, file: str, required: tuple[str, ...] = ()):
+    """Read one TOML table into the dataclass ``cls``, field by field.
+
+    Parameters
+    ----------
+    table : object
+        The TOML value; must be a table (dict).
+    cls : type
+        A frozen dataclass that validates itself and raises ConfigError.
+    prefix : str
+        Dotted key of the table, e.g. ``planner`` or ``robots[2]``.
+    file : str
+        File name for error messages.
+    required : tuple of str
+        Keys required on top of the fields without default.
+    """
+    if isinstance(table, list) and prefix in _TABLE_RECORDS:
+        raise ScenarioError(file, prefix, f"one table: write [{prefix}], not [[{prefix}]]")
+    if not isinstance(table, dict):
+        raise ScenarioError(file, prefix, "a table", table)
+    kinds = _field_kinds(cls)
+    for name in table:
+        if name not in kinds:
+            raise _unknown_key(file, prefix, name, tuple(kinds))
+    values = {}
+    for name, (kind, needed) in kinds.items():
+        if name in table:
+            values[name] = _convert(kind, table[name], file, f"{prefix}.{name}")
+        elif needed or name in required:
+            raise ScenarioError(file, f"{prefix}.{name}", f"{kind.describe()} (required key missing)")
+    try:
+        return cls(**values)
+    except ConfigError as error:
+        raise _reraise(error, file, prefix) from error
+
+
+def _parse_array(data: dict, name: str, cls, file: str) -> tuple:
+    """Read the array of tables ``[[name]]`` (absent = empty) into a tuple of ``cls``."""
+    items = data.get(name, [])
+    if isinstance(items, dict):
+        raise ScenarioError(file, name, f"an array of tables: write [[{name}]], not [{name}]")
+    if not isinstance(items, list):
+        raise ScenarioError(file, name, f"an array of tables [[{name}]]", items)
+    return tuple(_parse_table(item, cls, f"{name}[{i}]", file) for i, item in enumerate(items, 1))
+
+
+def _unknown_key(file: str, prefix: str, name, allowed: tuple[str, ...], listing: str = "") -> ScenarioError:
+    """Error for a key not in ``allowed``: list the allowed keys, suggest a close one or the right table."""
+    expected = listing or "one of the keys " + ", ".join(allowed)
+    close = difflib.get_close_matches(str(name), allowed, n=1)
+    home = [table for table, cls in _TABLE_RECORDS.items() if str(name) in _field_kinds(cls) and table != prefix]
+    if close:
+        expected += f" (did you mean {close[0]!r}?)"
+    elif home:
+        expected += f" ({_key_part(name)} belongs in {_table_label(home[0])})"
+    key = f"{prefix}.{_key_part(name)}" if prefix else _key_part(name)
+    return ScenarioError(file, key, expected)
+
+
+def _table_label(name: str) -> str:
+    return f"[[{name}]]" if name in _ARRAYS else f"[{name}]"
+
+
+#: the tables of a scenario file and the record each is read into
+_TABLE_RECORDS = {
+    "simulation": SimulationConfig,
+    "robot": RobotParams,
+    "robots": RobotSpec,
+    "planner": PlannerConfig,
+    "obstacles": Obstacle,
+    "disturbances": Disturbance,
+    "noise": NoiseConfig,
+    "controller": ControllerConfig,
+}
+_ARRAYS = ("robots", "obstacles", "disturbances")
+
+
+def _check_top_level(data, file: str) -> None:
+    if not isinstance(data, dict):
+        raise ScenarioError(file, "<file>", "a TOML document (a table of tables)", data)
+    for name in data:
+        if name not in _TABLE_RECORDS:
+            raise _unknown_table(file, name)
+    if "planner" not in data:
+        raise ScenarioError(file, "planner", "a [planner] table with start and goal (required table missing)")
+
+
+def _unknown_table(file: str, name) -> ScenarioError:
+    listing = "one of the tables " + ", ".join(_table_label(t) for t in _TABLE_RECORDS)
+    return _unknown_key(file, "", name, tuple(_TABLE_RECORDS), listing)
+
+
+# --------------------------------------------------------------------------- public loaders
+def scenario_from_dict(data: dict, source: str) -> Scenario:
+    """Build a :class:`Scenario` from the parsed TOML document ``data``.
+
+    Parameters
+    ----------
+    data : dict
+        The document as :func:`tomllib.load` returns it.
+    source : str
+        Where ``data`` comes from; names the file in error messages and is
+        stored as :attr:`Scenario.source`.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        For the first unknown table or key, wrong type, non-finite number,
+        out-of-range value or inconsistent combination found.
+    """
+    file = str(source)
+    _check_top_level(data, file)
+    return Scenario(
+        simulation=_parse_table(data.get("simulation", {}), SimulationConfig, "simulation", file),
+        robot=_parse_table(data.get("robot", {}), RobotParams, "robot", file),
+        robots=_parse_array(data, "robots", RobotSpec, file),
+        planner=_parse_table(data["planner"], PlannerConfig, "planner", file, required=("start", "goal")),
+        obstacles=_parse_array(data, "obstacles", Obstacle, file),
+        disturbances=_parse_array(data, "disturbances", Disturbance, file),
+        noise=_parse_table(data.get("noise", {}), NoiseConfig, "noise", file),
+        controller=_parse_table(data.get("controller", {}), ControllerConfig, "controller", file),
+        source=file,
+    )
+
+
+def builtin_scenarios() -> tuple[str, ...]:
+    """Names of the built-in scenarios (the ``*.toml`` files in :data:`BUILTIN_DIR`)."""
+    return tuple(sorted(p.stem for p in BUILTIN_DIR.glob("*.toml")))
+
+
+def load_scenario(spec: str | PathLike) -> Scenario:
+    """Load a scenario file.
+
+    Parameters
+    ----------
+    spec : str or path-like
+        The name of a built-in scenario (``"paper"``: the paper's Tables 1-4,
+        ``orchestrator/scenarios/paper.toml``) or the path of a TOML file.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read (key ``<file>``), is not valid TOML (key
+        ``line L, column C``) or holds an invalid scenario.
+    """
+    path = _resolve(spec)
+    return scenario_from_dict(_read_toml(path), str(path))
+
+
+def _resolve(spec: str | PathLike) -> Path:
+    if isinstance(spec, str) and spec in builtin_scenarios():
+        return BUILTIN_DIR / f"{spec}.toml"
+    return Path(spec)
+
+
+def _read_toml(path: Path) -> dict:
+    """Read and parse ``path``, reporting every failure as a one-line ScenarioError."""
+    file = str(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as error:
+        builtins = ", ".join(builtin_scenarios()) or "none"
+        raise ScenarioError(file, "<file>", f"a readable scenario file or a built-in scenario name "
+                                            f"({builtins}); {error.strerror or error}") from error
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ScenarioError(file, "<file>", f"UTF-8 text (invalid byte at offset {error.start})") from error
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        key, message = _toml_location(error)
+        raise ScenarioError(file, key, f"valid TOML ({message})") from error
+
+
+def _toml_location(error: tomllib.TOMLDecodeError) -> tuple[str, str]:
+    """Split tomllib's ``"message (at line L, column C)"`` into (location, message)."""
+    match = _TOML_LOCATION.match(str(error))
+    if match is None:
+        return "<file>", str(error)
+    return match["where"], match["message"]

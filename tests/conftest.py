@@ -1,0 +1,10 @@
+"""Shared fixtures."""
+import pytest
+
+from fmus.build import build_fmus
+
+
+@pytest.fixture(scope="session")
+def built_fmus(tmp_path_factory):
+    """Every FMU of the repository, built once per session: name -> Path."""
+    return build_fmus(tmp_path_factory.mktemp("fmus"))

@@ -1,0 +1,211 @@
+"""Artificial potential field, eqs. 47-53 of the paper, applied to the virtual structure.
+
+Attraction of the virtual centre ``q`` (eq. 49, saturated beyond
+``saturation_distance`` d)::
+
+    U_att = 1/2 xi rho_g^2                  rho_g <= d
+          = d xi rho_g - 1/2 xi d^2          rho_g >  d,       rho_g = |q - q_goal|
+
+Repulsion of obstacle k with the goal-distance factor of eq. 52::
+
+    U_rep = 1/2 eta (1/rho_ob - 1/rho_0)^2 rho_g^n     rho_ob <= rho_0, else 0
+
+``rho_ob = |p - c_k| - a_k`` is the distance from a point ``p`` to the
+obstacle's *clearance disc* of radius ``a_k``.  Two readings are supported:
+
+* the paper's literal one, ``p = q`` and ``a_k = 0`` (distance to the centre)
+  with ``rho_0 = R + r_obs`` (eq. 54);
+* the one the planner uses (docs/choices.md): the field acts on every robot's
+  slot ``p_i = q + Rot(phi) o_i`` with ``a_k = r_obs + body_radius + margin``,
+  so ``rho_ob`` is the free distance between robot i's body and the obstacle
+  and ``rho_0`` an influence range beyond it.  ``rho_g`` is always the virtual
+  centre's goal distance, so the whole field vanishes at the goal.
+
+Positions are in metres; points may be shape (2,) or (..., 2).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: rho_ob is clamped to this [m] so that a point inside a clearance disc still
+#: gets a finite, outward repulsion.
+MIN_RHO = 1e-3
+
+
+@dataclass(frozen=True)
+class Field:
+    """Potential-field parameters.
+
+    Attributes
+    ----------
+    goal : (2,) array  goal of the virtual centre [m]
+    centers : (K, 2) array  obstacle centres [m]
+    clearance : (K,) array  radius a_k of each clearance disc [m]
+    rho0 : (K,) array  influence distance rho_0, measured from the clearance disc [m]
+    xi, eta, n, saturation_distance : eqs. 49 and 52
+    """
+
+    goal: np.ndarray
+    centers: np.ndarray
+    clearance: np.ndarray
+    rho0: np.ndarray
+    xi: float
+    eta: float
+    n: float
+    saturation_distance: float
+
+    @classmethod
+    def build(cls, goal, centers, clearance, rho0, xi, eta, n, saturation_distance) -> "Field":
+        centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+        k = len(centers)
+        return cls(np.asarray(goal, dtype=float).reshape(2),
+                   centers,
+                   np.broadcast_to(np.asarray(clearance, float), (k,)).copy(),
+                   np.broadcast_to(np.asarray(rho0, float), (k,)).copy(),
+                   float(xi), float(eta), float(n), float(saturation_distance))
+
+
+def goal_distance(q, f: Field):
+    """(q - goal, rho_g)."""
+    diff = np.asarray(q, float) - f.goal
+    return diff, np.sqrt(np.sum(diff * diff, axis=-1))
+
+
+def attractive_potential(q, f: Field) -> np.ndarray:
+    """U_att of eq. 49."""
+    _, rho_g = goal_distance(q, f)
+    d = f.saturation_distance
+    return np.where(rho_g <= d, 0.5 * f.xi * rho_g**2, d * f.xi * rho_g - 0.5 * f.xi * d * d)
+
+
+def attractive_gradient(q, f: Field) -> np.ndarray:
+    """grad U_att (minus the force of eq. 50 / 49)."""
+    diff, rho_g = goal_distance(q, f)
+    d = f.saturation_distance
+    scale = np.where(rho_g <= d, f.xi, d * f.xi / np.maximum(rho_g, 1e-300))
+    return scale[..., None] * diff
+
+
+def _obstacle_terms(p, f: Field):
+    """Per obstacle: offset p - c (K, ..., 2), centre distance (K, ...), rho_ob (K, ...)."""
+    p = np.asarray(p, float)
+    diff = p[None, ...] - f.centers.reshape((-1,) + (1,) * (p.ndim - 1) + (2,))
+    dist = np.sqrt(np.sum(diff * diff, axis=-1))
+    a = f.clearance.reshape((-1,) + (1,) * (p.ndim - 1))
+    return diff, dist, dist - a
+
+
+def _weights(p, f: Field):
+    diff, dist, rho = _obstacle_terms(p, f)
+    rho0 = f.rho0.reshape((-1,) + (1,) * (np.ndim(p) - 1))
+    rho_c = np.maximum(rho, MIN_RHO)
+    w = np.where(rho <= rho0, 1.0 / rho_c - 1.0 / rho0, 0.0)
+    return diff, dist, rho_c, w
+
+
+def repulsive_potential(p, f: Field, q=None) -> np.ndarray:
+    """Sum over obstacles of U_rep (eq. 52) at point ``p``, goal factor from ``q`` (default p)."""
+    p = np.asarray(p, float)
+    if len(f.centers) == 0:
+        return np.zeros(p.shape[:-1])
+    _, rho_g = goal_distance(p if q is None else q, f)
+    _, _, _, w = _weights(p, f)
+    return np.sum(0.5 * f.eta * w * w, axis=0) * rho_g**f.n
+
+
+def repulsive_gradients(p, f: Field, q=None) -> np.ndarray:
+    """Gradient of each obstacle's U_rep under a common translation of ``p`` and ``q``.
+
+    With ``q = None`` (q = p) this is the ordinary gradient, minus the force of
+    eq. 52.  Shape (K, ..., 2).
+    """
+    p = np.asarray(p, float)
+    diff_g, rho_g = goal_distance(p if q is None else q, f)
+    diff, dist, rho_c, w = _weights(p, f)
+    drho = diff / np.maximum(dist, 1e-300)[..., None]
+    safe_rg = np.maximum(rho_g, 1e-300)
+    drho_g = diff_g / safe_rg[..., None]
+    term1 = (-f.eta * w / rho_c**2 * rho_g**f.n)[..., None] * drho
+    term2 = (0.5 * f.n * f.eta * w * w * safe_rg ** (f.n - 1.0))[..., None] * drho_g[None]
+    return term1 + term2
+
+
+def potential(q, f: Field) -> np.ndarray:
+    """U_total = U_att + U_rep of the virtual centre alone (eq. 44)."""
+    return attractive_potential(q, f) + repulsive_potential(q, f)
+
+
+def gradient(q, f: Field) -> np.ndarray:
+    """grad U_total of the virtual centre alone (eq. 52 with eq. 49)."""
+    g = attractive_gradient(q, f)
+    if len(f.centers):
+        g = g + np.sum(repulsive_gradients(q, f), axis=0)
+    return g
+
+
+def rotate90(v: np.ndarray) -> np.ndarray:
+    """Rotate vectors (..., 2) by +90 degrees."""
+    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+def slot_points(q, phi: float, offsets) -> np.ndarray:
+    """Slot positions ``q + Rot(phi) o_i`` (eq. 42), shape (N, 2)."""
+    c, s = np.cos(phi), np.sin(phi)
+    o = np.asarray(offsets, float).reshape(-1, 2)
+    return np.asarray(q, float) + np.stack([c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1]], axis=-1)
+
+
+def formation_potential(q, phi: float, offsets, f: Field) -> float:
+    """U_att(q) + sum over slots i of U_rep(p_i; q): the field of the virtual structure."""
+    pts = slot_points(q, phi, offsets)
+    if len(f.centers) == 0:
+        return float(attractive_potential(q, f))
+    return float(attractive_potential(q, f) + np.sum(repulsive_potential(pts, f, q=np.asarray(q, float))))
+
+
+def formation_force(q, phi: float, offsets, f: Field, vortex: float = 0.0, sense: float = 1.0) -> np.ndarray:
+    """Force on the virtual centre: ``-grad`` of :func:`formation_potential` (heading held)
+    plus the repulsive force turned by ``sense`` * 90 degrees (counter-clockwise
+    round the obstacles for sense = +1) and scaled by :func:`vortex_gain`, shape (2,)."""
+    q = np.asarray(q, float)
+    force = -attractive_gradient(q, f)
+    if len(f.centers):
+        pts = slot_points(q, phi, offsets)
+        rep = -repulsive_gradients(pts, f, q=q)  # (K, N, 2)
+        total = np.sum(rep, axis=(0, 1))
+        force = force + total
+        if vortex:
+            force = force + vortex_gain(force - total, total, vortex) * sense * rotate90(total)
+    return force
+
+
+def vortex_gain(attraction: np.ndarray, repulsion: np.ndarray, vortex: float) -> float:
+    """Strength of the tangential field: ``vortex`` times how much the repulsion
+    opposes the attraction (cosine of their angle, clipped at 0).  The circulation
+    acts only while an obstacle stands between the formation and its goal, and
+    fades once the formation is past it, so it never pushes the formation round
+    and round the goal."""
+    na, nr = np.linalg.norm(attraction), np.linalg.norm(repulsion)
+    if na == 0.0 or nr == 0.0:
+        return 0.0
+    return vortex * max(0.0, -float(attraction @ repulsion) / (na * nr))
+
+
+def formation_torque(q, phi: float, offsets, f: Field) -> float:
+    """``-dU/dphi`` of :func:`formation_potential`: the moment about the virtual
+    centre of the repulsive forces on the slots [potential units per rad].
+    Positive means the structure would turn counter-clockwise to lower its
+    potential."""
+    if len(f.centers) == 0:
+        return 0.0
+    q = np.asarray(q, float)
+    pts = slot_points(q, phi, offsets)
+    # only rho_ob depends on phi (rho_g is the centre's goal distance)
+    _, rho_g = goal_distance(q, f)
+    diff, dist, rho_c, w = _weights(pts, f)
+    drho = diff / np.maximum(dist, 1e-300)[..., None]
+    force = (f.eta * w / rho_c**2 * rho_g**f.n)[..., None] * drho  # (K, N, 2)
+    arm = pts - q  # d p_i / d phi = rotate90(arm)
+    return float(np.sum(np.sum(force, axis=0) * rotate90(arm)))

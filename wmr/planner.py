@@ -1,0 +1,167 @@
+"""The virtual-centre planner: APF path with local-minimum escape, timing, references.
+
+:func:`plan` is the one entry point used by the Planner FMU, the orchestrator
+and the tests.  It builds the formation field (:mod:`wmr.apf`), integrates the
+steered virtual centre for both senses of circulation (:mod:`wmr.path`),
+rejects paths on which any robot's reference body would touch an obstacle,
+keeps the shortest remaining one, and chooses the cruise speed so that every
+robot's reference wheel speed stays within ``SPEED_FRACTION`` of its limit and
+its feedforward torque within ``TORQUE_FRACTION`` of its limit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import apf, path, virtual_structure as vs
+from .config import PlannerConfig
+from .params import RobotParams
+
+SPEED_FRACTION = 0.8  #: reference wheel speeds stay below this fraction of the limit
+TORQUE_FRACTION = 0.6  #: feedforward torques stay below this fraction of the limit
+KAPPA_FRACTION = 0.8  #: turning radius >= formation radius / KAPPA_FRACTION
+CHECK_DT = 0.02  #: time grid [s] for the clearance and limit checks
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Result of :func:`plan`.
+
+    Attributes
+    ----------
+    trajectory : CentreTrajectory
+    offsets : (N, 2) array  formation offsets [m]
+    params : RobotParams
+    min_clearance : float  smallest reference clearance body-to-obstacle over robots and time [m]
+    candidates : dict  sense -> path length [m] or the reason the sense was rejected
+    """
+
+    trajectory: vs.CentreTrajectory
+    offsets: np.ndarray
+    params: RobotParams
+    min_clearance: float
+    candidates: dict
+
+    @property
+    def arrival_time(self) -> float:
+        return self.trajectory.arrival_time
+
+    def reference(self, robot: int, t) -> np.ndarray:
+        """Reference (..., 7) of robot ``robot`` at times ``t``; see :func:`wmr.virtual_structure.robot_reference`."""
+        return vs.robot_reference(self.trajectory, self.offsets[robot], self.params, t)
+
+
+def formation_radius(offsets) -> float:
+    """R of eq. 55 [m]."""
+    o = np.asarray(offsets, float).reshape(-1, 2)
+    return float(np.max(np.hypot(o[:, 0], o[:, 1]))) if len(o) else 0.0
+
+
+def build_field(cfg: PlannerConfig, centers, radii, p: RobotParams, extra=0.0) -> apf.Field:
+    """Formation field; obstacle k's clearance disc is r_k + body_radius + margin + extra_k."""
+    radii = np.asarray(radii, float).reshape(-1)
+    return apf.Field.build(cfg.goal, centers, radii + p.body_radius + cfg.margin + extra, cfg.influence,
+                           cfg.xi, cfg.eta, cfg.n, cfg.saturation_distance)
+
+
+def reference_clearances(traj: vs.CentreTrajectory, offsets, p: RobotParams, centers, radii,
+                         t: np.ndarray) -> np.ndarray:
+    """Per obstacle, the smallest distance between a robot body on its reference and it [m]."""
+    centers = np.asarray(centers, float).reshape(-1, 2)
+    worst = np.full(len(centers), np.inf)
+    for o in offsets:
+        ref = vs.robot_reference(traj, o, p, t)
+        d = np.hypot(ref[:, 0, None] - centers[:, 0], ref[:, 1, None] - centers[:, 1])
+        worst = np.minimum(worst, np.min(d - np.asarray(radii) - p.body_radius, axis=0))
+    return worst
+
+
+def _timing(geo: path.GeometricPath, offsets, p: RobotParams, cfg: PlannerConfig) -> path.TimeLaw:
+    """Cruise speed such that every reference wheel speed and torque is within its fraction."""
+    speed = cfg.cruise_speed
+    for _ in range(20):
+        law = path.TimeLaw(geo.length, speed, cfg.ramp_time)
+        traj = vs.CentreTrajectory(geo, law)
+        t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
+        w_max = tau_max = 0.0
+        for o in offsets:
+            ref = vs.robot_reference(traj, o, p, t)
+            w_max = max(w_max, float(np.max(np.abs(ref[:, 3:5]))))
+            tau_max = max(tau_max, float(np.max(np.abs(ref[:, 5:7]))))
+        scale = min(SPEED_FRACTION * p.max_wheel_speed / max(w_max, 1e-12),
+                    np.sqrt(TORQUE_FRACTION * p.max_torque / max(tau_max, 1e-12)))
+        if scale >= 1.0:
+            return law
+        speed = law.speed * scale * 0.98
+    return law
+
+
+#: rounds of obstacle inflation when a robot's reference comes closer than the margin
+INFLATION_ROUNDS = 6
+
+
+def _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering):
+    """Plan for one sense of circulation.  Where a robot's reference body comes
+    closer to obstacle k than ``cfg.margin`` (the structure swings its tail
+    while turning away from an obstacle, which a field acting on translations
+    does not see), obstacle k's clearance disc grows by the shortfall and the
+    path is planned again, for at most INFLATION_ROUNDS rounds."""
+    extra = np.zeros(len(centers))
+    for _ in range(INFLATION_ROUNDS):
+        fld = build_field(cfg, centers, radii, p, extra)
+
+        def force(q, phi):
+            return apf.formation_force(q, phi, offsets, fld, cfg.vortex, sense), 0.0
+
+        geo = path.steer_path(force, cfg.start, cfg.goal, kappa_max, steering, sense)
+        law = _timing(geo, offsets, p, cfg)
+        traj = vs.CentreTrajectory(geo, law)
+        t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
+        clear = reference_clearances(traj, offsets, p, centers, radii, t)
+        short = cfg.margin - clear
+        if len(clear) == 0 or np.all(short <= 0.0):
+            return traj, float(np.min(clear, initial=np.inf))
+        extra = extra + np.where(short > 0.0, short + 0.05, 0.0)
+    raise path.PlanningError(
+        f"a robot's reference comes within {float(np.min(clear)):.3f} m of an obstacle "
+        f"after {INFLATION_ROUNDS} rounds of inflation")
+
+
+def plan(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams,
+         steering: path.SteeringParams = path.SteeringParams()) -> Plan:
+    """Plan the virtual centre's trajectory and every robot's reference.
+
+    Parameters
+    ----------
+    cfg : PlannerConfig
+    centers : (K, 2) obstacle centres [m];  radii : (K,) obstacle radii [m]
+    offsets : (N, 2) formation offsets (Table 2) [m]
+    p : RobotParams
+
+    Raises
+    ------
+    path.PlanningError
+        If neither sense of circulation gives a path to the goal on which every
+        robot's reference body keeps ``cfg.margin`` from every obstacle.
+    """
+    centers = np.asarray(centers, float).reshape(-1, 2)
+    radii = np.asarray(radii, float).reshape(-1)
+    offsets = np.asarray(offsets, float).reshape(-1, 2)
+    kappa_max = KAPPA_FRACTION / max(formation_radius(offsets), p.body_radius)
+    senses = (1, -1) if len(centers) and cfg.vortex > 0 else (1,)
+    candidates: dict = {}
+    best = None
+    for sense in senses:
+        try:
+            traj, clearance = _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering)
+        except path.PlanningError as exc:
+            candidates[sense] = str(exc)
+            continue
+        candidates[sense] = traj.path.length
+        if best is None or traj.path.length < best[0].path.length:
+            best = (traj, clearance)
+    if best is None:
+        reasons = "; ".join(f"{'counter-clockwise' if s > 0 else 'clockwise'}: {r}" for s, r in candidates.items())
+        raise path.PlanningError(f"no collision-free path to the goal ({reasons})")
+    return Plan(best[0], offsets, p, best[1], candidates)
