@@ -35,7 +35,7 @@ PACKAGES = ("wmr", "controllers", "fmus")
 FMUS_DIR = REPO_ROOT / "fmus"
 SCRIPT_GLOB = "*_fmu.py"
 #: base class every FMU class derives from, by name
-SLAVE_BASE = "FormationSlave"
+SLAVE_BASES = ("FormationSlave", "ControllerSlave")
 
 
 def source_files(root: Path = REPO_ROOT) -> list[Path]:
@@ -61,15 +61,15 @@ def source_hash(root: Path = REPO_ROOT) -> str:
 
 
 def fmu_class_name(script: Path) -> str:
-    """Name of the one top-level class of ``script`` that derives from :data:`SLAVE_BASE`.
+    """Name of the one top-level class of ``script`` that derives from :data:`SLAVE_BASES`.
 
     Read from the syntax tree, without importing the script.
     """
     tree = ast.parse(script.read_text(encoding="utf-8"), filename=str(script))
     names = [node.name for node in tree.body if isinstance(node, ast.ClassDef)
-             and any(isinstance(b, ast.Name) and b.id == SLAVE_BASE for b in node.bases)]
+             and any(isinstance(b, ast.Name) and b.id in SLAVE_BASES for b in node.bases)]
     if len(names) != 1:
-        raise ValueError(f"{script}: expected exactly one class deriving from {SLAVE_BASE}, "
+        raise ValueError(f"{script}: expected exactly one class deriving from one of {SLAVE_BASES}, "
                          f"found {names}")
     return names[0]
 

@@ -16,6 +16,9 @@ from wmr.params import RobotParams
 
 _DEFAULTS = RobotParams()
 
+#: scheduled disturbance windows per robot (parameters); more can come through the dist_* inputs
+MAX_DISTURBANCES = 4
+
 #: physical parameters: (name, unit, description)
 _PHYSICAL = (
     ("mass", "kg", "Total mass m [kg]"),
@@ -63,6 +66,13 @@ class Robot(FormationSlave):
             self.add_real(f"dist_tau{s}", "input", "N.m",
                           f"Disturbance torque added to the {side} wheel torque [N.m]")
             for s, side in (("R", "right"), ("L", "left"))])
+        self.add_integer("n_disturbances", "parameter",
+                         f"Number of scheduled disturbance windows in use (0..{MAX_DISTURBANCES})")
+        self._sched = [self.add_real_array(f"dist_{n}", MAX_DISTURBANCES, "parameter", u, d)
+                       for n, u, d in (("start", "s", "Start time of each scheduled disturbance window [s]"),
+                                       ("stop", "s", "Stop time of each scheduled disturbance window [s]"),
+                                       ("amp_tauR", "N.m", "Right-wheel torque added during each window [N.m]"),
+                                       ("amp_tauL", "N.m", "Left-wheel torque added during each window [N.m]"))]
         self._true = np.array([self.add_real(n, "output", u, f"True {d}") for n, u, d in _STATE])
         self._v = self.add_real("v", "output", "m/s",
                                 "True linear speed of the wheel-axle midpoint [m/s]")
@@ -73,6 +83,7 @@ class Robot(FormationSlave):
         self.x = np.zeros(robot.NX)
         self.rng: np.random.Generator | None = None
         self._meas_std = np.zeros(robot.NX)
+        self._windows = (np.zeros(0), np.zeros(0), np.zeros((0, 2)))
 
     def setup(self) -> None:
         """Robot parameters, initial state, noise generator and initial outputs."""
@@ -84,13 +95,29 @@ class Robot(FormationSlave):
         self._meas_std = std[[0, 0, 1, 2, 2]]
         self.rng = np.random.default_rng(self.iv["noise_seed"])
         self.x = self.r[self._x0].copy()
+        k = int(self.iv["n_disturbances"])
+        if not 0 <= k <= MAX_DISTURBANCES:
+            raise ValueError(f"n_disturbances must be 0..{MAX_DISTURBANCES}, got {k}")
+        start, stop, amp_r, amp_l = (self.r[sl][:k].copy() for sl in self._sched)
+        if (stop < start).any():
+            raise ValueError("every disturbance window needs stop >= start")
+        self._windows = (start, stop, np.stack([amp_r, amp_l], axis=1))
         self._write_outputs()
 
     def step(self, t: float, h: float) -> None:
         """Integrate eq. 34 over [t, t + h] with the input torques held."""
-        u = self.r[self._tau] + self.r[self._dist]
+        u = self.r[self._tau] + self.r[self._dist] + self.scheduled_disturbance(t)
         self.x = robot.step(self.x, u, h, self.params)
         self._write_outputs()
+
+    def scheduled_disturbance(self, t: float) -> np.ndarray:
+        """Sum of the scheduled disturbance torques active over the step starting at ``t`` [N.m].
+
+        A window [start, stop) is active for the steps whose start time lies in it.
+        """
+        start, stop, amp = self._windows
+        active = (start <= t + 1e-9) & (t + 1e-9 < stop)
+        return amp[active].sum(axis=0) if active.any() else np.zeros(2)
 
     def _write_outputs(self) -> None:
         """True state, body velocity and one fresh noisy measurement."""

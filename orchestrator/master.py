@@ -46,13 +46,13 @@ _STATUS_LABELS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 _STEPPINGS = ("jacobi", "gauss-seidel")
 _PORT_TYPES = ("Real", "Integer", "Boolean")
 _SETTABLE_VARIABILITIES = ("fixed", "tunable")
-_ERROR_STATUS = 3  # fmi2Error: from here on the instance may not be terminated
+_ERROR_STATUS = 3  # fmi2Error: from here on the instance may only be freed
+_FATAL_STATUS = 4  # fmi2Fatal: from here on no function of any instance of that FMU may be called
 _MAX_MESSAGES_SHOWN = 5
+_FATAL_NOTE = "[master] not terminated or freed: an instance of this FMU returned fmi2Fatal"
 _GRID_TOLERANCE = 1e-6  # in steps: how far (stop - start) / h may be from a whole number
 
 _c_uint_p = ctypes.POINTER(ctypes.c_uint)
-_c_double_p = ctypes.POINTER(ctypes.c_double)
-_c_int_p = ctypes.POINTER(ctypes.c_int)
 
 
 @dataclass(frozen=True)
@@ -150,17 +150,20 @@ class MasterError(RuntimeError):
 class _CallFailed(Exception):
     """Internal: an FMI call of one instance returned a status worse than warning."""
 
-    def __init__(self, slave: _Slave, reason: str, status: int) -> None:
+    def __init__(self, slave: _Slave, reason: str) -> None:
         super().__init__(reason)
         self.slave = slave
         self.reason = reason
-        self.status = status
+
+
+def _status_label(status: int) -> str:
+    """Return the FMI name of a status code, e.g. ``"DISCARD"``."""
+    return _STATUS_LABELS[status] if 0 <= status < len(_STATUS_LABELS) else str(status)
 
 
 def _status_reason(function: str, status: int) -> str:
     """Return e.g. ``"fmi2DoStep returned DISCARD"``."""
-    label = _STATUS_LABELS[status] if 0 <= status < len(_STATUS_LABELS) else str(status)
-    return f"{function} returned {label}"
+    return f"{function} returned {_status_label(status)}"
 
 
 # ---------------------------------------------------------------------------
@@ -181,6 +184,7 @@ class _ComponentPlan:
     """What one instance reads, writes and is initialised with."""
 
     spec: ComponentSpec
+    path: Path
     model: object
     variables: dict
     outputs: dict[str, _Ports] = field(default_factory=lambda: {t: _Ports() for t in _PORT_TYPES})
@@ -273,8 +277,9 @@ def _plan_components(components: Sequence[ComponentSpec]) -> dict[str, _Componen
     models = _load_models(components)
     plans = {}
     for spec in components:
-        model = models[Path(spec.fmu).resolve()]
-        plan = _ComponentPlan(spec, model, {v.name: v for v in model.modelVariables})
+        path = Path(spec.fmu).resolve()
+        model = models[path]
+        plan = _ComponentPlan(spec, path, model, {v.name: v for v in model.modelVariables})
         _plan_parameters(plan)
         plans[spec.name] = plan
     return plans
@@ -403,7 +408,7 @@ class _Block:
         """Call the function on all value references; raise `_CallFailed` on error."""
         status = self.function(self.slave.component, self.vr_pointer, self.count, self.value_pointer)
         if status > fmi2Warning:
-            raise _CallFailed(self.slave, _status_reason(self.name, status), status)
+            raise self.slave.fail(_status_reason(self.name, status), status)
 
 
 class _Slave:
@@ -443,9 +448,8 @@ class _Slave:
         format), and it has one process-wide target for all instances.
         """
         def log(_env, _instance, status, _category, message):
-            label = _STATUS_LABELS[status] if 0 <= status < len(_STATUS_LABELS) else str(status)
             text = message.decode("utf-8", "replace") if message else ""
-            self.messages.append(f"[{label}] {text}")
+            self.messages.append(f"[{_status_label(status)}] {text}")
 
         callbacks = fmi2CallbackFunctions()
         callbacks.logger = fmi2CallbackLoggerTYPE(log)
@@ -456,7 +460,7 @@ class _Slave:
     def fail(self, reason: str, status: int) -> _CallFailed:
         """Remember the instance's worst failure and return the exception to raise."""
         self.failed_status = max(self.failed_status, status)
-        return _CallFailed(self, reason, status)
+        return _CallFailed(self, reason)
 
     def instantiate(self, logging_on: bool) -> None:
         """Call ``fmi2Instantiate``.
@@ -743,10 +747,9 @@ class _Run:
         """Extract each FMU file once, then load, instantiate and initialise every instance."""
         master = self.master
         for plan in master._plans.values():
-            path = Path(plan.spec.fmu).resolve()
-            if path not in self.unzip_dirs:
-                self.unzip_dirs[path] = extract(str(path))
-            self._load(plan, self.unzip_dirs[path])
+            if plan.path not in self.unzip_dirs:
+                self.unzip_dirs[plan.path] = extract(str(plan.path))
+            self._load(plan, self.unzip_dirs[plan.path])
         for slave in self.slaves:
             slave.initialise(master.start_time)
             slave.bind(self.out_buffer)
@@ -822,12 +825,22 @@ class _Run:
                 slave.read_outputs(out_buffer)
 
     def _release(self) -> None:
-        """Close the recorder, free every instance and remove the extracted files."""
+        """Close the recorder, free every instance and remove the extracted files.
+
+        Instances of an FMU one of whose instances returned ``fmi2Fatal`` are
+        left alone, as FMI 2.0 demands (pythonfmu would even corrupt the heap:
+        its ``fmi2FreeInstance`` after a fatal error releases the Python
+        objects a second time).
+        """
         try:
             if self.recorder_open:
                 self.recorder.close()
         finally:
+            poisoned = {slave.plan.path for slave in self.slaves if slave.failed_status >= _FATAL_STATUS}
             for slave in reversed(self.slaves):
-                slave.release()
+                if slave.plan.path in poisoned:
+                    slave.messages.append(_FATAL_NOTE)
+                else:
+                    slave.release()
             for unzip_dir in self.unzip_dirs.values():
                 shutil.rmtree(unzip_dir, ignore_errors=True)

@@ -93,7 +93,8 @@ def test_integer_and_boolean_connections(fmus):
     k = np.arange(11)
     np.testing.assert_array_equal(rec.column("a.count"), k)
     np.testing.assert_array_equal(rec.column("a.odd"), k % 2)
-    np.testing.assert_array_equal(rec.column("b.echo"), np.where(k >= 1, (k - 1) + 0.5 * ((k - 1) % 2), 0))
+    echo = np.where(k >= 1, (k - 1) + 0.5 * ((k - 1) % 2), 0)   # echo_{k+1} = count_k + odd_k / 2
+    np.testing.assert_array_equal(rec.column("b.echo"), echo)
 
 
 # ---------------------------------------------------------------------------
@@ -132,7 +133,8 @@ def test_csv_recorder_round_trips_every_float(fmus, tmp_path):
     components, connections = chain(fmus, gain=1.0 / 3.0)
     csv_path = tmp_path / "run.csv"
     memory = MemoryRecorder()
-    Master(components, connections, 0.1, 3.0, record=[("i", "y")]).run(TeeRecorder(memory, CsvRecorder(csv_path)))
+    master = Master(components, connections, 0.1, 3.0, record=[("i", "y")])
+    master.run(TeeRecorder(memory, CsvRecorder(csv_path)))
     assert csv_path.read_text().splitlines()[0] == "time,s.y,g.y,i.y"
     np.testing.assert_array_equal(np.loadtxt(csv_path, delimiter=",", skiprows=1), memory.data)
 
@@ -165,11 +167,22 @@ def test_memory_recorder_grows_and_names_missing_columns():
 # ---------------------------------------------------------------------------
 
 
+def record_extractions(monkeypatch) -> list[str]:
+    """Make the master's ``extract`` note every directory it creates; return that list."""
+    extracted: list[str] = []
+    real_extract = master_module.extract
+
+    def noting_extract(path):
+        extracted.append(real_extract(path))
+        return extracted[-1]
+
+    monkeypatch.setattr(master_module, "extract", noting_extract)
+    return extracted
+
+
 @pytest.mark.integration
 def test_instances_of_one_fmu_file_are_independent(fmus, monkeypatch):
-    extracted = []
-    real_extract = master_module.extract
-    monkeypatch.setattr(master_module, "extract", lambda path: extracted.append(real_extract(path)) or extracted[-1])
+    extracted = record_extractions(monkeypatch)
     components = [ComponentSpec("c1", fmus["counter"], {"increment": 1.0}),
                   ComponentSpec("c2", fmus["counter"], {"increment": -2.0}),
                   ComponentSpec("g1", fmus["gain"], {"k": 10.0}),
@@ -223,13 +236,12 @@ def test_fmu_exception_is_reported_with_its_traceback(fmus):
     with pytest.raises(MasterError, match=r"'bad' failed at t=0\.3.*FATAL.*mt_raise: exploded") as info:
         Master(components, connections, 0.1, 1.0, stepping="gauss-seidel").run()
     assert info.value.result.steps == 3
+    assert info.value.messages[-1].startswith("[master] not terminated or freed")  # FMI 2.0 after fatal
 
 
 @pytest.mark.integration
 def test_everything_is_freed_after_a_failure(fmus, monkeypatch):
-    extracted = []
-    real_extract = master_module.extract
-    monkeypatch.setattr(master_module, "extract", lambda path: extracted.append(real_extract(path)) or extracted[-1])
+    extracted = record_extractions(monkeypatch)
     for kind in ("fail", "raise"):
         components, connections = failing_system(fmus, fail_time=0.2, kind=kind)
         with pytest.raises(MasterError):

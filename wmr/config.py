@@ -47,7 +47,7 @@ class PlannerConfig:
     """Virtual-centre goal [x m, y m] (paper: [2.2, 4.8])."""
     xi: float = 1.0
     """Attractive scaling xi of eq. 49 [1/s]."""
-    eta: float = 0.05
+    eta: float = 1.0
     """Repulsive scaling eta of eq. 52 [m^(4-n)/s]."""
     n: float = 2.0
     """Exponent n of the rho_g^n factor in eq. 52 (goal is the global minimum for n > 0)."""
@@ -57,7 +57,7 @@ class PlannerConfig:
     """Influence range rho_0 [m] of each obstacle, measured outside its clearance disc."""
     margin: float = 0.1
     """Extra clearance [m] added to formation radius + body radius when inflating obstacles."""
-    vortex: float = 1.0
+    vortex: float = 2.0
     """Gain of the tangential (vortex) field relative to the repulsion (local-minimum escape)."""
     cruise_speed: float = 0.25
     """Top speed of the virtual centre along the path [m/s] (reduced if a robot would exceed 80 % of its wheel-speed limit)."""

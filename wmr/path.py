@@ -20,10 +20,12 @@ are integrated; the shorter path that reaches the goal is kept.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import CubicHermiteSpline
 
 
 
@@ -39,7 +41,7 @@ class PlanningError(RuntimeError):
 class SteeringParams:
     """Constants of the heading steering (not user tuning; see docs/choices.md)."""
 
-    ds: float = 0.005  #: integration step in arc length [m]
+    ds: float = 0.01  #: integration step in arc length [m]
     heading_gain: float = 4.0  #: k_h, curvature command per rad of heading error [1/m]
     lag: float = 0.05  #: length of each curvature lag [m]
     goal_tolerance: float = 0.005  #: integration stops this close to the goal [m]
@@ -67,11 +69,21 @@ class GeometricPath:
     def length(self) -> float:
         return float(self.s[-1])
 
+    @functools.cached_property
+    def _splines(self):
+        """Cubic Hermite interpolants that use the known derivatives in s, so that
+        the interpolated x, y, phi, kappa are mutually consistent to O(ds^3)."""
+        h = CubicHermiteSpline
+        return {"x": h(self.s, self.x, np.cos(self.phi)), "y": h(self.s, self.y, np.sin(self.phi)),
+                "phi": h(self.s, self.phi, self.kappa), "kappa": h(self.s, self.kappa, self.dkappa),
+                "dkappa": h(self.s, self.dkappa, self.ddkappa)}
+
     def sample(self, s) -> dict[str, np.ndarray]:
-        """Linear interpolation of every quantity at arc lengths ``s`` (clipped to the path)."""
+        """Every quantity at arc lengths ``s`` (clipped to the path)."""
         s = np.clip(np.asarray(s, float), 0.0, self.length)
-        return {k: np.interp(s, self.s, getattr(self, k))
-                for k in ("x", "y", "phi", "kappa", "dkappa", "ddkappa")}
+        out = {k: sp(s) for k, sp in self._splines.items()}
+        out["ddkappa"] = np.interp(s, self.s, self.ddkappa)
+        return out
 
 
 def _wrap(a):

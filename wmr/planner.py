@@ -10,6 +10,7 @@ its feedforward torque within ``TORQUE_FRACTION`` of its limit.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,3 +166,15 @@ def plan(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams,
         reasons = "; ".join(f"{'counter-clockwise' if s > 0 else 'clockwise'}: {r}" for s, r in candidates.items())
         raise path.PlanningError(f"no collision-free path to the goal ({reasons})")
     return Plan(best[0], offsets, p, best[1], candidates)
+
+
+@functools.lru_cache(maxsize=8)
+def _plan_cached(cfg, centers, radii, offsets, p):
+    return plan(cfg, np.array(centers), np.array(radii), np.array(offsets), p)
+
+
+def plan_cached(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams) -> Plan:
+    """:func:`plan` with an in-process cache: the orchestrator (for the automatic stop
+    time) and every Planner FMU instance in the same process share one computation."""
+    key = lambda a, n: tuple(tuple(float(v) for v in row) for row in np.asarray(a, float).reshape(-1, n))
+    return _plan_cached(cfg, key(centers, 2), tuple(float(r) for r in np.ravel(radii)), key(offsets, 2), p)

@@ -1,0 +1,120 @@
+"""Planner FMU: the virtual centre's APF path and every robot's reference (see docs/design.md).
+
+A thin adapter on :func:`wmr.planner.plan_cached`.  The plan is computed once,
+at the end of initialisation, from the parameters; each communication point
+then outputs the virtual centre's pose and, for every robot, its reference
+(pose, wheel speeds, feedforward torques) now and ``PREVIEW - 1`` samples
+ahead, ``preview_step`` seconds apart.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS
+from fmus.base import FormationSlave
+from wmr.config import PlannerConfig
+from wmr.params import RobotParams
+from wmr.planner import plan_cached
+
+_ROBOT = RobotParams()
+_PLANNER = PlannerConfig()
+
+_ROBOT_PARAMS = (
+    ("mass", "kg", "Robot mass m"),
+    ("inertia", "kg.m2", "Robot yaw moment of inertia I"),
+    ("half_track", "m", "Half track b (axis to wheel)"),
+    ("wheel_radius", "m", "Wheel radius r"),
+    ("com_offset", "m", "Distance d from the axle midpoint to the centre of mass"),
+    ("max_torque", "N.m", "Wheel torque limit (the feedforward stays within 60 % of it)"),
+    ("max_wheel_speed", "rad/s", "Wheel speed limit (reference wheel speeds stay within 80 % of it)"),
+    ("body_radius", "m", "Radius of each robot's body disc"),
+)
+_GAINS = (
+    ("xi", "1", "Attractive scaling xi (eq. 49)"),
+    ("eta", "1", "Repulsive scaling eta (eq. 52)"),
+    ("n", "1", "Exponent n of the goal-distance factor rho_g^n (eq. 52)"),
+    ("saturation_distance", "m", "Distance d beyond which the attraction saturates (eq. 49)"),
+    ("influence", "m", "Influence range rho_0 of each obstacle beyond its clearance disc"),
+    ("margin", "m", "Clearance every robot's reference keeps from every obstacle"),
+    ("vortex", "1", "Gain of the tangential field that leaves local minima"),
+    ("cruise_speed", "m/s", "Top speed of the virtual centre"),
+    ("ramp_time", "s", "Duration of the smooth start and stop"),
+)
+_POSE = (("x", "m", "x position"), ("y", "m", "y position"), ("phi", "rad", "heading"))
+
+class Planner(FormationSlave):
+    """Virtual-centre planner (APF with vortex escape) and virtual-structure references."""
+
+    description = ("Virtual-centre path from the artificial potential field (eqs. 47-53) with a "
+                   "vortex local-minimum escape; per-robot references by eq. 42 and flatness")
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._robot = {n: self.add_real(n, "parameter", u, f"{d} [{u}]", getattr(_ROBOT, n))
+                       for n, u, d in _ROBOT_PARAMS}
+        self._start = [self.add_real(f"start_{s}", "parameter", u, f"Virtual-centre start {d} [{u}]", v)
+                       for (s, u, d), v in zip(_POSE, _PLANNER.start)]
+        self._goal = [self.add_real(f"goal_{s}", "parameter", u, f"Virtual-centre goal {d} [{u}]", v)
+                      for (s, u, d), v in zip(_POSE[:2], _PLANNER.goal)]
+        self._gains = {n: self.add_real(n, "parameter", u, f"{d} [{u}]", getattr(_PLANNER, n))
+                       for n, u, d in _GAINS}
+        self.add_integer("n_obstacles", "parameter", "Number of obstacles in use (<= 32)")
+        self._obs = [self.add_real_array(f"obs_{c}", MAX_OBSTACLES, "parameter", "m", f"Obstacle {d} [m]")
+                     for c, d in (("x", "centre x"), ("y", "centre y"), ("r", "radius"))]
+        self.add_integer("n_robots", "parameter", "Number of robots in the formation (1..8)", start=1)
+        self._offsets = [self.add_real_array(f"offset_{c}", MAX_ROBOTS, "parameter", "m",
+                                             f"Formation offset {c} of each robot in the virtual-centre frame [m]")
+                         for c in ("x", "y")]
+        self._preview_step = self.add_real("preview_step", "parameter", "s",
+                                           "Time between reference preview samples [s]", 0.05)
+        self._vc = [self.add_real(f"vc_{s}", "output", u, f"Virtual-centre {d} [{u}]") for s, u, d in _POSE]
+        self._vc_v = self.add_real("vc_v", "output", "m/s", "Virtual-centre speed [m/s]")
+        self._vc_omega = self.add_real("vc_omega", "output", "rad/s", "Virtual-centre yaw rate [rad/s]")
+        self._arrival = self.add_real("arrival_time", "output", "s",
+                                      "Time at which the virtual centre reaches the goal [s]")
+        self._ref = []  # per robot: (7, PREVIEW) buffer indices
+        for i in range(MAX_ROBOTS):
+            rows = []
+            for s, u in zip(REF_SIGNALS, REF_UNITS):
+                sl = self.add_real_array(f"r{i + 1}_ref_{s}", PREVIEW, "output", u,
+                                         f"Robot {i + 1} reference {s} [{u}], sample k+1 at t + k*preview_step")
+                rows.append(np.arange(sl.start, sl.stop))
+            self._ref.append(np.array(rows))
+        self.plan = None
+        self.n_robots = 0
+
+    def setup(self) -> None:
+        """Validate the parameters and compute the plan."""
+        p = RobotParams(**{n: float(self.r[i]) for n, i in self._robot.items()})
+        cfg = PlannerConfig(start=tuple(float(self.r[i]) for i in self._start),
+                            goal=tuple(float(self.r[i]) for i in self._goal),
+                            **{n: float(self.r[i]) for n, i in self._gains.items()})
+        k = int(self.iv["n_obstacles"])
+        n = int(self.iv["n_robots"])
+        if not 0 <= k <= MAX_OBSTACLES:
+            raise ValueError(f"n_obstacles must be 0..{MAX_OBSTACLES}, got {k}")
+        if not 1 <= n <= MAX_ROBOTS:
+            raise ValueError(f"n_robots must be 1..{MAX_ROBOTS}, got {n}")
+        ox, oy, orad = (self.r[sl][:k] for sl in self._obs)
+        if (orad <= 0).any():
+            raise ValueError(f"obstacle radii must be > 0, got {orad.tolist()}")
+        if not self.r[self._preview_step] > 0:
+            raise ValueError("preview_step must be > 0")
+        offsets = np.stack([self.r[self._offsets[0]][:n], self.r[self._offsets[1]][:n]], axis=1)
+        self.plan = plan_cached(cfg, np.stack([ox, oy], axis=1), orad, offsets, p)
+        self.n_robots = n
+        self.r[self._arrival] = self.plan.arrival_time
+        self._write(0.0)
+
+    def step(self, t: float, h: float) -> None:
+        self._write(t + h)
+
+    def _write(self, t: float) -> None:
+        """Outputs at time ``t``: centre pose and every robot's reference preview."""
+        pose = self.plan.trajectory.pose(t)
+        self.r[self._vc] = (pose["x"], pose["y"], pose["phi"])
+        self.r[self._vc_v] = pose["v"]
+        self.r[self._vc_omega] = pose["omega"]
+        times = t + self.r[self._preview_step] * np.arange(PREVIEW)
+        for i in range(self.n_robots):
+            self.r[self._ref[i]] = self.plan.reference(i, times).T

@@ -1,0 +1,141 @@
+"""Command line: ``formation run`` and ``formation build``.
+
+Exit status: 0 success, 1 a run that failed while simulating (results so far
+are kept on disk), 2 bad input (one line naming the file, the key and what was
+expected; no traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from .scenario import ScenarioError, load_scenario
+
+DEFAULT_FMU_DIR = Path("build") / "fmus"
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported on one line with exit status 2."""
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="formation", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="simulate a scenario as a co-simulation of FMUs")
+    run.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
+    run.add_argument("--controller", choices=("fl", "mpc", "laguerre", "nmpc"),
+                     help="controller kind (default: the scenario's)")
+    run.add_argument("--no-formation-cost", action="store_true", help="switch the formation term off")
+    run.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
+    run.add_argument("--stop-time", type=_positive, help="simulated time [s] (default: arrival + settle time)")
+    run.add_argument("--step-size", type=_positive, help="communication step Ts [s] (default 0.05)")
+    run.add_argument("--stepping", choices=("jacobi", "gauss-seidel"), help="master algorithm")
+    run.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    build = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
+    build.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
+    build.add_argument("--force", action="store_true", help="rebuild every FMU")
+    return ap
+
+
+def _build(out: Path, force: bool = False, quiet: bool = False) -> dict:
+    from fmus.build import build_fmus
+
+    return build_fmus(out, force=force, progress=None if quiet else (lambda msg: print(msg, flush=True)))
+
+
+def cmd_build(args) -> int:
+    paths = _build(args.out, args.force)
+    for name, path in sorted(paths.items()):
+        print(f"{name}: {path}")
+    return 0
+
+
+def _scenario(args):
+    s = load_scenario(args.scenario)
+    overrides = {}
+    if args.controller:
+        overrides["controller_kind"] = args.controller
+    if args.no_formation_cost:
+        overrides["formation_cost"] = False
+    if args.stop_time is not None:
+        overrides["stop_time"] = args.stop_time
+    if args.step_size is not None:
+        overrides["step_size"] = args.step_size
+    if overrides:
+        s = s.with_overrides(**overrides)
+    if args.stepping:
+        from dataclasses import replace
+        s = replace(s, simulation=replace(s.simulation, stepping=args.stepping))
+    return s
+
+
+def _plan(s):
+    """Plan once (cached in-process, so the Planner FMU reuses it) for the automatic stop time."""
+    import numpy as np
+
+    from wmr.path import PlanningError
+    from wmr.planner import plan_cached
+
+    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
+    radii = np.array([o.radius for o in s.obstacles], float)
+    offsets = np.array([r.offset for r in s.robots], float)
+    try:
+        return plan_cached(s.planner, centers, radii, offsets, s.robot)
+    except PlanningError as exc:
+        raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
+
+
+def stop_time_for(s, plan) -> float:
+    """The scenario's stop time, or the arrival time plus the settle time, on the step grid."""
+    h = s.simulation.step_size
+    t = s.simulation.stop_time if s.simulation.stop_time is not None else plan.arrival_time + s.simulation.settle_time
+    return math.ceil(t / h - 1e-9) * h
+
+
+def cmd_run(args) -> int:
+    from .runner import run_scenario
+
+    s = _scenario(args)
+    plan = _plan(s)
+    stop = stop_time_for(s, plan)
+    fmus = _build(args.fmu_dir, quiet=args.quiet)
+    outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
+    for line in outcome.summary:
+        print(line)
+    if not outcome.completed:
+        print(f"formation: run failed: {outcome.error}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "build":
+            return cmd_build(args)
+        return cmd_run(args)
+    except (ScenarioError, UsageError) as exc:
+        print(f"formation: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("formation: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""The paper's block diagram as a system of FMU instances.
+
+planner -> every controller (own reference and preview, neighbours' current
+references); robot i -> controller i (measured state) and -> every other
+controller (neighbour state); controller i -> robot i (torques) and -> every
+other controller (its plan).  Instance names: ``planner``, the robots' names,
+``<robot>_controller`` (docs/design.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from controllers.interface import (PREVIEW, REF_SIGNALS, STATE_SIGNALS, nb_plan_port,
+                                   nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
+                                   planner_ref_port, ref_port)
+from wmr.config import ControllerConfig
+
+from .master import ComponentSpec, Connection
+from .scenario import Scenario
+
+PLANNER = "planner"
+#: controller kind -> FMU model name
+CONTROLLER_FMUS = {"fl": "FeedbackLinearization", "mpc": "LinearMPC", "laguerre": "LaguerreMPC",
+                   "nmpc": "NonlinearMPC"}
+#: controller kind -> ControllerConfig fields passed to its FMU as parameters
+CONTROLLER_PARAMETERS = {"fl": ("kp", "kd", "kf", "kfd")}
+MAX_SEED_BASE = 2**31 - 1 - 16
+ROBOT_PARAMETER_NAMES = ("mass", "inertia", "half_track", "wheel_radius", "com_offset", "body_radius")
+SHARED_ROBOT_NAMES = ROBOT_PARAMETER_NAMES + ("max_torque", "max_wheel_speed")
+
+
+def controller_name(robot: str) -> str:
+    return f"{robot}_controller"
+
+
+@dataclass(frozen=True)
+class System:
+    """Components, connections and the signals to record for one run."""
+
+    components: tuple[ComponentSpec, ...]
+    connections: tuple[Connection, ...]
+    record: tuple[tuple[str, str], ...]
+    order: tuple[str, ...]  #: Gauss-Seidel order: planner, controllers, robots
+
+
+def _robot_parameters(s: Scenario, names) -> dict:
+    return {n: float(getattr(s.robot, n)) for n in names}
+
+
+def _planner_component(s: Scenario, fmu: Path) -> ComponentSpec:
+    pc = s.planner
+    par = _robot_parameters(s, SHARED_ROBOT_NAMES)
+    par.update(start_x=pc.start[0], start_y=pc.start[1], start_phi=pc.start[2],
+               goal_x=pc.goal[0], goal_y=pc.goal[1], preview_step=s.simulation.step_size,
+               n_obstacles=len(s.obstacles), n_robots=len(s.robots))
+    for f in fields(pc):
+        if f.name not in ("start", "goal"):
+            par[f.name] = float(getattr(pc, f.name))
+    for k, ob in enumerate(s.obstacles, start=1):
+        par[f"obs_x[{k}]"], par[f"obs_y[{k}]"] = ob.center
+        par[f"obs_r[{k}]"] = ob.radius
+    for i, rs in enumerate(s.robots, start=1):
+        par[f"offset_x[{i}]"], par[f"offset_y[{i}]"] = rs.offset
+    return ComponentSpec(PLANNER, fmu, par)
+
+
+def _robot_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
+    rs = s.robots[index]
+    par = _robot_parameters(s, ROBOT_PARAMETER_NAMES)
+    par.update(x0=rs.initial_pose[0], y0=rs.initial_pose[1], phi0=rs.initial_pose[2], wR0=0.0, wL0=0.0,
+               position_std=s.noise.position_std, heading_std=s.noise.heading_std,
+               wheel_speed_std=s.noise.wheel_speed_std,
+               noise_seed=(s.noise.seed % MAX_SEED_BASE) + index)
+    windows = [d for d in s.disturbances if d.robot == rs.name]
+    par["n_disturbances"] = len(windows)
+    for k, d in enumerate(windows, start=1):
+        par[f"dist_start[{k}]"], par[f"dist_stop[{k}]"] = d.start, d.stop
+        par[f"dist_amp_tauR[{k}]"], par[f"dist_amp_tauL[{k}]"] = d.torque
+    return ComponentSpec(rs.name, fmu, par)
+
+
+def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
+    c: ControllerConfig = s.controller
+    par = _robot_parameters(s, SHARED_ROBOT_NAMES)
+    par.update(step_size=s.simulation.step_size, horizon=c.horizon, n_neighbours=len(s.robots) - 1,
+               formation_cost=c.formation_cost,
+               delay_steps=1 if s.simulation.stepping == "jacobi" else 0)
+    for name in CONTROLLER_PARAMETERS.get(c.kind, ()):
+        value = getattr(c, name)
+        if isinstance(value, tuple):
+            for k, v in enumerate(value, start=1):
+                par[f"{name}[{k}]"] = float(v)
+        else:
+            par[name] = value
+    return ComponentSpec(controller_name(s.robots[index].name), fmu, par)
+
+
+def _connections(s: Scenario) -> list[Connection]:
+    names = [r.name for r in s.robots]
+    conns: list[Connection] = []
+    for i, name in enumerate(names):
+        ctrl = controller_name(name)
+        conns += [Connection(PLANNER, planner_ref_port(i, sig, k), ctrl, ref_port(sig, k))
+                  for sig in REF_SIGNALS for k in range(PREVIEW)]
+        conns += [Connection(name, f"{sig}_meas", ctrl, sig) for sig in STATE_SIGNALS]
+        conns += [Connection(ctrl, f"tau{w}", name, f"tau{w}") for w in ("R", "L")]
+        neighbours = [j for j in range(len(names)) if j != i]
+        for m, j in enumerate(neighbours):
+            other = controller_name(names[j])
+            conns += [Connection(names[j], f"{sig}_meas", ctrl, nb_state_port(m, sig)) for sig in STATE_SIGNALS]
+            conns += [Connection(PLANNER, planner_ref_port(j, sig, 0), ctrl, nb_ref_port(m, sig))
+                      for sig in STATE_SIGNALS]
+            conns.append(Connection(other, "plan_t0", ctrl, nb_plan_t0_port(m)))
+            conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
+                      for sig in STATE_SIGNALS for k in range(PREVIEW)]
+    return conns
+
+
+def _record(s: Scenario) -> list[tuple[str, str]]:
+    """What trajectories.csv holds: every trajectory signal of the diagram (preview
+    and plan samples beyond the current one are predictions and are not recorded)."""
+    rec = [(PLANNER, v) for v in ("vc_x", "vc_y", "vc_phi", "vc_v", "vc_omega")]
+    for i, rs in enumerate(s.robots):
+        rec += [(PLANNER, planner_ref_port(i, sig, 0)) for sig in REF_SIGNALS]
+        rec += [(rs.name, v) for v in STATE_SIGNALS + ("v", "omega")]
+        rec += [(rs.name, f"{v}_meas") for v in STATE_SIGNALS]
+        ctrl = controller_name(rs.name)
+        rec += [(ctrl, v) for v in ("tauR", "tauL", "solve_time", "status", "iterations", "saturated")]
+    return rec
+
+
+def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
+    """The block diagram of scenario ``s`` from built FMU files ``fmus`` (model name -> path)."""
+    kind = s.controller.kind
+    model = CONTROLLER_FMUS[kind]
+    if model not in fmus:
+        raise ValueError(f"controller {kind!r} needs the {model} FMU, which is not built")
+    components = [_planner_component(s, fmus["Planner"])]
+    components += [_robot_component(s, i, fmus["Robot"]) for i in range(len(s.robots))]
+    components += [_controller_component(s, i, fmus[model]) for i in range(len(s.robots))]
+    order = (PLANNER,) + tuple(controller_name(r.name) for r in s.robots) + tuple(r.name for r in s.robots)
+    return System(tuple(components), tuple(_connections(s)), tuple(_record(s)), order)
