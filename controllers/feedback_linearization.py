@@ -36,6 +36,9 @@ from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
 PREDICTION_SUBSTEPS = 4
+#: the wheel-speed guard aims this fraction of the limit: the one-step prediction is
+#: linear in the wheel acceleration, the plant's drift is not
+WHEEL_SPEED_GUARD = 0.99
 
 
 @dataclass(frozen=True)
@@ -111,8 +114,9 @@ class FeedbackLinearization:
         drift = robot.dynamics(x, np.zeros(2), p)[3:5]
         acc = drift + g @ tau
         w = x[3:5]
-        lo = (-p.max_wheel_speed - w) / self.ts
-        hi = (p.max_wheel_speed - w) / self.ts
+        w_lim = WHEEL_SPEED_GUARD * p.max_wheel_speed
+        lo = (-w_lim - w) / self.ts
+        hi = (w_lim - w) / self.ts
         acc_c = np.clip(acc, np.minimum(lo, hi), np.maximum(lo, hi))
         out = np.linalg.solve(g, acc_c - drift) if np.any(acc_c != acc) else tau
         out_c = np.clip(out, -p.max_torque, p.max_torque)

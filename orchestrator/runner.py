@@ -94,11 +94,11 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path, *, stop_time
         if bar is not None:
             bar.close()
     table = RunTable.from_recorder(memory)
-    metrics = compute_metrics(table, s, wall_time_s=wall, completed=error is None, error=error)
+    metrics = compute_metrics(table, s, wall_time_s=wall, completed=error is None, error=error,
+                              stop_time=stop_time)
     write_metrics(metrics, out_dir / "metrics.json")
     if len(table.time) > 1:
-        title = f"{s.controller.kind}, formation term {'on' if s.controller.formation_cost else 'off'}"
-        plot_trajectory(table, s, out_dir / "trajectory.png", title=title)
+        plot_trajectory(table, s, out_dir / "trajectory.png", title=f"Scenario {s.source}")
     lines = summary_lines(metrics)
     lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
     return Outcome(error is None, error, metrics, lines, out_dir)

@@ -24,7 +24,13 @@ PLANNER = "planner"
 CONTROLLER_FMUS = {"fl": "FeedbackLinearization", "mpc": "LinearMPC", "laguerre": "LaguerreMPC",
                    "nmpc": "NonlinearMPC"}
 #: controller kind -> ControllerConfig fields passed to its FMU as parameters
-CONTROLLER_PARAMETERS = {"fl": ("kp", "kd", "kf", "kfd")}
+_MPC_COMMON = ("q", "p", "r", "wheel_speed_constraint")
+CONTROLLER_PARAMETERS = {
+    "fl": ("kp", "kd", "kf", "kfd"),
+    "mpc": _MPC_COMMON + ("control_horizon",),
+    "laguerre": _MPC_COMMON + ("laguerre_pole", "laguerre_terms"),
+    "nmpc": _MPC_COMMON + ("sqp_iterations", "sqp_converge", "terminal_cost"),
+}
 MAX_SEED_BASE = 2**31 - 1 - 16
 ROBOT_PARAMETER_NAMES = ("mass", "inertia", "half_track", "wheel_radius", "com_offset", "body_radius")
 SHARED_ROBOT_NAMES = ROBOT_PARAMETER_NAMES + ("max_torque", "max_wheel_speed")

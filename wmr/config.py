@@ -84,7 +84,7 @@ class ControllerConfig:
     kind: str = "fl"
     """One of ``fl``, ``mpc``, ``laguerre``, ``nmpc``."""
     horizon: int = 10
-    """Prediction horizon Np (paper: 10); at most 20."""
+    """Prediction horizon Np (paper, simulation section: Np = 10); at most 20."""
     formation_cost: bool = True
     """Add the formation term (eqs. 56, 70) / formation coupling."""
     q: tuple = (110.0, 140.0, 50.0, 0.05, 0.05)
@@ -101,6 +101,20 @@ class ControllerConfig:
     """Feedback linearisation: gain of the formation coupling on neighbour position errors [1/s^2]."""
     kfd: float = 2.0
     """Feedback linearisation: gain of the formation coupling on neighbour velocity errors [1/s]."""
+    control_horizon: int = 5
+    """Linear MPC: number of free torque increments Nc (1..horizon); later increments are zero."""
+    laguerre_pole: float = 0.5
+    """Laguerre MPC: pole a of the discrete Laguerre functions (0 <= a < 1; a = 0 gives standard MPC)."""
+    laguerre_terms: int = 3
+    """Laguerre MPC: number N of Laguerre functions per input."""
+    sqp_iterations: int = 1
+    """NMPC: SQP iterations per step (1 = real-time iteration)."""
+    sqp_converge: bool = False
+    """NMPC: iterate the SQP to convergence (up to 50 iterations) instead of sqp_iterations."""
+    terminal_cost: bool = True
+    """NMPC: quasi-infinite-horizon terminal cost from the discrete Riccati equation."""
+    wheel_speed_constraint: bool = True
+    """MPCs: impose |wR|, |wL| <= max_wheel_speed on the predictions (Table 4)."""
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -119,6 +133,16 @@ class ControllerConfig:
             check_positive(name, getattr(self, name))
         for name in ("kf", "kfd"):
             check_positive(name, getattr(self, name), allow_zero=True)
+        for name, lo, hi in (("control_horizon", 1, self.horizon), ("laguerre_terms", 1, 20),
+                             ("sqp_iterations", 1, 50)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise ConfigError(name, f"an integer from {lo} to {hi}", value)
+        if not (_finite(self.laguerre_pole) and 0.0 <= self.laguerre_pole < 1.0):
+            raise ConfigError("laguerre_pole", "a number in [0, 1)", self.laguerre_pole)
+        for name in ("sqp_converge", "terminal_cost", "wheel_speed_constraint"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(name, "true or false", getattr(self, name))
 
 
 def field_names(cls) -> tuple[str, ...]:
