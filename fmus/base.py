@@ -37,6 +37,8 @@ from pythonfmu import DefaultExperiment, Fmi2Slave
 from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Boolean, Integer, Real, ScalarVariable, String
 
+from wmr.params import RobotParams
+
 #: name of the file, under the FMU's ``resources/``, that holds the source hash
 SOURCE_HASH_FILE = "source_hash.txt"
 
@@ -100,6 +102,19 @@ def _defaults(causality: Fmi2Causality, variability, initial, real: bool):
     if causality == Fmi2Causality.input:
         return variability or time_varying, None
     return variability or time_varying, initial or Fmi2Initial.calculated
+
+
+#: robot parameters shared by the FMUs: (name, unit, description); defaults from RobotParams
+ROBOT_PARAMETERS = (
+    ("mass", "kg", "Robot mass m"),
+    ("inertia", "kg.m2", "Robot yaw moment of inertia I about the centre of mass"),
+    ("half_track", "m", "Half track b: distance from the longitudinal axis to each wheel"),
+    ("wheel_radius", "m", "Radius r of each driven wheel"),
+    ("com_offset", "m", "Distance d from the wheel-axle midpoint to the centre of mass"),
+    ("max_torque", "N.m", "Wheel torque limit |tau| <= max_torque"),
+    ("max_wheel_speed", "rad/s", "Wheel speed limit |w| <= max_wheel_speed"),
+    ("body_radius", "m", "Radius of the disc around the centre of mass that the robot occupies"),
+)
 
 
 class FormationSlave(Fmi2Slave):
@@ -326,6 +341,20 @@ class FormationSlave(Fmi2Slave):
                 SubElement(node, "Unknown", index=str(vr + 1))
 
     # Life cycle ----------------------------------------------------------------
+    def add_robot_parameters(self, names: Sequence[str] | None = None) -> dict[str, int]:
+        """Register the robot parameters ``names`` (default all of :data:`ROBOT_PARAMETERS`)
+        with the defaults of :class:`wmr.params.RobotParams`; returns name -> buffer index."""
+        defaults = RobotParams()
+        table = {n: (u, d) for n, u, d in ROBOT_PARAMETERS}
+        names = [n for n, _, _ in ROBOT_PARAMETERS] if names is None else list(names)
+        return {n: self.add_real(n, "parameter", table[n][0], f"{table[n][1]} [{table[n][0]}]",
+                                 getattr(defaults, n)) for n in names}
+
+    def robot_params(self, indices: dict[str, int]):
+        """:class:`wmr.params.RobotParams` from parameters registered by :meth:`add_robot_parameters`
+        (unregistered fields keep their defaults)."""
+        return RobotParams(**{n: float(self.r[i]) for n, i in indices.items()})
+
     def setup(self) -> None:
         """Build derived objects from the parameters; write the initial outputs.
 

@@ -17,17 +17,6 @@ from controllers.interface import (MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PREVIEW
 from fmus.base import FormationSlave
 from wmr.params import RobotParams
 
-_ROBOT = RobotParams()
-_ROBOT_PARAMS = (
-    ("mass", "kg", "Robot mass m"),
-    ("inertia", "kg.m2", "Robot yaw moment of inertia I"),
-    ("half_track", "m", "Half track b (axis to wheel)"),
-    ("wheel_radius", "m", "Wheel radius r"),
-    ("com_offset", "m", "Distance d from the axle midpoint to the centre of mass"),
-    ("max_torque", "N.m", "Wheel torque limit |tau| <= max_torque"),
-    ("max_wheel_speed", "rad/s", "Wheel speed limit |w| <= max_wheel_speed"),
-    ("body_radius", "m", "Radius of the robot's body disc"),
-)
 _STATE_DESC = ("x position of the centre of mass", "y position of the centre of mass", "heading",
                "right wheel speed", "left wheel speed")
 
@@ -46,8 +35,7 @@ class ControllerSlave(FormationSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._robot = {n: self.add_real(n, "parameter", u, f"{d} [{u}]", getattr(_ROBOT, n))
-                       for n, u, d in _ROBOT_PARAMS}
+        self._robot = self.add_robot_parameters()
         self._ts = self.add_real("step_size", "parameter", "s", "Controller sample time Ts [s]", 0.05)
         self.add_integer("horizon", "parameter", f"Prediction horizon Np (1..{MAX_HORIZON})", start=10)
         self.add_integer("n_neighbours", "parameter",
@@ -107,7 +95,7 @@ class ControllerSlave(FormationSlave):
         """Return the controller algorithm built from this FMU's parameters."""
 
     def setup(self) -> None:
-        self.params = RobotParams(**{n: float(self.r[i]) for n, i in self._robot.items()})
+        self.params = self.robot_params(self._robot)
         ts = float(self.r[self._ts])
         if not ts > 0:
             raise ValueError(f"step_size must be > 0, got {ts}")

@@ -13,22 +13,10 @@ import numpy as np
 from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS
 from fmus.base import FormationSlave
 from wmr.config import PlannerConfig
-from wmr.params import RobotParams
 from wmr.planner import plan_cached
 
-_ROBOT = RobotParams()
 _PLANNER = PlannerConfig()
 
-_ROBOT_PARAMS = (
-    ("mass", "kg", "Robot mass m"),
-    ("inertia", "kg.m2", "Robot yaw moment of inertia I"),
-    ("half_track", "m", "Half track b (axis to wheel)"),
-    ("wheel_radius", "m", "Wheel radius r"),
-    ("com_offset", "m", "Distance d from the axle midpoint to the centre of mass"),
-    ("max_torque", "N.m", "Wheel torque limit (the feedforward stays within 60 % of it)"),
-    ("max_wheel_speed", "rad/s", "Wheel speed limit (reference wheel speeds stay within 80 % of it)"),
-    ("body_radius", "m", "Radius of each robot's body disc"),
-)
 _GAINS = (
     ("xi", "1", "Attractive scaling xi (eq. 49)"),
     ("eta", "1", "Repulsive scaling eta (eq. 52)"),
@@ -50,8 +38,7 @@ class Planner(FormationSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._robot = {n: self.add_real(n, "parameter", u, f"{d} [{u}]", getattr(_ROBOT, n))
-                       for n, u, d in _ROBOT_PARAMS}
+        self._robot = self.add_robot_parameters()
         self._start = [self.add_real(f"start_{s}", "parameter", u, f"Virtual-centre start {d} [{u}]", v)
                        for (s, u, d), v in zip(_POSE, _PLANNER.start)]
         self._goal = [self.add_real(f"goal_{s}", "parameter", u, f"Virtual-centre goal {d} [{u}]", v)
@@ -85,7 +72,7 @@ class Planner(FormationSlave):
 
     def setup(self) -> None:
         """Validate the parameters and compute the plan."""
-        p = RobotParams(**{n: float(self.r[i]) for n, i in self._robot.items()})
+        p = self.robot_params(self._robot)
         cfg = PlannerConfig(start=tuple(float(self.r[i]) for i in self._start),
                             goal=tuple(float(self.r[i]) for i in self._goal),
                             **{n: float(self.r[i]) for n, i in self._gains.items()})

@@ -14,20 +14,11 @@ from fmus.base import FormationSlave
 from wmr import robot
 from wmr.params import RobotParams
 
-_DEFAULTS = RobotParams()
+#: the robot parameters the plant needs (the limits belong to the controllers)
+PHYSICAL = ("mass", "inertia", "half_track", "wheel_radius", "com_offset", "body_radius")
 
 #: scheduled disturbance windows per robot (parameters); more can come through the dist_* inputs
 MAX_DISTURBANCES = 4
-
-#: physical parameters: (name, unit, description)
-_PHYSICAL = (
-    ("mass", "kg", "Total mass m [kg]"),
-    ("inertia", "kg.m2", "Yaw moment of inertia I about the centre of mass [kg.m2]"),
-    ("half_track", "m", "Distance b from the longitudinal axis to each wheel [m]"),
-    ("wheel_radius", "m", "Radius r of each driven wheel [m]"),
-    ("com_offset", "m", "Distance d from the wheel-axle midpoint to the centre of mass [m]"),
-    ("body_radius", "m", "Radius of the disc around the centre of mass that the robot occupies [m]"),
-)
 
 #: (state name, unit, description) in the order of wmr.robot.STATE_NAMES
 _STATE = (
@@ -53,8 +44,7 @@ class Robot(FormationSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._physical = [self.add_real(n, "parameter", u, d, getattr(_DEFAULTS, n))
-                          for n, u, d in _PHYSICAL]
+        self._physical = self.add_robot_parameters(PHYSICAL)
         self._x0 = np.array([self.add_real(f"{n}0", "parameter", u, f"Initial {d}")
                              for n, u, d in _STATE])
         self._std = np.array([self.add_real(n, "parameter", u, d) for n, u, d in _NOISE])
@@ -87,8 +77,7 @@ class Robot(FormationSlave):
 
     def setup(self) -> None:
         """Robot parameters, initial state, noise generator and initial outputs."""
-        physical = {name: float(self.r[i]) for (name, _, _), i in zip(_PHYSICAL, self._physical)}
-        self.params = RobotParams(**physical)
+        self.params = self.robot_params(self._physical)
         std = self.r[self._std]
         if (std < 0).any():
             raise ValueError(f"noise standard deviations must be >= 0, got {std.tolist()}")

@@ -32,9 +32,16 @@ def _positive(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with bad arguments reported on one line (exit status 2), like bad scenario files."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message} (see --help)")
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="formation", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = _Parser(prog="formation", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="simulate a scenario as a co-simulation of FMUs")
     run.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
     run.add_argument("--controller", choices=("fl", "mpc", "laguerre", "nmpc"),
@@ -124,12 +131,15 @@ def cmd_run(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
     try:
+        args = _parser().parse_args(argv)
         if args.command == "build":
             return cmd_build(args)
         return cmd_run(args)
-    except (ScenarioError, UsageError) as exc:
+    except UsageError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ScenarioError as exc:
         print(f"formation: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
