@@ -46,6 +46,7 @@ class SteeringParams:
     lag: float = 0.05  #: length of each curvature lag [m]
     goal_tolerance: float = 0.005  #: integration stops this close to the goal [m]
     max_length_factor: float = 4.0  #: give up after this many straight-line distances
+    stall_length: float = 12.0  #: give up when the goal distance has not improved over this arc [m]
 
 
 @dataclass(frozen=True)
@@ -119,9 +120,18 @@ def steer_path(force, start, goal, kappa_max: float,
     dist0 = float(np.hypot(*(np.asarray(start[:2], float) - goal)))
     n_max = int(sp.max_length_factor * max(dist0, 1.0) / ds) + 1
     rows = [z]
-    for _ in range(n_max):
-        if math.hypot(z[0] - goal[0], z[1] - goal[1]) <= sp.goal_tolerance:
+    best, best_at = math.inf, 0
+    n_stall = int(sp.stall_length / ds)
+    for k in range(n_max):
+        dist = math.hypot(z[0] - goal[0], z[1] - goal[1])
+        if dist <= sp.goal_tolerance:
             break
+        if dist < best - 0.05:
+            best, best_at = dist, k
+        elif k - best_at > n_stall:
+            raise PlanningError(
+                f"virtual centre did not reach the goal (trapped near ({z[0]:.2f}, {z[1]:.2f}) m: no "
+                f"progress over {sp.stall_length:.0f} m of path)", np.array(rows)[:, :2])
         k1 = deriv(z)
         k2 = deriv(z + 0.5 * ds * k1)
         k3 = deriv(z + 0.5 * ds * k2)
