@@ -120,3 +120,29 @@ def test_fmu_failing_mid_run_keeps_results_and_names_it(built_fmus, tmp_path):
     assert m["completed"] is False and "injected controller fault" in m["error"]
     table = RunTable.from_csv(tmp_path / "out" / "trajectories.csv")
     assert table.time[-1] == pytest.approx(1.0)  # every step up to the failure is on disk
+
+
+def _ring_scenario(n, obstacles=""):
+    robots = "".join(
+        f"[[robots]]\nname = \"r{i}\"\noffset = [{np.cos(2 * np.pi * i / n):.4f}, {np.sin(2 * np.pi * i / n):.4f}]\n"
+        f"initial_pose = [{np.cos(2 * np.pi * i / n):.4f}, {np.sin(2 * np.pi * i / n):.4f}, 0.0]\n"
+        for i in range(n))
+    return robots + "[planner]\nstart = [0.0, 0.0, 0.0]\ngoal = [3.0, 0.0]\n" + obstacles
+
+
+def test_eight_robots_use_every_neighbour_slot(fmu_dir, tmp_path):
+    f = tmp_path / "eight.toml"
+    f.write_text(_ring_scenario(8))
+    assert run_cli(["--scenario", str(f), "--out", str(tmp_path / "out"), "--stop-time", "3"], fmu_dir) == 0
+    table = RunTable.from_csv(tmp_path / "out" / "trajectories.csv")
+    assert table.has("r7_controller.tauR") and table.has("planner.r8_ref_x[1]")
+
+
+def test_one_robot_without_obstacles_reaches_the_goal(fmu_dir, tmp_path):
+    f = tmp_path / "one.toml"
+    f.write_text(_ring_scenario(1).replace("[1.0000, 0.0000]", "[0.0, 0.0]"))
+    assert run_cli(["--scenario", str(f), "--out", str(tmp_path / "out")], fmu_dir) == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["goal_reached"] is True
+    assert m["min_obstacle_clearance"] is None and m["min_robot_separation"] is None
+    assert m["formation_error_rms"] == 0.0
