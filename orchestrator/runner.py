@@ -20,7 +20,7 @@ from .master import Master, MasterError
 from .metrics import RunTable, compute_metrics, summary_lines, write_metrics
 from .plots import plot_trajectory
 from .recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
-from .scenario import Scenario
+from .scenario import Scenario, scenario_label
 from .system import build_system
 
 
@@ -98,7 +98,7 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path, *, stop_time
                               stop_time=stop_time)
     write_metrics(metrics, out_dir / "metrics.json")
     if len(table.time) > 1:
-        plot_trajectory(table, s, out_dir / "trajectory.png", title=f"Scenario {s.source}")
+        plot_trajectory(table, s, out_dir / "trajectory.png", title=f"Scenario {scenario_label(s)}")
     lines = summary_lines(metrics)
     lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
     return Outcome(error is None, error, metrics, lines, out_dir)

@@ -708,3 +708,14 @@ def _toml_location(error: tomllib.TOMLDecodeError) -> tuple[str, str]:
     if match is None:
         return "<file>", str(error)
     return match["where"], match["message"]
+
+
+def scenario_label(s: Scenario) -> str:
+    """Short name of a scenario for titles: the built-in name, or the file as given."""
+    src = Path(s.source)
+    try:
+        if src.resolve().parent == BUILTIN_DIR:
+            return src.stem
+    except OSError:
+        pass
+    return s.source
