@@ -56,6 +56,17 @@ def _parser() -> argparse.ArgumentParser:
     build = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
     build.add_argument("--force", action="store_true", help="rebuild every FMU")
+    from .report import STUDY_KINDS, parse_controllers, parse_workers
+    report = sub.add_parser("report", help="run the paper's study in parallel; write figures, report.md and .html")
+    report.add_argument("--out", type=Path, default=Path("report"), help="output directory (default: report)")
+    report.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
+    report.add_argument("--workers", type=parse_workers, help="worker processes (default: the number of cores)")
+    report.add_argument("--stop-time", type=_positive, help="simulated time of every run [s] "
+                                                            "(default: arrival + settle time)")
+    report.add_argument("--controllers", type=parse_controllers, default=STUDY_KINDS,
+                        help=f"comma-separated controller kinds (default: {','.join(STUDY_KINDS)})")
+    report.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
+    report.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
 
 
@@ -130,11 +141,33 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    import time
+
+    from .report import make_report
+
+    start = time.perf_counter()
+    s = load_scenario(args.scenario)
+    fmus = _build(args.fmu_dir, quiet=args.quiet)
+    result = make_report(s, args.out, fmus=fmus, controllers=args.controllers, workers=args.workers,
+                         stop_time=args.stop_time, progress=not args.quiet)
+    for line in result.summary:
+        print(line)
+    print(f"total wall time: {time.perf_counter() - start:.1f} s")
+    if result.failed:
+        print(f"formation: {len(result.failed)} of {len(result.records)} runs failed (see {result.markdown})",
+              file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
 def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
         if args.command == "build":
             return cmd_build(args)
+        if args.command == "report":
+            return cmd_report(args)
         return cmd_run(args)
     except UsageError as exc:
         print(exc, file=sys.stderr)

@@ -1,0 +1,1265 @@
+"""The study of the paper's simulation results: runs in parallel, figures, claims, report.
+
+``formation report`` (:func:`make_report`) runs a list of :class:`StudyRun`
+entries (default: :func:`default_study`) of one scenario in parallel worker
+processes, each with :func:`orchestrator.runner.run_scenario`, and writes::
+
+    DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, run.json (what was run, status)
+    DIR/figures/       one PNG per figure of the paper (see orchestrator/report_figures.py)
+    DIR/study.json     the study: scenario, stop time, runs in order, workers, wall times
+    DIR/claims.json    the claims table (also in the report)
+    DIR/report.md      the report (scenario, choices, Table 5 analogue, claims, figures, runs)
+    DIR/report.html    the same content as HTML
+
+The claims are computed from the run folders only (:func:`claims_from_runs`):
+``run.json`` says what a run was, ``metrics.json`` holds its numbers.  A run
+that fails (an exception in its worker, a failure while simulating, a worker
+process that dies) is reported as failed; the other runs go on, and a claim
+that needs it says "not run".
+"""
+from __future__ import annotations
+
+import argparse
+import html
+import json
+import math
+import multiprocessing
+import os
+import re
+import shutil
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime, timezone
+from os import PathLike
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from wmr.config import CONTROLLER_KINDS
+
+from .scenario import NoiseConfig, Scenario, scenario_label
+
+__all__ = [
+    "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "parse_controllers",
+    "parse_workers", "RunRecord", "load_runs", "run_study", "Claim", "claims_from_records",
+    "claims_from_runs", "table5_rows", "build_report", "make_report", "ReportResult", "FIGURES",
+    "VERDICTS",
+]
+
+#: the controller kinds of the study, in the order of every table and figure
+STUDY_KINDS: tuple[str, ...] = tuple(CONTROLLER_KINDS)
+#: short names in tables and legends
+KIND_LABELS = {"fl": "FL", "mpc": "MPC", "laguerre": "Laguerre MPC", "nmpc": "NMPC"}
+#: measurement noise of the noise runs (the paper gives none): about 1 cm and 0.6 degree on the pose,
+#: 1 % of the wheel-speed limit on the wheel speeds; one fixed seed, so FL and NMPC see the same noise
+STUDY_NOISE = NoiseConfig(position_std=0.01, heading_std=0.01, wheel_speed_std=0.1, seed=1)
+#: controller of the wheel-speed-constraint study (the paper's Figs. 13, 14 use NMPC)
+CONSTRAINT_KIND = "nmpc"
+#: controllers compared under measurement noise (the paper: NMPC against feedback linearisation)
+NOISE_KINDS = ("nmpc", "fl")
+#: what a run stands for in the study
+ROLE_NOMINAL = "nominal"  # the scenario as given (disturbance on), formation term on or off
+ROLE_NOISE = "noise"  # formation term on, with STUDY_NOISE
+ROLE_NO_WHEEL_CONSTRAINT = "no_wheel_constraint"  # formation term on, wheel-speed constraint off
+ROLE_EXTRA = "extra"  # anything else: reported, used by no claim
+ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
+#: verdicts of a claim
+REPRODUCED, NOT_REPRODUCED, NOT_RUN = "reproduced", "not reproduced", "not run"
+VERDICTS = (REPRODUCED, NOT_REPRODUCED, NOT_RUN)
+#: a peak counts as within its limit up to this relative excess (float rounding of a clipped value)
+LIMIT_RTOL = 1e-6
+#: status of a run in run.json
+COMPLETED, FAILED, RUNNING = "completed", "failed", "running"
+#: the figure files, in report order: file stem -> (paper figure, caption)
+FIGURES = {
+    "fig05_paths_without_formation": ("Fig. 5", "Paths of the robots (solid) and their references (dotted), the "
+                                                "virtual centre (dashed) and the obstacles, without the formation term."),
+    "fig06_formation_error_without_formation": ("Fig. 6", "Formation error |(p_i - p_j) - (p_di - p_dj)| between "
+                                                          "each pair of robots, without the formation term."),
+    "fig07_tracking_error_without_formation": ("Fig. 7", "Tracking errors in x, y and phi of every robot, without "
+                                                         "the formation term."),
+    "fig08_torques_robot1_without_formation": ("Fig. 8", "Wheel torques of the first robot with the torque limit, "
+                                                         "without the formation term."),
+    "fig09_paths_with_formation": ("Fig. 9", "Paths, references, virtual centre and obstacles with the formation term."),
+    "fig10_tracking_error_with_formation": ("Fig. 10", "Tracking errors in x, y and phi of every robot with the "
+                                                       "formation term."),
+    "fig11_formation_error_with_formation": ("Fig. 11", "Formation error between each pair of robots with the "
+                                                        "formation term."),
+    "fig12_torques_robot1_with_formation": ("Fig. 12", "Wheel torques of the first robot with the torque limit, "
+                                                       "with the formation term."),
+    "fig13_wheel_speeds_constraint": ("Fig. 13", "Wheel speeds of every robot (a) with and (b) without the "
+                                                 "wheel-speed constraint, with the limit."),
+    "fig14_wheel_speeds_actual_vs_desired": ("Fig. 14", "Actual (solid) and desired (dashed) wheel speeds (a) "
+                                                        "without and (b) with the wheel-speed constraint."),
+    "comparison": ("Table 5", "The controllers compared: formation error RMS, tracking IAE (sum over robots of "
+                              "E1 + E2 + E3) and control effort (sum over robots of U1 + U2)."),
+}
+_REPO_ROOT = Path(__file__).resolve().parent.parent
+CHOICES_FILE = _REPO_ROOT / "docs" / "choices.md"
+
+
+# =========================================================================== the study
+@dataclass(frozen=True)
+class StudyRun:
+    """One run of the study.
+
+    Attributes
+    ----------
+    name : str
+        Folder name under ``runs/`` (letters, digits, ``_``, ``-``), unique in a study.
+    kind : str
+        Controller kind (``fl``, ``mpc``, ``laguerre``, ``nmpc``).
+    formation_cost : bool
+        Formation term on or off.
+    noise : NoiseConfig or None
+        Measurement noise replacing the scenario's ``[noise]``; None keeps the scenario's.
+    wheel_speed_constraint : bool
+        ``controller.wheel_speed_constraint`` (the MPCs' |w| <= max_wheel_speed; FL ignores it).
+    role : str
+        One of :data:`ROLES`: which claims may use the run.
+    overrides : tuple of (table, field, value)
+        Further replacements, e.g. ``(("controller", "horizon", 5),)``; applied (and
+        validated) in the worker.
+    """
+
+    name: str
+    kind: str
+    formation_cost: bool = True
+    noise: NoiseConfig | None = None
+    wheel_speed_constraint: bool = True
+    role: str = ROLE_NOMINAL
+    overrides: tuple = ()
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", str(self.name)):
+            raise ValueError(f"study run name {self.name!r}: expected letters, digits, '_' or '-'")
+        if self.role not in ROLES:
+            raise ValueError(f"study run {self.name}: role {self.role!r} is not one of {ROLES}")
+        object.__setattr__(self, "overrides", tuple(tuple(o) for o in self.overrides))
+
+    def apply(self, base: Scenario) -> Scenario:
+        """The scenario of this run: ``base`` with the run's settings (validated again)."""
+        s = base.with_overrides(controller_kind=self.kind, formation_cost=self.formation_cost)
+        s = replace(s, controller=replace(s.controller, wheel_speed_constraint=self.wheel_speed_constraint))
+        if self.noise is not None:
+            s = replace(s, noise=self.noise)
+        for table, name, value in self.overrides:
+            s = replace(s, **{table: replace(getattr(s, table), **{name: value})})
+        return s
+
+    def describe(self) -> str:
+        """One line: controller, formation term, noise, constraint, overrides."""
+        parts = [KIND_LABELS.get(self.kind, self.kind), f"formation term {'on' if self.formation_cost else 'off'}"]
+        if self.noise is not None:
+            n = self.noise
+            parts.append(f"noise {n.position_std:g} m, {n.heading_std:g} rad, {n.wheel_speed_std:g} rad/s "
+                         f"(seed {n.seed})")
+        if not self.wheel_speed_constraint:
+            parts.append("no wheel-speed constraint")
+        parts += [f"{t}.{f} = {v!r}" for t, f, v in self.overrides]
+        return ", ".join(parts)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["noise"] = None if self.noise is None else asdict(self.noise)
+        d["overrides"] = [list(o) for o in self.overrides]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StudyRun:
+        d = dict(d)
+        if d.get("noise") is not None:
+            d["noise"] = NoiseConfig(**d["noise"])
+        d["overrides"] = tuple(tuple(o) for o in d.get("overrides", ()))
+        return cls(**d)
+
+
+def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfig = STUDY_NOISE,
+                  constraint_kind: str = CONSTRAINT_KIND, noise_kinds: Sequence[str] = NOISE_KINDS) -> list[StudyRun]:
+    """The runs of the paper's simulation results for the given controllers.
+
+    Every run keeps the scenario's ``[[disturbances]]`` (the paper's disturbance on robot 1).
+
+    Parameters
+    ----------
+    controllers : iterable of str
+        Controller kinds to include; runs of other kinds are left out.
+    noise : NoiseConfig
+        Measurement noise of the noise runs.
+    constraint_kind : str
+        Controller run again without the wheel-speed constraint (Figs. 13, 14).
+    noise_kinds : sequence of str
+        Controllers run again under ``noise`` (the paper: NMPC and FL).
+
+    Returns
+    -------
+    list of StudyRun
+        For every kind: ``<kind>_formation`` and ``<kind>_no_formation``; for the
+        noise kinds ``<kind>_noise``; for the constraint kind ``<kind>_no_wheel_constraint``.
+    """
+    kinds = [k for k in STUDY_KINDS if k in set(controllers)]
+    runs: list[StudyRun] = []
+    for kind in kinds:
+        runs.append(StudyRun(f"{kind}_formation", kind, formation_cost=True))
+        runs.append(StudyRun(f"{kind}_no_formation", kind, formation_cost=False))
+    for kind in noise_kinds:
+        if kind in kinds:
+            runs.append(StudyRun(f"{kind}_noise", kind, noise=noise, role=ROLE_NOISE))
+    if constraint_kind in kinds:
+        runs.append(StudyRun(f"{constraint_kind}_no_wheel_constraint", constraint_kind,
+                             wheel_speed_constraint=False, role=ROLE_NO_WHEEL_CONSTRAINT))
+    return runs
+
+
+def parse_controllers(text: str) -> tuple[str, ...]:
+    """argparse type of ``--controllers``: ``"fl,mpc"`` -> ``("fl", "mpc")`` (kinds checked, order of the study)."""
+    kinds = [k.strip() for k in str(text).split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in STUDY_KINDS]
+    if not kinds or unknown:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(STUDY_KINDS)}, got {text!r}")
+    return tuple(k for k in STUDY_KINDS if k in kinds)
+
+
+def parse_workers(text: str) -> int:
+    """argparse type of ``--workers``: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+# =========================================================================== records of runs
+@dataclass
+class RunRecord:
+    """A run of the study as found in its folder.
+
+    Attributes
+    ----------
+    run : StudyRun
+    status : str
+        ``completed``, ``failed`` or ``running`` (a run that never finished).
+    error : str or None
+    wall_time_s : float or None
+    metrics : dict or None
+        ``metrics.json`` (None when the run failed before writing it).
+    folder : Path
+    """
+
+    run: StudyRun
+    status: str
+    error: str | None
+    wall_time_s: float | None
+    metrics: dict | None
+    folder: Path
+    info: dict = field(default_factory=dict)
+
+    @property
+    def usable(self) -> bool:
+        """Completed, with metrics that say so: the claims use only these."""
+        return self.status == COMPLETED and bool(self.metrics) and bool(self.metrics.get("completed"))
+
+    def why_not(self) -> str:
+        """Why the run cannot back a claim, for the evidence column."""
+        if self.status == COMPLETED and self.metrics is None:
+            return f"{self.run.name} has no metrics.json"
+        if self.status == COMPLETED and not (self.metrics or {}).get("completed"):
+            return f"{self.run.name} did not complete (metrics.json)"
+        return f"{self.run.name} {self.status}: {_short(self.error)}"
+
+
+def _short(text: str | None, limit: int = 200) -> str:
+    text = " ".join(str(text or "no message").split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _runs_dir(root: Path) -> Path:
+    return root / "runs" if (root / "runs").is_dir() else root
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def load_runs(directory: str | PathLike) -> list[RunRecord]:
+    """Read the runs of a study from its folders.
+
+    Parameters
+    ----------
+    directory : str or path-like
+        The report directory (with ``runs/`` and ``study.json``) or its ``runs/`` folder.
+        With ``study.json`` the runs it lists are read, in its order; without it every
+        sub-folder holding a ``run.json``, sorted by name.
+
+    Returns
+    -------
+    list of RunRecord
+    """
+    root = Path(directory)
+    runs_dir = _runs_dir(root)
+    study = _read_json(root / "study.json")
+    if study and study.get("runs"):
+        names = [r["name"] for r in study["runs"]]
+        folders = [runs_dir / n for n in names]
+    else:
+        folders = sorted(p.parent for p in runs_dir.glob("*/run.json"))
+        names = [p.name for p in folders]
+    records = []
+    for name, folder in zip(names, folders):
+        info = _read_json(folder / "run.json")
+        if info is None:
+            entry = next((r for r in (study or {}).get("runs", []) if r["name"] == name), None)
+            if entry is None:
+                continue
+            info = {"run": entry, "status": FAILED, "error": f"no run.json in {folder}"}
+        records.append(RunRecord(run=StudyRun.from_dict(info["run"]), status=info.get("status", FAILED),
+                                 error=info.get("error"), wall_time_s=info.get("wall_time_s"),
+                                 metrics=_read_json(folder / "metrics.json"), folder=folder, info=info))
+    return records
+
+
+def _write_run_json(folder: Path, run: StudyRun, **info) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    payload = {"run": run.to_dict(), "description": run.describe(), **info}
+    tmp = folder / ".run.json.partial"
+    tmp.write_text(json.dumps(payload, indent=2, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, folder / "run.json")
+
+
+# =========================================================================== running
+def _execute(base: Scenario, run: StudyRun, fmus: dict, folder: str, stop_time: float) -> dict:
+    """Worker: one run into ``folder``; never raises (the failure is the result)."""
+    from .runner import run_scenario
+
+    folder = Path(folder)
+    start = time.perf_counter()
+    _write_run_json(folder, run, status=RUNNING, error=None, wall_time_s=None, stop_time=stop_time)
+    tb = None
+    try:
+        scenario = run.apply(base)
+        _write_run_json(folder, run, status=RUNNING, error=None, wall_time_s=None, stop_time=stop_time,
+                        **_scenario_facts(scenario))
+        outcome = run_scenario(scenario, fmus, folder, stop_time=stop_time, progress=False)
+        status, error = (COMPLETED, None) if outcome.completed else (FAILED, outcome.error or "stopped early")
+    except Exception as exc:  # noqa: BLE001  (any failure of one run is reported, the study goes on)
+        status, error, tb = FAILED, f"{type(exc).__name__}: {exc}", traceback.format_exc()
+    result = {"status": status, "error": error, "traceback": tb, "wall_time_s": time.perf_counter() - start,
+              "stop_time": stop_time, "pid": os.getpid(), **_scenario_facts(base)}
+    _write_run_json(folder, run, **result)
+    return result
+
+
+def _scenario_facts(s: Scenario) -> dict:
+    """What the claims need to know of a run's scenario beyond its metrics."""
+    return {"robots": [r.name for r in s.robots],
+            "disturbances": [{"robot": d.robot, "start": d.start, "stop": d.stop, "torque": list(d.torque)}
+                             for d in s.disturbances]}
+
+
+@contextmanager
+def _single_threaded_numerics():
+    """Let every worker use one BLAS/OpenMP thread (the workers already fill the cores)."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {n: os.environ.get(n) for n in names}
+    for n in names:
+        os.environ.setdefault(n, "1")
+    try:
+        yield
+    finally:
+        for n, v in saved.items():
+            if v is None:
+                os.environ.pop(n, None)
+            else:
+                os.environ[n] = v
+
+
+def _pool(jobs, base, fmus, stop_time, workers, done: Callable) -> list:
+    """Run ``jobs`` [(run, folder)] on a spawn-context pool; return the jobs whose worker died."""
+    broken = []
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_execute, base, run, fmus, str(folder), stop_time): (run, folder)
+                   for run, folder in jobs}
+        for future in as_completed(futures):
+            run, folder = futures[future]
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                broken.append((run, folder))
+                continue
+            except Exception as exc:  # noqa: BLE001  (e.g. arguments that could not be sent)
+                result = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}", "wall_time_s": None}
+                _write_run_json(folder, run, **result)
+            done(run, result)
+    return broken
+
+
+def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathLike, *, fmus: dict,
+              stop_time: float, workers: int | None = None, progress: bool = True) -> dict[str, dict]:
+    """Run every study entry in parallel worker processes into ``out_dir/runs/<name>/``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The base scenario; each run applies its settings to it in its worker.
+    runs : sequence of StudyRun
+    out_dir : str or path-like
+    fmus : dict
+        FMU model name -> path of the built FMU (built once by the caller).
+    stop_time : float
+        Simulated time of every run [s].
+    workers : int, optional
+        Worker processes (default ``os.cpu_count()``), at most one per run.
+    progress : bool
+        A tqdm bar over finished runs, and one line per finished run.
+
+    Returns
+    -------
+    dict
+        Run name -> ``{"status", "error", "wall_time_s", ...}``.  A run whose worker process
+        died is retried once alone in a fresh process; if that dies too it is failed.
+
+    Notes
+    -----
+    The workers are started with the ``spawn`` method (no fork of a threaded parent):
+    they import the parent's main module again, so a script calling this needs the
+    ``if __name__ == "__main__":`` guard (the ``formation`` command has it).
+    """
+    from tqdm import tqdm
+
+    runs_dir = Path(out_dir) / "runs"
+    jobs = []
+    for run in runs:
+        folder = runs_dir / run.name
+        if folder.exists():
+            shutil.rmtree(folder)  # no stale files of an earlier study
+        folder.mkdir(parents=True)
+        jobs.append((run, folder))
+    # longest runs first, so that the last worker is not left alone with a long run
+    cost = {"nmpc": 3, "laguerre": 2, "mpc": 2, "fl": 1}
+    jobs.sort(key=lambda job: -cost.get(job[0].kind, 2))
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
+    results: dict[str, dict] = {}
+    bar = tqdm(total=len(jobs), unit="run", desc="study", dynamic_ncols=True, disable=not progress)
+
+    def done(run: StudyRun, result: dict) -> None:
+        results[run.name] = result
+        if progress:
+            wall = result.get("wall_time_s")
+            what = "done" if result["status"] == COMPLETED else f"FAILED: {_short(result.get('error'), 120)}"
+            bar.write(f"  {run.name}: {what}" + (f" ({wall:.1f} s)" if wall else ""))
+        bar.update()
+
+    try:
+        with _single_threaded_numerics():
+            if jobs:
+                broken = _pool(jobs, scenario, fmus, stop_time, workers, done)
+                for job in broken:  # a worker died and took the pool with it: run each again on its own
+                    if _pool([job], scenario, fmus, stop_time, 1, done):
+                        result = {"status": FAILED, "wall_time_s": None,
+                                  "error": "the worker process died during this run (crashed, killed, or could not "
+                                           "start: a script that calls make_report needs an "
+                                           "`if __name__ == \"__main__\":` guard)"}
+                        _write_run_json(job[1], job[0], **result)
+                        done(job[0], result)
+    finally:
+        bar.close()
+    return results
+
+
+# =========================================================================== claims
+@dataclass(frozen=True)
+class Claim:
+    """One row of the claims table.
+
+    Attributes
+    ----------
+    id : str
+        ``a.fl``, ``b``, ``c``, ``d``, ...
+    claim : str
+        What the paper claims, as tested here.
+    paper : str
+        Where the paper says it.
+    verdict : str
+        ``reproduced``, ``not reproduced`` or ``not run``.
+    evidence : str
+        The numbers behind the verdict (or why it was not run).
+    """
+
+    id: str
+    claim: str
+    paper: str
+    verdict: str
+    evidence: str
+
+
+def _g(value, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}g}"
+
+
+def _find(records: Sequence[RunRecord], role: str, kind: str, formation_cost: bool | None = None):
+    for r in records:
+        if r.run.role == role and r.run.kind == kind and (formation_cost is None
+                                                          or r.run.formation_cost == formation_cost):
+            return r
+    return None
+
+
+def _missing(records: Sequence[RunRecord], needed: dict[str, RunRecord | None]) -> str | None:
+    """Why a claim cannot be decided: the first needed run that is absent or unusable, else None."""
+    reasons = []
+    for what, rec in needed.items():
+        if rec is None:
+            reasons.append(f"no {what} run in the study")
+        elif not rec.usable:
+            reasons.append(rec.why_not())
+    return "; ".join(reasons) or None
+
+
+def _tracking(m: dict) -> tuple[float, float, float]:
+    """(total, position part, heading part) of the tracking IAE summed over robots."""
+    pos = sum(r["tracking_iae"][0] + r["tracking_iae"][1] for r in m["robots"].values())
+    head = sum(r["tracking_iae"][2] for r in m["robots"].values())
+    return pos + head, pos, head
+
+
+def _claim_formation(records, kind: str) -> Claim:
+    on, off = _find(records, ROLE_NOMINAL, kind, True), _find(records, ROLE_NOMINAL, kind, False)
+    label = KIND_LABELS.get(kind, kind)
+    base = dict(id=f"a.{kind}", claim=f"{label}: the formation term reduces the formation error "
+                                      "(formation_error_rms with < without)",
+                paper="Figs. 6 and 11: the formation error \"is reduced in comparison with case (a)\"")
+    why = _missing(records, {f"{kind} with formation term": on, f"{kind} without formation term": off})
+    if why:
+        return Claim(**base, verdict=NOT_RUN, evidence=why)
+    with_, without = on.metrics["formation_error_rms"], off.metrics["formation_error_rms"]
+    change = (with_ - without) / without * 100.0 if without else float("nan")
+    verdict = REPRODUCED if with_ < without else NOT_REPRODUCED
+    evidence = (f"formation error RMS {_g(with_)} m with the term ({on.run.name}), {_g(without)} m "
+                f"without ({off.run.name}): {change:+.1f} %; max {_g(on.metrics['formation_error_max'])} m "
+                f"against {_g(off.metrics['formation_error_max'])} m")
+    late_on, late_off = _late_formation_rms(on), _late_formation_rms(off)
+    if late_on is not None and late_off is not None:
+        late = (late_on[0] - late_off[0]) / late_off[0] * 100.0 if late_off[0] else float("nan")
+        evidence += (f". Not used for the verdict, from trajectories.csv: RMS from the disturbance's start "
+                     f"(t = {late_on[1]:g} s) on, after the start-up transient, {_g(late_on[0])} m with, "
+                     f"{_g(late_off[0])} m without: {late:+.1f} %")
+    return Claim(**base, verdict=verdict, evidence=evidence)
+
+
+def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
+    """RMS over pairs and time of the formation error from the first disturbance's start on [m], and that start.
+
+    Read from the run's trajectories.csv; None without a disturbance, robots or readable columns.
+    """
+    import numpy as np
+
+    from wmr.formation import pair_position_errors
+
+    from .metrics import RunTable
+
+    names, disturbances = rec.info.get("robots"), rec.info.get("disturbances")
+    if not names or len(names) < 2 or not disturbances:
+        return None
+    t0 = min(d["start"] for d in disturbances)
+    try:
+        table = RunTable.from_csv(rec.folder / "trajectories.csv")
+        cols = lambda fmt: np.stack([np.stack([table.column(fmt(i, n, s)) for s in ("x", "y")], -1)
+                                     for i, n in enumerate(names, 1)], 1)
+        pose = cols(lambda i, n, s: f"{n}.{s}")
+        ref = cols(lambda i, n, s: f"planner.r{i}_ref_{s}[1]")
+    except (OSError, ValueError, KeyError):
+        return None
+    keep = table.time >= t0
+    if not keep.any():
+        return None
+    errors = np.stack(list(pair_position_errors(pose[keep], ref[keep]).values()), -1)
+    return float(np.sqrt(np.mean(errors**2))), t0
+
+
+def _claim_limits(records) -> Claim:
+    base = dict(id="b", claim="Torque and wheel-speed limits are respected: max_abs_torque <= max_torque in every "
+                              "run, max_abs_wheel_speed <= max_wheel_speed in every run with the wheel-speed "
+                              "constraint",
+                paper="Fig. 8: torques \"bounded so that the constraints are satisfied\"; Fig. 13: \"the velocities "
+                      "cannot exceed the limits\"")
+    usable = [r for r in records if r.usable]
+    if not usable:
+        return Claim(**base, verdict=NOT_RUN, evidence="no completed run" + (
+            "; " + "; ".join(r.why_not() for r in records) if records else ""))
+    violations, torques, speeds, unconstrained = [], [], [], []
+    for r in usable:
+        m, lim = r.metrics, r.metrics["limits"]
+        tau, w = m.get("max_abs_torque"), m.get("max_abs_wheel_speed")
+        if tau is not None:
+            torques.append((tau, r.run.name, lim["max_torque"]))
+            if tau > lim["max_torque"] * (1 + LIMIT_RTOL):
+                violations.append(f"{r.run.name}: torque {_g(tau)} N.m > {_g(lim['max_torque'])} N.m")
+        if w is None:
+            continue
+        if r.run.wheel_speed_constraint:
+            speeds.append((w, r.run.name, lim["max_wheel_speed"]))
+            if w > lim["max_wheel_speed"] * (1 + LIMIT_RTOL):
+                violations.append(f"{r.run.name}: wheel speed {_g(w)} rad/s > {_g(lim['max_wheel_speed'])} rad/s")
+        else:
+            unconstrained.append(f"{r.run.name} {_g(w)} rad/s")
+    parts = []
+    if torques:
+        tau, name, lim = max(torques)
+        parts.append(f"max |torque| {_g(tau)} N.m ({name}) over {len(torques)} runs, limit {_g(lim)} N.m")
+    if speeds:
+        w, name, lim = max(speeds)
+        parts.append(f"max |wheel speed| {_g(w)} rad/s ({name}) over {len(speeds)} constrained runs, "
+                     f"limit {_g(lim)} rad/s")
+    if unconstrained:
+        parts.append("without the constraint (not checked): " + ", ".join(unconstrained))
+    skipped = [r.run.name for r in records if not r.usable]
+    if skipped:
+        parts.append("not counted (failed or incomplete): " + ", ".join(skipped))
+    if violations:
+        parts.insert(0, "EXCEEDED in " + "; ".join(violations))
+    return Claim(**base, verdict=NOT_REPRODUCED if violations else REPRODUCED, evidence="; ".join(parts))
+
+
+def _claim_nmpc_best(records) -> Claim:
+    base = dict(id="c", claim="NMPC tracks better than MPC and Laguerre MPC (sum over robots of the tracking IAE "
+                              "E1 + E2 + E3, formation term on)",
+                paper="\"nonlinear MPC results in better performance than the other two controllers\"; Table 5")
+    runs = {k: _find(records, ROLE_NOMINAL, k, True) for k in ("nmpc", "mpc", "laguerre")}
+    why = _missing(records, {f"{k} with formation term": r for k, r in runs.items()})
+    if why:
+        return Claim(**base, verdict=NOT_RUN, evidence=why)
+    totals = {k: _tracking(r.metrics) for k, r in runs.items()}
+    verdict = REPRODUCED if totals["nmpc"][0] < min(totals["mpc"][0], totals["laguerre"][0]) else NOT_REPRODUCED
+    text = "; ".join(f"{KIND_LABELS[k]} {_g(t[0])} (x + y {_g(t[1])} m.s, phi {_g(t[2])} rad.s)"
+                     for k, t in totals.items())
+    return Claim(**base, verdict=verdict, evidence=f"tracking IAE: {text}")
+
+
+def _claim_noise(records) -> Claim:
+    base = dict(id="d", claim="Under measurement noise NMPC does better than feedback linearisation: smaller "
+                              "tracking IAE (sum over robots of E1 + E2 + E3) and smaller formation error RMS",
+                paper="announced in the introduction (\"a comparison between the NMPC and feedback linearization "
+                      "in the presence of noise\"); its results are not in the text: tested in the direction of the "
+                      "conclusion (\"the nonlinear model predictive control gives better results\")")
+    nmpc, fl = _find(records, ROLE_NOISE, "nmpc"), _find(records, ROLE_NOISE, "fl")
+    why = _missing(records, {"nmpc noise": nmpc, "fl noise": fl})
+    if why:
+        return Claim(**base, verdict=NOT_RUN, evidence=why)
+    tn, tf = _tracking(nmpc.metrics)[0], _tracking(fl.metrics)[0]
+    fn, ff = nmpc.metrics["formation_error_rms"], fl.metrics["formation_error_rms"]
+    better_t, better_f = tn < tf, fn < ff
+    verdict = REPRODUCED if better_t and better_f else NOT_REPRODUCED
+    noise = nmpc.run.noise
+    text = (f"with noise {noise.position_std:g} m / {noise.heading_std:g} rad / {noise.wheel_speed_std:g} rad/s "
+            f"(seed {noise.seed}): tracking IAE NMPC {_g(tn)} vs FL {_g(tf)} ({'NMPC' if better_t else 'FL'} "
+            f"better); formation error RMS NMPC {_g(fn)} m vs FL {_g(ff)} m ({'NMPC' if better_f else 'FL'} better)")
+    clean_n, clean_f = _find(records, ROLE_NOMINAL, "nmpc", True), _find(records, ROLE_NOMINAL, "fl", True)
+    if clean_n and clean_f and clean_n.usable and clean_f.usable:
+        text += (f"; without noise: tracking IAE NMPC {_g(_tracking(clean_n.metrics)[0])} vs FL "
+                 f"{_g(_tracking(clean_f.metrics)[0])}, formation error RMS NMPC "
+                 f"{_g(clean_n.metrics['formation_error_rms'])} m vs FL {_g(clean_f.metrics['formation_error_rms'])} m")
+    return Claim(**base, verdict=verdict, evidence=text)
+
+
+def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
+    """The claims table computed from run records (their ``metrics.json`` numbers).
+
+    Rows: ``a.<kind>`` for every kind of :data:`STUDY_KINDS` (formation term reduces the
+    formation error), ``b`` (limits), ``c`` (NMPC tracks best of the MPCs), ``d`` (NMPC
+    against FL under noise).  A claim whose runs are missing or did not complete is "not run".
+    """
+    claims = [_claim_formation(records, kind) for kind in STUDY_KINDS]
+    claims += [_claim_limits(records), _claim_nmpc_best(records), _claim_noise(records)]
+    return claims
+
+
+def claims_from_runs(directory: str | PathLike) -> list[Claim]:
+    """The claims table computed from the run folders of a report directory (see :func:`load_runs`)."""
+    return claims_from_records(load_runs(directory))
+
+
+# =========================================================================== Table 5 analogue
+TABLE5_HEADER = ["controller", "robot", "U1 (right) [N^2.m^2.s]", "U2 (left) [N^2.m^2.s]", "E1 (e_x) [m.s]",
+                 "E2 (e_y) [m.s]", "E3 (e_phi) [rad.s]"]
+
+
+def table5_rows(records: Sequence[RunRecord], robot_names: Sequence[str], formation_cost: bool,
+                kinds: Sequence[str] = STUDY_KINDS) -> list[list[str]]:
+    """Rows of the Table 5 analogue: control effort U1, U2 and tracking IAE E1-E3 per controller and robot.
+
+    Taken from ``metrics.json``: ``robots.<name>.control_effort`` and ``robots.<name>.tracking_iae``
+    of the nominal run of each kind with the formation term on (or off).
+    """
+    rows = []
+    for kind in kinds:
+        rec = _find(records, ROLE_NOMINAL, kind, formation_cost)
+        label = KIND_LABELS.get(kind, kind)
+        if rec is None:
+            rows.append([label, "all"] + ["not run"] * 5)
+            continue
+        for name in robot_names:
+            if not rec.usable or name not in rec.metrics.get("robots", {}):
+                rows.append([label, name] + ["failed"] * 5)
+            else:
+                r = rec.metrics["robots"][name]
+                rows.append([label, name] + [f"{v:.4f}" for v in list(r["control_effort"]) + list(r["tracking_iae"])])
+    return rows
+
+
+# =========================================================================== a small document model
+@dataclass
+class _Doc:
+    """Blocks rendered to Markdown and to HTML with the same content."""
+
+    blocks: list = field(default_factory=list)
+
+    def h(self, level: int, text: str):
+        self.blocks.append(("h", level, text))
+
+    def p(self, text: str):
+        self.blocks.append(("p", text))
+
+    def bullets(self, items: Sequence[str]):
+        self.blocks.append(("ul", list(items)))
+
+    def table(self, header: Sequence[str], rows: Sequence[Sequence[str]], row_classes: Sequence[str] | None = None):
+        self.blocks.append(("table", list(header), [list(r) for r in rows], list(row_classes or [])))
+
+    def image(self, src: str, caption: str):
+        self.blocks.append(("img", src, caption))
+
+    # -- Markdown
+    def markdown(self) -> str:
+        out = []
+        for block in self.blocks:
+            kind = block[0]
+            if kind == "h":
+                out.append("#" * block[1] + " " + block[2])
+            elif kind == "p":
+                out.append(block[1])
+            elif kind == "ul":
+                out.append("\n".join(f"- {item}" for item in block[1]))
+            elif kind == "table":
+                _, header, rows, _classes = block
+                lines = ["| " + " | ".join(_md_cell(c) for c in header) + " |",
+                         "|" + "|".join("---" for _ in header) + "|"]
+                lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in rows]
+                out.append("\n".join(lines))
+            elif kind == "img":
+                out.append(f"![{_plain(block[2])}]({block[1]})\n\n{block[2]}")
+        return "\n\n".join(out) + "\n"
+
+    # -- HTML
+    def html(self, title: str) -> str:
+        body = []
+        for block in self.blocks:
+            kind = block[0]
+            if kind == "h":
+                body.append(f"<h{block[1]}>{_inline(block[2])}</h{block[1]}>")
+            elif kind == "p":
+                body.append(f"<p>{_inline(block[1])}</p>")
+            elif kind == "ul":
+                body.append("<ul>\n" + "\n".join(f"<li>{_inline(i)}</li>" for i in block[1]) + "\n</ul>")
+            elif kind == "table":
+                _, header, rows, classes = block
+                head = "".join(f"<th>{_inline(c)}</th>" for c in header)
+                lines = [f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>"]
+                for k, row in enumerate(rows):
+                    cls = f' class="{classes[k]}"' if k < len(classes) and classes[k] else ""
+                    lines.append(f"<tr{cls}>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>")
+                lines.append("</tbody>\n</table>")
+                body.append("\n".join(lines))
+            elif kind == "img":
+                src, caption = html.escape(block[1], quote=True), block[2]
+                body.append(f'<figure><a href="{src}"><img src="{src}" alt="{html.escape(_plain(caption), quote=True)}">'
+                            f"</a><figcaption>{_inline(caption)}</figcaption></figure>")
+        return (f"<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+                f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
+                + "\n".join(body) + "\n</body>\n</html>\n")
+
+
+_CSS = """
+body { font-family: system-ui, sans-serif; max-width: 75em; margin: 2em auto; padding: 0 1em; line-height: 1.4; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.5em; vertical-align: top; text-align: left; }
+th { background: #eee; }
+code { background: #f4f4f4; padding: 0 0.2em; }
+tr.reproduced td:nth-child(3) { background: #d9f0d3; }
+tr.not-reproduced td:nth-child(3) { background: #f4cccc; }
+tr.not-run td:nth-child(3) { background: #eeeeee; }
+tr.failed td { background: #f4cccc; }
+figure { margin: 1.5em 0; }
+figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { font-size: 0.9em; color: #333; }
+"""
+_INLINE = re.compile(r"`([^`]+)`|\*\*(.+?)\*\*|\[([^\]]+)\]\(([^)\s]+)\)")
+
+
+def _inline(text: str) -> str:
+    """HTML of one line of inline Markdown: `code`, **bold**, [text](href); everything else escaped."""
+    out, pos = [], 0
+    for m in _INLINE.finditer(text):
+        out.append(html.escape(text[pos:m.start()], quote=False))
+        if m.group(1) is not None:
+            out.append(f"<code>{html.escape(m.group(1), quote=False)}</code>")
+        elif m.group(2) is not None:
+            out.append(f"<strong>{_inline(m.group(2))}</strong>")
+        else:
+            out.append(f'<a href="{html.escape(m.group(4), quote=True)}">{_inline(m.group(3))}</a>')
+        pos = m.end()
+    out.append(html.escape(text[pos:], quote=False))
+    return "".join(out)
+
+
+def _plain(text: str) -> str:
+    return re.sub(r"[`*]", "", re.sub(r"\[([^\]]+)\]\([^)]*\)", r"\1", text))
+
+
+def _md_cell(text: str) -> str:
+    """A table cell for GFM: pipes escaped (also inside code spans), no line breaks."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
+# =========================================================================== docs/choices.md
+def _split_row(line: str) -> list[str]:
+    """Cells of a Markdown table row; a ``|`` inside a code span does not split."""
+    s = line.strip()
+    s = s[1:] if s.startswith("|") else s
+    s = s[:-1] if s.endswith("|") and not s.endswith("\\|") else s
+    cells, cur, code = [], [], False
+    for ch in s:
+        if ch == "`":
+            code = not code
+        if ch == "|" and not code:
+            cells.append("".join(cur).strip())
+            cur = []
+        else:
+            cur.append(ch)
+    cells.append("".join(cur).strip())
+    return cells
+
+
+def choices_tables(path: str | PathLike = CHOICES_FILE) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The tables of docs/choices.md: [(section heading, header, rows)]; [] if the file is missing."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return []
+    tables, section, header, rows = [], "", None, []
+
+    def flush():
+        nonlocal header, rows
+        if header:
+            tables.append((section, header, rows))
+        header, rows = None, []
+
+    for line in lines:
+        if line.startswith("#"):
+            flush()
+            section = line.lstrip("#").strip()
+        elif line.strip().startswith("|"):
+            cells = _split_row(line)
+            if header is None:
+                header = cells
+            elif all(re.fullmatch(r":?-+:?", c) for c in cells if c):
+                continue
+            else:
+                rows.append(cells + [""] * (len(header) - len(cells)))
+        else:
+            flush()
+    flush()
+    return tables
+
+
+# =========================================================================== the report
+def _rel(target: Path, start: Path) -> str:
+    try:
+        return Path(os.path.relpath(target, start)).as_posix()
+    except ValueError:  # another drive
+        return target.as_posix()
+
+
+def _vec(values) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in values) + ")"
+
+
+def _scenario_section(doc: _Doc, s: Scenario, stop_time: float) -> None:
+    sim, rp, pc, c = s.simulation, s.robot, s.planner, s.controller
+    doc.h(2, "Scenario")
+    auto = "automatic: arrival of the virtual centre + settle time" if sim.stop_time is None else "given"
+    doc.p(f"Scenario `{scenario_label(s)}` (`{s.source}`): {len(s.robots)} robots, {len(s.obstacles)} obstacles, "
+          f"virtual centre from {_vec(pc.start)} to the goal {_vec(pc.goal)}. Communication step "
+          f"Ts = {sim.step_size:g} s, {sim.stepping} stepping, stop time {stop_time:g} s ({auto}), horizon "
+          f"Np = {c.horizon}.")
+    doc.table(["parameter", "value"], [
+        ["mass m, inertia I", f"{rp.mass:g} kg, {rp.inertia:g} kg.m2"],
+        ["half track b, wheel radius r, centre-of-mass offset d", f"{rp.half_track:g} m, {rp.wheel_radius:g} m, "
+                                                                 f"{rp.com_offset:g} m"],
+        ["limits (Table 4)", f"|tau| <= {rp.max_torque:g} N.m, |w| <= {rp.max_wheel_speed:g} rad/s"],
+        ["body radius (clearance metrics)", f"{rp.body_radius:g} m"],
+        ["Q = diag(q), tracking", _vec(c.q)], ["P = diag(p), formation (the paper's L)", _vec(c.p)],
+        ["R = diag(r), torque increments", _vec(c.r)],
+        ["FL gains kp, kd, kf, kfd", f"{c.kp:g} 1/s^2, {c.kd:g} 1/s, {c.kf:g} 1/s^2, {c.kfd:g} 1/s"],
+        ["measurement noise of the scenario", f"{s.noise.position_std:g} m, {s.noise.heading_std:g} rad, "
+                                              f"{s.noise.wheel_speed_std:g} rad/s"],
+    ])
+    doc.table(["robot", "slot offset [m] (Table 2)", "initial pose [m, m, rad]"],
+              [[r.name, _vec(r.offset), _vec(r.initial_pose)] for r in s.robots])
+    if s.obstacles:
+        doc.table(["obstacle", "centre [m] (Table 3)", "radius [m]"],
+                  [[f"Obs{k}", _vec(o.center), f"{o.radius:g}"] for k, o in enumerate(s.obstacles, 1)])
+    if s.disturbances:
+        doc.table(["disturbance on", "interval [s]", "added torque (tauR, tauL) [N.m]"],
+                  [[d.robot, f"[{d.start:g}, {d.stop:g})", _vec(d.torque)] for d in s.disturbances])
+    else:
+        doc.p("The scenario has no disturbance.")
+
+
+def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> None:
+    doc.h(2, "Choices where the paper is silent")
+    doc.p("Choices of this study:")
+    n = next((r.run.noise for r in records if r.run.role == ROLE_NOISE and r.run.noise), None) or STUDY_NOISE
+    free = next((r.run.kind for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), CONSTRAINT_KIND)
+    free = KIND_LABELS.get(free, free)
+    doc.table(["what", "paper", "chosen", "why"], [
+        ["runs", "each controller without and with formation control, disturbance on robot 1; NMPC with and "
+                 "without the velocity constraint; NMPC against FL under noise",
+         "every controller with and without the formation term, all with the scenario's disturbance; the noise "
+         "and constraint runs with the formation term on", "the paper's two cases (a), (b) and its two studies"],
+        ["measurement noise", "not given",
+         f"position {n.position_std:g} m, heading {n.heading_std:g} rad, wheel speed {n.wheel_speed_std:g} rad/s, "
+         f"seed {n.seed} (the same noise for FL and NMPC)", "about 1 cm and 0.6 degree on the pose, 1 % of the "
+                                                            "wheel-speed limit: visible but far from the formation's size"],
+        ["control effort U1, U2 (Table 5)", "not defined", "integral of tauR^2 and tauL^2 over the run "
+                                                            "[N^2.m^2.s] (`robots.<name>.control_effort`)",
+         "the energy-like effort of each wheel"],
+        ["tracking error E1-E3 (Table 5)", "not defined", "integral of |e_x|, |e_y| [m.s] and |e_phi| [rad.s], "
+                                                          "e = pose - reference (`robots.<name>.tracking_iae`)",
+         "IAE per component, as Table 5 lists x, y, theta"],
+        ["Table 5 layout", "garbled header (\"Robot 1, Robot 3, Robot 3\", \"MPC\" three times)",
+         "one row per controller and robot, with and without the formation term",
+         "the paper's text says it compares the control effort U1, U2 and the tracking error E1-E3 per robot"],
+        ["\"NMPC tracks better\" (claim c)", "no measure given", "sum over robots of E1 + E2 + E3, formation term on",
+         "Table 5's errors, one number per controller"],
+        ["limit check (claim b)", "\"bounded\"", f"peak <= limit x (1 + {LIMIT_RTOL:g}); wheel speeds checked only "
+                                                 "in runs with the constraint on", "a clipped torque equals the limit "
+                                                                                   "up to rounding"],
+        ["robot of Figs. 8, 12", "robot 1", "the scenario's first robot", ""],
+        ["controller of Figs. 13, 14", "NMPC", f"{free} (`controller.wheel_speed_constraint` true / false)",
+         "the paper's choice" if free == "NMPC" else "the paper uses NMPC"],
+        ["stop time", "not stated", "the same for every run of the study", "comparable integrals"],
+    ])
+    choices = choices_tables()
+    link = _rel(CHOICES_FILE, out_dir)
+    if not choices:
+        doc.p(f"The project's choices are in [docs/choices.md]({link}) (not found when this report was written).")
+        return
+    doc.p(f"The project's choices, quoted from [docs/choices.md]({link}):")
+    for section, header, rows in choices:
+        if section:
+            doc.h(3, section)
+        doc.table(header, rows)
+
+
+def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> None:
+    doc.h(2, "Runs")
+    rows, classes = [], []
+    for r in records:
+        m = r.metrics or {}
+        link = _rel(r.folder, out_dir)
+        files = " ".join(f"[{f}]({link}/{f})" for f in ("metrics.json", "trajectories.csv", "trajectory.png")
+                         if (r.folder / f).exists())
+        status = r.status if r.status != COMPLETED or m.get("completed") else "incomplete"
+        rows.append([f"`{r.run.name}`", r.run.describe(), status, _g(r.wall_time_s, 3),
+                     _g(m.get("final_time"), 4), {True: "yes", False: "no"}.get(m.get("goal_reached"), "n/a"),
+                     _g(m.get("formation_error_rms")), _g(m.get("max_abs_torque")), _g(m.get("max_abs_wheel_speed")),
+                     _g(m.get("min_obstacle_clearance"), 3), str(m.get("solver_failures", "n/a")),
+                     _g((m.get("controller_step_ms") or {}).get("median"), 3), files or "-"])
+        classes.append("" if r.usable else "failed")
+    doc.table(["run", "what", "status", "wall [s]", "simulated [s]", "goal reached", "formation RMS [m]",
+               "max |torque| [N.m]", "max |wheel speed| [rad/s]", "min clearance [m]", "solver failures",
+               "controller step median [ms]", "files"], rows, classes)
+    failed = [r for r in records if not r.usable]
+    if failed:
+        doc.p("**Failed runs** (the others went on):")
+        doc.bullets([f"`{r.run.name}`: {_short(r.error or r.why_not(), 400)}" for r in failed])
+
+
+def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linestyle: str = "-"):
+    from .report_figures import Trace
+
+    if rec is None:
+        return Trace(label, None, colour, "not run", "not in the study", linestyle)
+    table = tables.get(rec.run.name)
+    if rec.usable:
+        return Trace(label, table, colour, linestyle=linestyle)
+    return Trace(label, table, colour, "failed" if rec.status != RUNNING else "unfinished",
+                 _short(rec.error or rec.why_not(), 70), linestyle)
+
+
+def _load_tables(records: Sequence[RunRecord]) -> dict:
+    from .metrics import RunTable
+
+    tables = {}
+    for r in records:
+        csv = r.folder / "trajectories.csv"
+        try:
+            tables[r.run.name] = RunTable.from_csv(csv) if csv.exists() else None
+        except (OSError, ValueError):
+            tables[r.run.name] = None
+    return tables
+
+
+def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str | PathLike) -> dict[str, str | Path]:
+    """Draw every figure of :data:`FIGURES` that the runs allow.
+
+    Returns
+    -------
+    dict
+        Figure stem -> written path, or -> the reason it was not drawn (str).
+    """
+    from . import report_figures as rf
+
+    fig_dir = Path(fig_dir)
+    for stem in FIGURES:  # no figure of an earlier study is left to look current
+        (fig_dir / f"{stem}.png").unlink(missing_ok=True)
+    tables = _load_tables(records)
+    kinds = [k for k in STUDY_KINDS if any(r.run.kind == k and r.run.role == ROLE_NOMINAL for r in records)]
+    out: dict[str, str | Path] = {}
+    if not kinds:
+        return {stem: "no nominal run in the study" for stem in FIGURES}
+    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.KIND_COLOURS.get(k, "C7"),
+                          tables, rf.KIND_STYLES.get(k, "-")) for k in kinds] for fc in (False, True)}
+    case = {False: "(a) without formation term", True: "(b) with formation term"}
+    no_data = "not drawn: no run of this figure recorded any data (see Runs)"
+    for fc, prefix in ((False, "without"), (True, "with")):
+        n = {False: ("05", "06", "07", "08"), True: ("09", "11", "10", "12")}[fc]
+        drawn = any(tr.has_data for tr in traces[fc])
+        for stem, draw, title in (
+                (f"fig{n[0]}_paths_{prefix}_formation", rf.plot_paths,
+                 f"Virtual centre, robots' paths and obstacles, {case[fc]}"),
+                (f"fig{n[1]}_formation_error_{prefix}_formation", rf.plot_formation_errors,
+                 f"Formation error between the robots, {case[fc]}"),
+                (f"fig{n[2]}_tracking_error_{prefix}_formation", rf.plot_tracking_errors,
+                 f"Tracking errors, {case[fc]}"),
+                (f"fig{n[3]}_torques_robot1_{prefix}_formation", rf.plot_torques, case[fc])):
+            out[stem] = draw(traces[fc], scenario, fig_dir / f"{stem}.png", title) if drawn else no_data
+    free = next((r for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), None)
+    speeds, tracking = "fig13_wheel_speeds_constraint", "fig14_wheel_speeds_actual_vs_desired"
+    if free is None:
+        out[speeds] = out[tracking] = (f"not drawn: the study has no run without the wheel-speed constraint "
+                                       f"(`{CONSTRAINT_KIND}_no_wheel_constraint`, needs the {CONSTRAINT_KIND} "
+                                       f"controller)")
+    else:
+        label = KIND_LABELS.get(free.run.kind, free.run.kind)
+        on = _trace(_find(records, ROLE_NOMINAL, free.run.kind, True), f"{label} with wheel-speed constraint", "C0",
+                    tables)
+        off = _trace(free, f"{label} without wheel-speed constraint", "C0", tables)
+        if not (on.has_data or off.has_data):
+            out[speeds] = out[tracking] = no_data
+        else:
+            out[speeds] = rf.plot_wheel_speeds(on, off, scenario, fig_dir / f"{speeds}.png",
+                                               f"Wheel speeds, {label}, formation term on")
+            out[tracking] = rf.plot_wheel_speed_tracking(off, on, scenario, fig_dir / f"{tracking}.png",
+                                                         f"Actual and desired wheel speeds, {label}, formation term on")
+    groups = {}
+    has_noise = any(r.run.role == ROLE_NOISE for r in records)
+    for k in kinds:
+        def metrics(rec):
+            return rec.metrics if rec is not None and rec.usable else None
+        groups[KIND_LABELS.get(k, k)] = {"without formation term": metrics(_find(records, ROLE_NOMINAL, k, False)),
+                                         "with formation term": metrics(_find(records, ROLE_NOMINAL, k, True))}
+        if has_noise:
+            groups[KIND_LABELS.get(k, k)]["with formation term and noise"] = metrics(_find(records, ROLE_NOISE, k))
+    out["comparison"] = rf.plot_comparison(groups, fig_dir / "comparison.png",
+                                           "Controllers compared (disturbance on, completed runs only)")
+    return out
+
+
+def _claims_rows(claims: Sequence[Claim]):
+    rows = [[c.id, c.claim, f"**{c.verdict}**", c.evidence, c.paper] for c in claims]
+    return rows, [c.verdict.replace(" ", "-") for c in claims]
+
+
+def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: float | None = None,
+                 timing: dict | None = None) -> dict:
+    """Figures, claims and report.md / report.html from the run folders of ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : str or path-like
+        Report directory with ``runs/`` (and ``study.json``).
+    scenario : Scenario
+        The base scenario of the study (obstacles, robots, limits, disturbances).
+    stop_time : float, optional
+        Simulated time of the runs [s] (for the summary; default from ``study.json``).
+    timing : dict, optional
+        ``runs_wall_s``, ``workers``: shown in the report.
+
+    Returns
+    -------
+    dict
+        ``markdown``, ``html``, ``claims_json`` (paths), ``claims`` (list of Claim),
+        ``records`` (list of RunRecord), ``figures`` (stem -> path or reason).
+    """
+    out_dir = Path(out_dir)
+    study = _read_json(out_dir / "study.json") or {}
+    stop_time = stop_time if stop_time is not None else study.get("stop_time", float("nan"))
+    timing = timing or study.get("timing") or {}
+    records = load_runs(out_dir)
+    claims = claims_from_records(records)
+    figures = make_figures(records, scenario, out_dir / "figures")
+    names = [r.name for r in scenario.robots]
+
+    doc = _Doc()
+    doc.h(1, "Formation control of differential-drive robots: the paper's simulation results, reproduced")
+    usable = sum(r.usable for r in records)
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    wall = timing.get("runs_wall_s")
+    doc.p(f"Sabawi et al., \"Constraints and Model Predictive control of wheeled mobile robot in the presence of "
+          f"obstacles\": simulation results (Figs. 5-14, Table 5) as a co-simulation of FMUs. {len(records)} runs, "
+          f"{usable} completed, {len(records) - usable} failed"
+          + (f"; the runs took {wall:.1f} s wall time on {timing.get('workers')} worker processes" if wall else "")
+          + f". Written {stamp}. Every number below is read from the runs' `metrics.json` files.")
+
+    doc.h(2, "Claims of the paper")
+    doc.p("Each verdict is computed from the metrics of the runs (`claims_from_runs` in `orchestrator/report.py`); "
+          "a claim that does not reproduce is a finding, not an error.")
+    rows, classes = _claims_rows(claims)
+    doc.table(["claim", "what is tested", "verdict", "numbers", "paper"], rows, classes)
+
+    doc.h(2, "Table 5 analogue: control effort and tracking error")
+    doc.p("U1, U2: control effort of the right and left wheel, integral of tau^2 dt (`robots.<name>.control_effort`); "
+          "E1, E2, E3: integral of |e_x|, |e_y|, |e_phi| dt (`robots.<name>.tracking_iae`); whole run, disturbance on.")
+    for fc, what in ((True, "With the formation term (the paper's case b)"),
+                     (False, "Without the formation term (case a)")):
+        doc.h(3, what)
+        doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
+
+    doc.h(2, "Figures")
+    for stem, (paper_fig, caption) in FIGURES.items():
+        result = figures.get(stem, "not drawn")
+        if isinstance(result, Path):
+            doc.image(_rel(result, out_dir), f"**{paper_fig} analogue** (`{result.name}`): {caption}")
+        else:
+            doc.p(f"**{paper_fig} analogue** (`{stem}.png`): {result}")
+    doc.p("Shaded: the disturbance interval of the scenario's `[[disturbances]]`.")
+
+    _runs_section(doc, records, out_dir)
+    _scenario_section(doc, scenario, stop_time)
+    _study_choices(doc, out_dir, records)
+
+    md = out_dir / "report.md"
+    md.write_text(doc.markdown(), encoding="utf-8")
+    page = out_dir / "report.html"
+    page.write_text(doc.html("Formation control: simulation results reproduced"), encoding="utf-8")
+    claims_json = out_dir / "claims.json"
+    claims_json.write_text(json.dumps([asdict(c) for c in claims], indent=2) + "\n", encoding="utf-8")
+    return {"markdown": md, "html": page, "claims_json": claims_json, "claims": claims, "records": records,
+            "figures": figures}
+
+
+# =========================================================================== everything
+@dataclass
+class ReportResult:
+    """What :func:`make_report` did."""
+
+    out_dir: Path
+    records: list[RunRecord]
+    claims: list[Claim]
+    figures: dict
+    markdown: Path
+    html: Path
+    wall_time_s: float
+    summary: list[str]
+
+    @property
+    def failed(self) -> list[RunRecord]:
+        return [r for r in self.records if not r.usable]
+
+
+def _stop_time(scenario: Scenario, stop_time: float | None) -> float:
+    """The given stop time, the scenario's, or the planned arrival + settle time; on the step grid."""
+    h = scenario.simulation.step_size
+    t = stop_time if stop_time is not None else scenario.simulation.stop_time
+    if t is None:
+        import numpy as np
+
+        from wmr.path import PlanningError
+        from wmr.planner import plan_cached
+
+        from .scenario import ScenarioError
+
+        centers = np.array([o.center for o in scenario.obstacles], float).reshape(-1, 2)
+        radii = np.array([o.radius for o in scenario.obstacles], float)
+        offsets = np.array([r.offset for r in scenario.robots], float)
+        try:
+            plan = plan_cached(scenario.planner, centers, radii, offsets, scenario.robot)
+        except PlanningError as exc:
+            raise ScenarioError(scenario.source, "planner", f"a reachable goal ({exc})") from None
+        t = plan.arrival_time + scenario.simulation.settle_time
+    return math.ceil(t / h - 1e-9) * h
+
+
+def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
+                controllers: Iterable[str] = STUDY_KINDS, study: Sequence[StudyRun] | None = None,
+                workers: int | None = None, stop_time: float | None = None, progress: bool = True) -> ReportResult:
+    """Run the study in parallel and write the runs, figures, claims and report into ``out_dir``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Base scenario (the paper's by default on the command line).
+    out_dir : str or path-like
+    fmus : dict
+        FMU model name -> built FMU path (:func:`fmus.build.build_fmus`).
+    controllers : iterable of str
+        Kinds for :func:`default_study` (ignored when ``study`` is given).
+    study : sequence of StudyRun, optional
+        The runs; default ``default_study(controllers)``.
+    workers : int, optional
+        Worker processes (default ``os.cpu_count()``).
+    stop_time : float, optional
+        Simulated time of every run [s]; default the scenario's, else arrival + settle time.
+    progress : bool
+        Progress bar and a line per finished run.
+
+    Returns
+    -------
+    ReportResult
+    """
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    runs = list(study) if study is not None else default_study(controllers)
+    duplicates = sorted({r.name for r in runs if sum(q.name == r.name for q in runs) > 1})
+    if duplicates:
+        raise ValueError(f"study run names must be unique: {duplicates}")
+    stop = _stop_time(scenario, stop_time)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(runs))))
+    study_info = {"scenario": scenario.source, "scenario_label": scenario_label(scenario), "stop_time": stop,
+                  "runs": [r.to_dict() for r in runs], "workers": n_workers,
+                  "started": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    (out_dir / "study.json").write_text(json.dumps(study_info, indent=2) + "\n", encoding="utf-8")
+    run_study(scenario, runs, out_dir, fmus=fmus, stop_time=stop, workers=n_workers, progress=progress)
+    runs_wall = time.perf_counter() - start
+    study_info["timing"] = {"runs_wall_s": runs_wall, "workers": n_workers}
+    (out_dir / "study.json").write_text(json.dumps(study_info, indent=2) + "\n", encoding="utf-8")
+    built = build_report(out_dir, scenario, stop_time=stop, timing=study_info["timing"])
+    wall = time.perf_counter() - start
+    records = built["records"]
+    summary = [f"study: {len(records)} runs of {stop:g} s simulated, {sum(r.usable for r in records)} completed, "
+               f"runs took {runs_wall:.1f} s on {n_workers} workers"]
+    summary += [f"  FAILED {r.run.name}: {_short(r.error or r.why_not(), 160)}" for r in records if not r.usable]
+    summary += [f"claim {c.id}: {c.verdict}" for c in built["claims"]]
+    summary.append(f"report: {built['markdown']} and {built['html']}")
+    return ReportResult(out_dir, records, built["claims"], built["figures"], built["markdown"], built["html"],
+                        wall, summary)

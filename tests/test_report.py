@@ -1,0 +1,178 @@
+"""``formation report``: a shortened study through the command line, its figures, report and claims.
+
+The study here is the default study restricted to feedback linearisation (the
+controller that exists for certain), with FL standing in for NMPC in the
+wheel-speed-constraint pair (so that Figs. 13 and 14 are drawn too), 15 s of
+simulated time, and one extra entry with an invalid controller setting that
+raises inside its worker: it must be reported as failed while the others
+complete.
+"""
+import contextlib
+import io
+import json
+import shutil
+
+import pytest
+
+from orchestrator import cli, report
+from orchestrator.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
+                                 build_report, choices_tables, claims_from_runs, default_study, load_runs)
+from orchestrator.scenario import load_scenario
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+STOP_TIME = 15.0
+BAD = "fl_bad_horizon"
+FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constraint")
+
+
+@pytest.fixture(scope="module")
+def fmu_dir(built_fmus):
+    return next(iter(built_fmus.values())).parent
+
+
+@pytest.fixture(scope="module")
+def study(fmu_dir, tmp_path_factory):
+    """Run the shortened study once through the CLI: (out dir, exit status, stdout)."""
+    out = tmp_path_factory.mktemp("report")
+    original = report.default_study
+
+    def shortened(controllers, **kwargs):
+        runs = original(controllers, constraint_kind="fl")
+        # horizon = 0 is invalid: ControllerConfig raises when the worker applies it
+        runs.append(StudyRun(BAD, "fl", role="extra", overrides=(("controller", "horizon", 0),)))
+        return runs
+
+    stdout = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(stdout):
+        mp.setattr(report, "default_study", shortened)
+        code = cli.main(["report", "--out", str(out), "--controllers", "fl", "--stop-time", str(STOP_TIME),
+                         "--workers", "2", "--fmu-dir", str(fmu_dir), "--quiet"])
+    return out, code, stdout.getvalue()
+
+
+# --------------------------------------------------------------------------- fast checks
+def test_default_study_covers_the_paper():
+    runs = default_study()
+    names = {r.name for r in runs}
+    for kind in STUDY_KINDS:
+        assert {f"{kind}_formation", f"{kind}_no_formation"} <= names
+    assert {"nmpc_noise", "fl_noise", "nmpc_no_wheel_constraint"} <= names
+    assert len(runs) == 11 and len(names) == 11
+    free = next(r for r in runs if r.name == "nmpc_no_wheel_constraint")
+    assert free.apply(load_scenario("paper")).controller.wheel_speed_constraint is False
+    noisy = next(r for r in runs if r.name == "fl_noise").apply(load_scenario("paper"))
+    assert noisy.noise.position_std > 0 and noisy.controller.formation_cost
+    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise"]
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["report", "--controllers", "fl,pid"], "--controllers"),
+    (["report", "--workers", "0"], "--workers"),
+    (["report", "--stop-time", "-3"], "--stop-time"),
+])
+def test_bad_report_arguments_exit_2(capsys, argv, needle):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err
+
+
+def test_choices_are_parsed_with_pipes_inside_code():
+    tables = choices_tables()
+    assert tables, "docs/choices.md has tables"
+    for section, header, rows in tables:
+        assert header[:3] == ["what", "paper", "chosen"]
+        assert all(len(row) == len(header) for row in rows), section
+    cells = [c for _, _, rows in tables for row in rows for c in row]
+    assert any("|grad U|" in c for c in cells)
+
+
+# --------------------------------------------------------------------------- the study
+@pytest.mark.integration
+def test_every_run_has_its_folder_and_the_bad_one_failed_alone(study):
+    out, code, stdout = study
+    assert code == cli.EXIT_FAILED  # one run failed; the report was still written
+    assert "total wall time" in stdout
+    for name in FL_RUNS:
+        folder = out / "runs" / name
+        for f in ("trajectories.csv", "metrics.json", "trajectory.png", "run.json"):
+            assert (folder / f).is_file(), f"{name}/{f}"
+        info = json.loads((folder / "run.json").read_text())
+        metrics = json.loads((folder / "metrics.json").read_text())
+        assert info["status"] == "completed" and metrics["completed"]
+        assert metrics["final_time"] == pytest.approx(STOP_TIME)
+    bad = json.loads((out / "runs" / BAD / "run.json").read_text())
+    assert bad["status"] == "failed" and "horizon" in bad["error"]
+    records = {r.run.name: r for r in load_runs(out)}
+    assert set(records) == set(FL_RUNS) | {BAD}
+    assert [n for n, r in records.items() if not r.usable] == [BAD]
+
+
+@pytest.mark.integration
+def test_every_figure_is_a_png(study):
+    out, _, _ = study
+    for stem in FIGURES:
+        path = out / "figures" / f"{stem}.png"
+        assert path.is_file(), stem
+        data = path.read_bytes()
+        assert data[:8] == PNG_SIGNATURE, stem
+        assert len(data) > 10_000, f"{stem}: {len(data)} bytes"
+
+
+@pytest.mark.integration
+def test_report_holds_table5_claims_and_figures(study):
+    out, _, _ = study
+    md = (out / "report.md").read_text()
+    page = (out / "report.html").read_text()
+    claims = json.loads((out / "claims.json").read_text())
+    for text in (md, page):
+        assert "Table 5 analogue" in text and "Claims of the paper" in text
+        for column in ("U1 (right)", "U2 (left)", "E1 (e_x)", "E2 (e_y)", "E3 (e_phi)"):
+            assert column in text
+        for stem in FIGURES:
+            assert f"figures/{stem}.png" in text
+        assert BAD in text and "horizon" in text  # the failed run is reported
+        assert "docs/choices.md" in text and "measurement noise" in text
+        for claim in claims:
+            assert claim["id"] in text and claim["verdict"] in text
+    assert page.startswith("<!DOCTYPE html>") and page.count("<table>") >= 4
+    assert [c["id"] for c in claims] == [f"a.{k}" for k in STUDY_KINDS] + ["b", "c", "d"]
+    # the Table 5 analogue holds the numbers of metrics.json
+    m = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
+    u1 = m["robots"]["robot1"]["control_effort"][0]
+    e3 = m["robots"]["robot1"]["tracking_iae"][2]
+    assert f"| FL | robot1 | {u1:.4f} |" in md and f"{e3:.4f}" in md
+
+
+@pytest.mark.integration
+def test_claims_follow_the_metrics(study, tmp_path):
+    out, _, _ = study
+    claims = {c.id: c for c in claims_from_runs(out)}
+    assert {c["id"]: c["verdict"] for c in json.loads((out / "claims.json").read_text())} == \
+        {k: c.verdict for k, c in claims.items()}
+    on = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
+    off = json.loads((out / "runs" / "fl_no_formation" / "metrics.json").read_text())
+    expected = REPRODUCED if on["formation_error_rms"] < off["formation_error_rms"] else NOT_REPRODUCED
+    assert claims["a.fl"].verdict == expected
+    assert f"{on['formation_error_rms']:.4g}" in claims["a.fl"].evidence
+    for kind in ("mpc", "laguerre", "nmpc"):
+        assert claims[f"a.{kind}"].verdict == NOT_RUN
+    assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
+
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # the formation term now makes things worse, and one torque exceeds its limit
+    edited = dict(on, formation_error_rms=10 * off["formation_error_rms"], max_abs_torque=1.0)
+    (copy / "runs" / "fl_formation" / "metrics.json").write_text(json.dumps(edited))
+    changed = {c.id: c for c in claims_from_runs(copy)}
+    assert changed["a.fl"].verdict == NOT_REPRODUCED
+    assert f"{10 * off['formation_error_rms']:.4g}" in changed["a.fl"].evidence
+    assert changed["b"].verdict == NOT_REPRODUCED and "fl_formation" in changed["b"].evidence
+    # and the regenerated report says so
+    built = build_report(copy, load_scenario("paper"))
+    assert {c.id: c.verdict for c in built["claims"]} == {k: c.verdict for k, c in changed.items()}
+    row = next(line for line in built["markdown"].read_text().splitlines() if line.startswith("| a.fl |"))
+    assert "**not reproduced**" in row
+
+    # a run without metrics backs no claim
+    (copy / "runs" / "fl_no_formation" / "metrics.json").unlink()
+    assert {c.id: c for c in claims_from_runs(copy)}["a.fl"].verdict == NOT_RUN
