@@ -30,67 +30,10 @@ from __future__ import annotations
 import numpy as np
 
 from wmr import robot
+from wmr.robot import ModelConstants, model_constants, rhs_and_jacobian  # noqa: F401 (re-exported)
 from wmr.params import RobotParams
 
 NX, NU = robot.NX, robot.NU
-
-
-class ModelConstants:
-    """Constant matrices of eq. 34 arranged for :func:`rhs_and_jacobian`."""
-
-    def __init__(self, p: RobotParams):
-        r, b, d, c = p.wheel_radius, p.half_track, p.com_offset, p.c
-        alpha = b * b * p.mass - p.inertia - d * d * p.mass
-        beta = p.inertia + b * b * p.mass + d * d * p.mass
-        k = r / (2.0 * b)
-        self.params = p
-        #: omega = W @ kv
-        self.kv = np.array([k, -k])
-        #: complex velocity of C per wheel speed: xdot + i ydot = exp(i phi) (W @ tc)
-        self.tc = np.array([0.5 * r + 1j * d * k, 0.5 * r - 1j * d * k])
-        #: H = W @ mh = [-(d/c) (alpha wR + beta wL), (d/c) (beta wR + alpha wL)]
-        self.mh = (d / c) * np.array([[-alpha, beta], [-beta, alpha]])
-        self.mh_t = self.mh.T.copy()
-        #: wheel accelerations per torque (rows wR, wL of G)
-        self.g2_t = robot.input_matrix(p)[3:5].T.copy()
-        #: d xdot / d u for z = (phi, wR, wL, tauR, tauL): G in the u columns
-        gz = np.zeros((NX, 5))
-        gz[3:5, 3:5] = robot.input_matrix(p)[3:5]
-        self.gz = gz
-
-
-def rhs_and_jacobian(x: np.ndarray, u: np.ndarray, mc: ModelConstants):
-    """Eq. 34 right-hand side and its Jacobian w.r.t. (phi, wR, wL), batched.
-
-    Parameters
-    ----------
-    x : (N, 5) array  states [m, m, rad, rad/s, rad/s]
-    u : (N, 2) array  torques [N.m]
-    mc : ModelConstants
-
-    Returns
-    -------
-    f : (N, 5) array  ``x'`` (equal to :func:`wmr.robot.dynamics`)
-    j3 : (N, 5, 3) array  ``d x' / d(phi, wR, wL)`` (columns 2..4 of
-        :func:`wmr.robot.jacobian`; its columns 0, 1 are zero)
-    """
-    n = x.shape[0]
-    w = x[:, 3:5]
-    e = np.exp(1j * x[:, 2])
-    ew = e[:, None] * mc.tc  # (N, 2): d(xdot + i ydot)/d(wR, wL)
-    v01 = e * (w @ mc.tc)  # xdot + i ydot
-    om = w @ mc.kv
-    h = w @ mc.mh
-    f = np.empty((n, NX))
-    f[:, 0:2] = v01.view(np.float64).reshape(n, 2)
-    f[:, 2] = om
-    f[:, 3:5] = om[:, None] * h + u @ mc.g2_t
-    j3 = np.zeros((n, NX, 3))
-    j3[:, 0:2, 0] = (1j * v01).view(np.float64).reshape(n, 2)  # (-ydot, xdot)
-    j3[:, 0:2, 1:3] = ew.view(np.float64).reshape(n, 2, 2).transpose(0, 2, 1)
-    j3[:, 2, 1:3] = mc.kv
-    j3[:, 3:5, 1:3] = h[:, :, None] * mc.kv + om[:, None, None] * mc.mh_t
-    return f, j3
 
 
 #: RK4 stage coefficients: x_s = x + A_S[s] h K_{s-1}; weights of the stages

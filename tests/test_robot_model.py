@@ -65,7 +65,7 @@ def test_batched_equals_single():
     us = RNG.uniform(-0.3, 0.3, (4, 2))
     batch = robot.dynamics(xs, us, P)
     for k in range(4):
-        np.testing.assert_array_equal(batch[k], robot.dynamics(xs[k], us[k], P))
+        np.testing.assert_allclose(batch[k], robot.dynamics(xs[k], us[k], P), rtol=1e-14, atol=1e-14)
     np.testing.assert_allclose(robot.step(xs, us, 0.05, P), [robot.step(xs[k], us[k], 0.05, P) for k in range(4)],
                                rtol=0, atol=1e-14)
 

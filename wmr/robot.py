@@ -10,6 +10,7 @@ All functions accept a single state of shape ``(5,)`` or a batch of shape
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -46,6 +47,75 @@ def _alpha_beta(p: RobotParams) -> tuple[float, float]:
     return b * b * m - inertia - d * d * m, inertia + b * b * m + d * d * m
 
 
+class ModelConstants:
+    """Constant matrices of eq. 34 arranged for :func:`rhs_and_jacobian` (see :func:`model_constants`)."""
+
+    def __init__(self, p: RobotParams):
+        r, b, d, c = p.wheel_radius, p.half_track, p.com_offset, p.c
+        alpha, beta = _alpha_beta(p)
+        k = r / (2.0 * b)
+        self.params = p
+        #: omega = W @ kv
+        self.kv = np.array([k, -k])
+        #: complex velocity of C per wheel speed: xdot + i ydot = exp(i phi) (W @ tc)
+        self.tc = np.array([0.5 * r + 1j * d * k, 0.5 * r - 1j * d * k])
+        #: H = W @ mh = [-(d/c) (alpha wR + beta wL), (d/c) (beta wR + alpha wL)]
+        self.mh = (d / c) * np.array([[-alpha, beta], [-beta, alpha]])
+        self.mh_t = self.mh.T.copy()
+        #: wheel accelerations per torque (rows wR, wL of G)
+        self.g2_t = input_matrix(p)[3:5].T.copy()
+        #: d xdot / d u for z = (phi, wR, wL, tauR, tauL): G in the u columns
+        gz = np.zeros((NX, 5))
+        gz[3:5, 3:5] = input_matrix(p)[3:5]
+        self.gz = gz
+
+
+def rhs_and_jacobian(x: np.ndarray, u: np.ndarray, mc: ModelConstants, jacobian: bool = True):
+    """Eq. 34 right-hand side and its Jacobian w.r.t. (phi, wR, wL), batched.
+
+    The one vectorised implementation of eq. 34: :func:`dynamics` and
+    :func:`jacobian` are views of it, and the NMPC's RK4 sensitivities use it
+    directly (the trigonometric and wheel-speed terms are shared).
+
+    Parameters
+    ----------
+    x : (N, 5) array  states [m, m, rad, rad/s, rad/s]
+    u : (N, 2) array  torques [N.m]
+    mc : ModelConstants
+
+    Returns
+    -------
+    f : (N, 5) array  ``x'`` (equal to :func:`wmr.robot.dynamics`)
+    j3 : (N, 5, 3) array or None  ``d x' / d(phi, wR, wL)`` (columns 2..4 of
+        :func:`jacobian`; its columns 0, 1 are zero); None if ``jacobian`` is false
+    """
+    n = x.shape[0]
+    w = x[:, 3:5]
+    e = np.exp(1j * x[:, 2])
+    ew = e[:, None] * mc.tc  # (N, 2): d(xdot + i ydot)/d(wR, wL)
+    v01 = e * (w @ mc.tc)  # xdot + i ydot
+    om = w @ mc.kv
+    h = w @ mc.mh
+    f = np.empty((n, NX))
+    f[:, 0:2] = v01.view(np.float64).reshape(n, 2)
+    f[:, 2] = om
+    f[:, 3:5] = om[:, None] * h + u @ mc.g2_t
+    if not jacobian:
+        return f, None
+    j3 = np.zeros((n, NX, 3))
+    j3[:, 0:2, 0] = (1j * v01).view(np.float64).reshape(n, 2)  # (-ydot, xdot)
+    j3[:, 0:2, 1:3] = ew.view(np.float64).reshape(n, 2, 2).transpose(0, 2, 1)
+    j3[:, 2, 1:3] = mc.kv
+    j3[:, 3:5, 1:3] = h[:, :, None] * mc.kv + om[:, None, None] * mc.mh_t
+    return f, j3
+
+
+@functools.lru_cache(maxsize=32)
+def model_constants(p: RobotParams) -> ModelConstants:
+    """:class:`ModelConstants` of ``p`` (cached: RobotParams is frozen)."""
+    return ModelConstants(p)
+
+
 def dynamics(x: np.ndarray, u: np.ndarray, p: RobotParams) -> np.ndarray:
     """Right-hand side ``x' = f(x) + G u`` of eq. 34.
 
@@ -62,20 +132,17 @@ def dynamics(x: np.ndarray, u: np.ndarray, p: RobotParams) -> np.ndarray:
     xdot : array (..., 5)
         [m/s, m/s, rad/s, rad/s^2, rad/s^2].
     """
+    x, u, shape = _flatten(x, u)
+    f, _ = rhs_and_jacobian(x, u, model_constants(p), jacobian=False)
+    return f.reshape(shape + (NX,))
+
+
+def _flatten(x, u):
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    d, c = p.com_offset, p.c
-    alpha, beta = _alpha_beta(p)
-    phi, wr, wl = x[..., 2], x[..., 3], x[..., 4]
-    v, om = body_velocity(x, p)
-    cphi, sphi = np.cos(phi), np.sin(phi)
-    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (NX,)))
-    out[..., 0] = v * cphi - d * om * sphi
-    out[..., 1] = v * sphi + d * om * cphi
-    out[..., 2] = om
-    out[..., 3] = -(d / c) * om * (alpha * wr + beta * wl) + p.c1 * u[..., 0] + p.c2 * u[..., 1]
-    out[..., 4] = (d / c) * om * (beta * wr + alpha * wl) + p.c2 * u[..., 0] + p.c1 * u[..., 1]
-    return out
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    return (np.broadcast_to(x, shape + (NX,)).reshape(-1, NX),
+            np.broadcast_to(u, shape + (NU,)).reshape(-1, NU), shape)
 
 
 def input_matrix(p: RobotParams) -> np.ndarray:
@@ -89,34 +156,15 @@ def input_matrix(p: RobotParams) -> np.ndarray:
 def jacobian(x: np.ndarray, u: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """Exact Jacobians ``A = df/dx`` (..., 5, 5) and ``B = df/du`` (..., 5, 2) of eq. 34.
 
-    Unlike the paper's eq. 38 this keeps sin(phi) and cos(phi) exact.
+    Unlike the paper's eq. 38 this keeps sin(phi) and cos(phi) exact.  The
+    dynamics do not depend on the position, so columns 0 and 1 of A are zero.
     """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    r, b, d, c = p.wheel_radius, p.half_track, p.com_offset, p.c
-    alpha, beta = _alpha_beta(p)
-    phi, wr, wl = x[..., 2], x[..., 3], x[..., 4]
-    v, om = body_velocity(x, p)
-    cphi, sphi = np.cos(phi), np.sin(phi)
-    k = r / (2.0 * b)  # d omega / d wR = - d omega / d wL
-    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    a = np.zeros(shape + (NX, NX))
-    a[..., 0, 2] = -v * sphi - d * om * cphi
-    a[..., 0, 3] = 0.5 * r * cphi - d * k * sphi
-    a[..., 0, 4] = 0.5 * r * cphi + d * k * sphi
-    a[..., 1, 2] = v * cphi - d * om * sphi
-    a[..., 1, 3] = 0.5 * r * sphi + d * k * cphi
-    a[..., 1, 4] = 0.5 * r * sphi - d * k * cphi
-    a[..., 2, 3] = k
-    a[..., 2, 4] = -k
-    s4 = alpha * wr + beta * wl
-    s5 = beta * wr + alpha * wl
-    a[..., 3, 3] = -(d / c) * (k * s4 + om * alpha)
-    a[..., 3, 4] = -(d / c) * (-k * s4 + om * beta)
-    a[..., 4, 3] = (d / c) * (k * s5 + om * beta)
-    a[..., 4, 4] = (d / c) * (-k * s5 + om * alpha)
+    x, u, shape = _flatten(x, u)
+    _, j3 = rhs_and_jacobian(x, u, model_constants(p))
+    a = np.zeros((len(x), NX, NX))
+    a[:, :, 2:5] = j3
     bm = np.broadcast_to(input_matrix(p), shape + (NX, NU)).copy()
-    return a, bm
+    return a.reshape(shape + (NX, NX)), bm
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, h: float, p: RobotParams) -> np.ndarray:
