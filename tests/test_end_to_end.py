@@ -146,3 +146,20 @@ def test_one_robot_without_obstacles_reaches_the_goal(fmu_dir, tmp_path):
     assert m["goal_reached"] is True
     assert m["min_obstacle_clearance"] is None and m["min_robot_separation"] is None
     assert m["formation_error_rms"] == 0.0
+
+
+def test_every_controller_is_served_by_the_same_plant_and_planner_files(built_fmus):
+    """Swapping controllers changes only the controller FMU: robot and planner files are byte-identical."""
+    import hashlib
+
+    from orchestrator.system import CONTROLLER_FMUS, build_system
+
+    digest = lambda p: hashlib.sha256(Path(p).read_bytes()).hexdigest()
+    before = {n: digest(built_fmus[n]) for n in ("Robot", "Planner")}
+    s = load_scenario("paper")
+    for kind, model in CONTROLLER_FMUS.items():
+        system = build_system(s.with_overrides(controller_kind=kind), built_fmus)
+        files = {c.name: c.fmu for c in system.components}
+        assert files["planner"] == built_fmus["Planner"] and files["robot1"] == built_fmus["Robot"]
+        assert files["robot1_controller"] == built_fmus[model]
+    assert {n: digest(built_fmus[n]) for n in ("Robot", "Planner")} == before
