@@ -38,6 +38,8 @@ from os import PathLike
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+import markdown
+
 from wmr.config import CONTROLLER_KINDS
 
 from .scenario import NoiseConfig, Scenario, scenario_label
@@ -730,8 +732,8 @@ class _Doc:
     def bullets(self, items: Sequence[str]):
         self.blocks.append(("ul", list(items)))
 
-    def table(self, header: Sequence[str], rows: Sequence[Sequence[str]], row_classes: Sequence[str] | None = None):
-        self.blocks.append(("table", list(header), [list(r) for r in rows], list(row_classes or [])))
+    def table(self, header: Sequence[str], rows: Sequence[Sequence[str]]):
+        self.blocks.append(("table", list(header), [list(r) for r in rows]))
 
     def image(self, src: str, caption: str):
         self.blocks.append(("img", src, caption))
@@ -748,7 +750,7 @@ class _Doc:
             elif kind == "ul":
                 out.append("\n".join(f"- {item}" for item in block[1]))
             elif kind == "table":
-                _, header, rows, _classes = block
+                _, header, rows = block
                 lines = ["| " + " | ".join(_md_cell(c) for c in header) + " |",
                          "|" + "|".join("---" for _ in header) + "|"]
                 lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in rows]
@@ -757,33 +759,12 @@ class _Doc:
                 out.append(f"![{_plain(block[2])}]({block[1]})\n\n{block[2]}")
         return "\n\n".join(out) + "\n"
 
-    # -- HTML
+    # -- HTML: the same Markdown rendered by python-markdown
     def html(self, title: str) -> str:
-        body = []
-        for block in self.blocks:
-            kind = block[0]
-            if kind == "h":
-                body.append(f"<h{block[1]}>{_inline(block[2])}</h{block[1]}>")
-            elif kind == "p":
-                body.append(f"<p>{_inline(block[1])}</p>")
-            elif kind == "ul":
-                body.append("<ul>\n" + "\n".join(f"<li>{_inline(i)}</li>" for i in block[1]) + "\n</ul>")
-            elif kind == "table":
-                _, header, rows, classes = block
-                head = "".join(f"<th>{_inline(c)}</th>" for c in header)
-                lines = [f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>"]
-                for k, row in enumerate(rows):
-                    cls = f' class="{classes[k]}"' if k < len(classes) and classes[k] else ""
-                    lines.append(f"<tr{cls}>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>")
-                lines.append("</tbody>\n</table>")
-                body.append("\n".join(lines))
-            elif kind == "img":
-                src, caption = html.escape(block[1], quote=True), block[2]
-                body.append(f'<figure><a href="{src}"><img src="{src}" alt="{html.escape(_plain(caption), quote=True)}">'
-                            f"</a><figcaption>{_inline(caption)}</figcaption></figure>")
+        body = markdown.markdown(self.markdown(), extensions=["tables"], output_format="html")
         return (f"<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
                 f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
-                + "\n".join(body) + "\n</body>\n</html>\n")
+                + body + "\n</body>\n</html>\n")
 
 
 _CSS = """
@@ -792,33 +773,10 @@ table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
 th, td { border: 1px solid #bbb; padding: 0.25em 0.5em; vertical-align: top; text-align: left; }
 th { background: #eee; }
 code { background: #f4f4f4; padding: 0 0.2em; }
-tr.reproduced td:nth-child(3) { background: #d9f0d3; }
-tr.not-reproduced td:nth-child(3) { background: #f4cccc; }
-tr.not-run td:nth-child(3) { background: #eeeeee; }
-tr.failed td { background: #f4cccc; }
 figure { margin: 1.5em 0; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.9em; color: #333; }
 """
-_INLINE = re.compile(r"`([^`]+)`|\*\*(.+?)\*\*|\[([^\]]+)\]\(([^)\s]+)\)")
-
-
-def _inline(text: str) -> str:
-    """HTML of one line of inline Markdown: `code`, **bold**, [text](href); everything else escaped."""
-    out, pos = [], 0
-    for m in _INLINE.finditer(text):
-        out.append(html.escape(text[pos:m.start()], quote=False))
-        if m.group(1) is not None:
-            out.append(f"<code>{html.escape(m.group(1), quote=False)}</code>")
-        elif m.group(2) is not None:
-            out.append(f"<strong>{_inline(m.group(2))}</strong>")
-        else:
-            out.append(f'<a href="{html.escape(m.group(4), quote=True)}">{_inline(m.group(3))}</a>')
-        pos = m.end()
-    out.append(html.escape(text[pos:], quote=False))
-    return "".join(out)
-
-
 def _plain(text: str) -> str:
     return re.sub(r"[`*]", "", re.sub(r"\[([^\]]+)\]\([^)]*\)", r"\1", text))
 
@@ -971,7 +929,7 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
 
 def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> None:
     doc.h(2, "Runs")
-    rows, classes = [], []
+    rows = []
     for r in records:
         m = r.metrics or {}
         link = _rel(r.folder, out_dir)
@@ -983,10 +941,9 @@ def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> Non
                      _g(m.get("formation_error_rms")), _g(m.get("max_abs_torque")), _g(m.get("max_abs_wheel_speed")),
                      _g(m.get("min_obstacle_clearance"), 3), str(m.get("solver_failures", "n/a")),
                      _g((m.get("controller_step_ms") or {}).get("median"), 3), files or "-"])
-        classes.append("" if r.usable else "failed")
     doc.table(["run", "what", "status", "wall [s]", "simulated [s]", "goal reached", "formation RMS [m]",
                "max |torque| [N.m]", "max |wheel speed| [rad/s]", "min clearance [m]", "solver failures",
-               "controller step median [ms]", "files"], rows, classes)
+               "controller step median [ms]", "files"], rows)
     failed = [r for r in records if not r.usable]
     if failed:
         doc.p("**Failed runs** (the others went on):")
@@ -1085,8 +1042,7 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
 
 
 def _claims_rows(claims: Sequence[Claim]):
-    rows = [[c.id, c.claim, f"**{c.verdict}**", c.evidence, c.paper] for c in claims]
-    return rows, [c.verdict.replace(" ", "-") for c in claims]
+    return [[c.id, c.claim, f"**{c.verdict}**", c.evidence, c.paper] for c in claims]
 
 
 def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: float | None = None,
@@ -1133,8 +1089,7 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
     doc.h(2, "Claims of the paper")
     doc.p("Each verdict is computed from the metrics of the runs (`claims_from_runs` in `orchestrator/report.py`); "
           "a claim that does not reproduce is a finding, not an error.")
-    rows, classes = _claims_rows(claims)
-    doc.table(["claim", "what is tested", "verdict", "numbers", "paper"], rows, classes)
+    doc.table(["claim", "what is tested", "verdict", "numbers", "paper"], _claims_rows(claims))
 
     doc.h(2, "Table 5 analogue: control effort and tracking error")
     doc.p("U1, U2: control effort of the right and left wheel, integral of tau^2 dt (`robots.<name>.control_effort`); "
