@@ -50,14 +50,11 @@ def test_goal_is_the_global_minimum_with_rho_g_factor():
 
 
 @pytest.mark.parametrize("q,phi", [((4.8, 0.0), 1.5), ((4.3, 2.5), 2.0), ((1.0, -2.5), 0.2)])
-def test_formation_force_and_torque_match_finite_differences(q, phi):
+def test_formation_force_matches_finite_differences(q, phi):
     fld = planner.build_field(PlannerConfig(), CENTERS, RADII, P)
     q = np.array(q)
     grad = fd_grad(lambda z: apf.formation_potential(z, phi, OFFSETS, fld), q)
     np.testing.assert_allclose(apf.formation_force(q, phi, OFFSETS, fld), -grad, rtol=1e-6, atol=1e-8)
-    eps = 1e-6
-    dphi = (apf.formation_potential(q, phi + eps, OFFSETS, fld) - apf.formation_potential(q, phi - eps, OFFSETS, fld)) / (2 * eps)
-    assert apf.formation_torque(q, phi, OFFSETS, fld) == pytest.approx(-dphi, rel=1e-6, abs=1e-8)
 
 
 def descend(f, start=(-0.2, -1.5), ds=0.01, n=4000):

@@ -192,20 +192,3 @@ def vortex_gain(attraction: np.ndarray, repulsion: np.ndarray, vortex: float) ->
         return 0.0
     return vortex * max(0.0, -float(attraction @ repulsion) / (na * nr))
 
-
-def formation_torque(q, phi: float, offsets, f: Field) -> float:
-    """``-dU/dphi`` of :func:`formation_potential`: the moment about the virtual
-    centre of the repulsive forces on the slots [potential units per rad].
-    Positive means the structure would turn counter-clockwise to lower its
-    potential."""
-    if len(f.centers) == 0:
-        return 0.0
-    q = np.asarray(q, float)
-    pts = slot_points(q, phi, offsets)
-    # only rho_ob depends on phi (rho_g is the centre's goal distance)
-    _, rho_g = goal_distance(q, f)
-    diff, dist, rho_c, w = _weights(pts, f)
-    drho = diff / np.maximum(dist, 1e-300)[..., None]
-    force = (f.eta * w / rho_c**2 * rho_g**f.n)[..., None] * drho  # (K, N, 2)
-    arm = pts - q  # d p_i / d phi = rotate90(arm)
-    return float(np.sum(np.sum(force, axis=0) * rotate90(arm)))

@@ -95,10 +95,8 @@ def steer_path(force, start, goal, kappa_max: float,
                sp: SteeringParams = SteeringParams(), sense: int = 0) -> GeometricPath:
     """Integrate the steered unicycle from ``start = (x, y, phi)`` until it reaches ``goal``.
 
-    ``force(q, phi) -> (F, turn)`` gives the artificial force ``F`` (2,) whose
-    direction the heading follows (see :func:`wmr.apf.formation_force`) and an
-    extra curvature command ``turn`` [1/m] (the structure's rotation away from
-    obstacles, see :func:`wmr.apf.formation_torque`).
+    ``force(q, phi) -> F`` (2,) is the artificial force whose direction the
+    heading follows (see :func:`wmr.apf.formation_force`).
 
     Raises
     ------
@@ -111,8 +109,8 @@ def steer_path(force, start, goal, kappa_max: float,
 
     def deriv(z):
         x, y, phi, k0, k1, k2 = z
-        f, turn = force(np.array([x, y]), phi)
-        kcmd = float(np.clip(kh * _wrap(math.atan2(f[1], f[0]) - phi) + turn, -kappa_max, kappa_max))
+        f = force(np.array([x, y]), phi)
+        kcmd = float(np.clip(kh * _wrap(math.atan2(f[1], f[0]) - phi), -kappa_max, kappa_max))
         return np.array([math.cos(phi), math.sin(phi), k0, (k1 - k0) / lam, (k2 - k1) / lam,
                          (kcmd - k2) / lam])
 

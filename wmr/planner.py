@@ -113,7 +113,7 @@ def _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering):
         fld = build_field(cfg, centers, radii, p, extra)
 
         def force(q, phi):
-            return apf.formation_force(q, phi, offsets, fld, cfg.vortex, sense), 0.0
+            return apf.formation_force(q, phi, offsets, fld, cfg.vortex, sense)
 
         geo = path.steer_path(force, cfg.start, cfg.goal, kappa_max, steering, sense)
         law = _timing(geo, offsets, p, cfg)

@@ -233,13 +233,6 @@ def _step_scalar(x, tr, tl, h, n, p):
     return X, Y, phi, wr, wl
 
 
-def point_a(x: np.ndarray, p: RobotParams) -> np.ndarray:
-    """Position of the axle midpoint A, shape (..., 2) [m]."""
-    x = np.asarray(x, dtype=float)
-    d = p.com_offset
-    return np.stack([x[..., 0] - d * np.cos(x[..., 2]), x[..., 1] - d * np.sin(x[..., 2])], axis=-1)
-
-
 def kinetic_energy(x: np.ndarray, p: RobotParams) -> np.ndarray:
     """Kinetic energy 1/2 m |v_C|^2 + 1/2 I omega^2 [J] (eq. 19)."""
     xd = dynamics(x, np.zeros(np.shape(x)[:-1] + (NU,)), p)

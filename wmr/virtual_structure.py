@@ -85,10 +85,3 @@ def robot_reference(traj: CentreTrajectory, offset, p: RobotParams, t) -> np.nda
     d = p.com_offset
     return np.stack([sg["ax"] + d * np.cos(th), sg["ay"] + d * np.sin(th), th, wr, wl, tr, tl], axis=-1)
 
-
-def reference_derivative(traj: CentreTrajectory, offset, p: RobotParams, t) -> np.ndarray:
-    """Time derivative of the reference state (..., 5) implied by eq. 34 at the
-    reference torques: equals d/dt of the first five columns of
-    :func:`robot_reference` (the reference is dynamically consistent)."""
-    ref = robot_reference(traj, offset, p, t)
-    return robot.dynamics(ref[..., :5], ref[..., 5:], p)
