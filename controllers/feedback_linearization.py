@@ -32,6 +32,7 @@ from wmr import robot
 from wmr.formation import tracking_error
 from wmr.params import RobotParams
 
+from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
@@ -94,6 +95,16 @@ class FeedbackLinearization:
         self.delay = int(delay_steps)
         self.horizon = int(horizon)
         self.u_prev = np.zeros(2)
+
+    # -- hidden state (FMU get/set state) ----------------------------------------
+    def get_state(self) -> dict:
+        """Everything that affects the next output: the torque being applied."""
+        return {"kind": "FeedbackLinearization", "u_prev": st.dump(self.u_prev)}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` result (not mutated, not kept)."""
+        st.fields(state, "FeedbackLinearization", ["u_prev"])
+        self.u_prev = st.load(state["u_prev"], (2,), "u_prev")
 
     # -- the control law -------------------------------------------------------
     def law(self, x: np.ndarray, ref: np.ndarray, coupling: np.ndarray) -> np.ndarray:

@@ -68,11 +68,19 @@ applied and the optimisation starts there, on reference rows shifted by one
 
 OSQP: the sparse problem (P dense upper triangle, A with the structural
 pattern of the parameterisation) is set up once; every sample only updates
-``q, l, u, Px, Ax`` and warm-starts from the shifted previous primal and dual
-solution (:class:`FixedPatternQP`).  eps 1e-5, polishing off, at most 10000
+``q, l, u, Px, Ax`` (all of them, through :mod:`controllers.qp`, which keeps the
+solver's state a function of the current data, its rho and the warm start) and
+warm-starts from the shifted previous primal and dual solution
+(:class:`FixedPatternQP`).  eps 1e-5, polishing off, at most 10000
 iterations.  Any status other than solved / solved-inaccurate (or an
 exception) gives ``status = FALLBACK``: the previous plan's next input,
 saturated, and the previous plan shifted; the run goes on.
+
+Hidden state (:meth:`IncrementalMPC.get_state`, for FMU get/set state): the
+torque being applied, the last one-step model prediction (the disturbance-offset
+estimate of the delay compensation) or, without delay, the last measured error
+and reference torque, the last plan and planned torques, the fallback counter,
+the last :class:`Prediction`, and the QP's warm start and rho.
 
 Outputs: the plan is the linear prediction ``Y`` of the optimum (row 0 the
 error at the first optimised sample, rows beyond Np repeat row Np);
@@ -101,6 +109,8 @@ from wmr import robot
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
+from . import qp as qp_solver
+from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
 
 NX = robot.NX  #: error states
@@ -404,8 +414,10 @@ class FixedPatternQP:
     """``min 1/2 x'Px + q'x  s.t.  l <= A x <= u`` with a fixed sparsity pattern.
 
     The OSQP problem is set up once (on the first :meth:`solve`) with the full
-    patterns given here, explicit zeros included; later calls only
-    ``update(q, l, u, Px, Ax)`` and warm-start.
+    patterns given here, explicit zeros included; later calls replace all the
+    data (:func:`controllers.qp.update`) and warm-start.  Its state between
+    solves is the warm start (:attr:`x`, :attr:`y`) and OSQP's rho
+    (:meth:`get_state`).
 
     Parameters
     ----------
@@ -423,10 +435,12 @@ class FixedPatternQP:
         self.solver: osqp.OSQP | None = None
         self.x: np.ndarray | None = None
         self.y: np.ndarray | None = None
+        self._rho: float | None = None  #: rho for the next setup (a restored state)
 
     def solve(self, p_dense: np.ndarray, q: np.ndarray, a_dense: np.ndarray, l: np.ndarray,
               u: np.ndarray, x0: np.ndarray | None = None, y0: np.ndarray | None = None):
-        """Solve with ``P``, ``A`` given dense (values outside the pattern are ignored).
+        """Solve with ``P``, ``A`` given dense (values outside the pattern are ignored),
+        warm-started from ``x0``, ``y0`` (None: zeros).
 
         Returns the OSQP result (``x``, ``y``, ``info.status_val``, ``info.iter``).
         """
@@ -438,13 +452,12 @@ class FixedPatternQP:
         if self.solver is None:
             pm = sp.csc_matrix((px, self._p_rows, self._p_ptr), shape=(self.n, self.n))
             am = sp.csc_matrix((ax, self._a_rows, self._a_ptr), shape=(self.m, self.n))
-            self.solver = osqp.OSQP()
-            self.solver.setup(pm, q, am, l, u, **self.settings)
+            self.solver = qp_solver.setup(pm, q, am, l, u, self.settings, self._rho)
+            self._rho = None
         else:
-            self.solver.update(q=q, l=l, u=u, Px=px, Ax=ax)
-        if x0 is not None or y0 is not None:
-            self.solver.warm_start(x=None if x0 is None else np.ascontiguousarray(x0, float),
-                                   y=None if y0 is None else np.ascontiguousarray(y0, float))
+            qp_solver.update(self.solver, q, l, u, px, ax)
+        self.solver.warm_start(x=np.zeros(self.n) if x0 is None else np.ascontiguousarray(x0, float),
+                               y=np.zeros(self.m) if y0 is None else np.ascontiguousarray(y0, float))
         res = self.solver.solve(raise_error=False)
         # keep the last finite iterate as the next warm start, even an unconverged one
         # (max_iter): ADMM restarted near a degenerate vertex converges in few iterations
@@ -459,6 +472,24 @@ class FixedPatternQP:
         self.x = self.y = None
         if self.solver is not None:
             self.solver.warm_start(x=np.zeros(self.n), y=np.zeros(self.m))
+
+    def get_state(self) -> dict:
+        """Warm start and rho: with them a new solver continues bit for bit (:mod:`controllers.qp`)."""
+        rho = qp_solver.current_rho(self.solver) if self.solver is not None else self._rho
+        return {"kind": "FixedPatternQP", "x": st.dump(self.x), "y": st.dump(self.y),
+                "rho": None if rho is None else float(rho)}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` result; the solver is set up afresh at the next solve."""
+        st.fields(state, "FixedPatternQP", ["x", "y", "rho"])
+        x = st.load(state["x"], (self.n,), "x")
+        y = st.load(state["y"], (self.m,), "y")
+        rho = state["rho"]
+        if rho is not None and not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
+            raise ValueError(f"rho must be a finite number > 0 or None, got {rho!r}")
+        self.x, self.y = x, y
+        self._rho = None if rho is None else float(rho)
+        self.solver = None
 
 
 def _csc_pattern(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -502,6 +533,23 @@ class Prediction:
     du: np.ndarray | None = None  #: S theta (2 Np)
     status: int = 0  #: OSQP status value
     iterations: int = 0  #: OSQP iterations
+
+    _ARRAYS = ("xi0", "a", "b", "f", "phi", "s", "nb", "u_tilde_prev", "ref", "theta", "du")
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable copy."""
+        out = {name: st.dump(getattr(self, name)) for name in self._ARRAYS}
+        out.update(status=int(self.status), iterations=int(self.iterations))
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Prediction":
+        """Inverse of :meth:`to_dict` (new arrays)."""
+        missing = [n for n in cls._ARRAYS + ("status", "iterations") if n not in d]
+        if missing:
+            raise ValueError(f"Prediction state lacks {missing}")
+        return cls(**{n: st.load(d[n], name=n) for n in cls._ARRAYS},
+                   status=int(d["status"]), iterations=int(d["iterations"]))
 
 
 class IncrementalMPC:
@@ -567,6 +615,41 @@ class IncrementalMPC:
         self._plan: np.ndarray | None = None  #: last published plan
         self._fallback_shift = 0
         self.last = Prediction()
+
+    # -- hidden state (FMU get/set state) ----------------------------------------
+    def get_state(self) -> dict:
+        """Everything that affects the next outputs (module docstring), JSON-serialisable."""
+        return {
+            "kind": type(self).__name__,
+            "u_prev": st.dump(self.u_prev),
+            "x_model": st.dump(self._x_model),
+            "e_last": st.dump(self._e_last),
+            "uref_last": st.dump(self._uref_last),
+            "u_plan": st.dump(self._u_plan),
+            "plan": st.dump(self._plan),
+            "fallback_shift": int(self._fallback_shift),
+            "last": self.last.to_dict(),
+            "qp": self.qp.get_state(),
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` result of a controller with the same parameters
+        (the dict is neither mutated nor kept)."""
+        st.fields(state, type(self).__name__, ["u_prev", "x_model", "e_last", "uref_last", "u_plan",
+                                               "plan", "fallback_shift", "last", "qp"])
+        values = dict(
+            u_prev=st.load(state["u_prev"], (NU,), "u_prev"),
+            _x_model=st.load(state["x_model"], (NX,), "x_model"),
+            _e_last=st.load(state["e_last"], (NX,), "e_last"),
+            _uref_last=st.load(state["uref_last"], (NU,), "uref_last"),
+            _u_plan=st.load(state["u_plan"], (self.np_, NU), "u_plan"),
+            _plan=st.load(state["plan"], (PREVIEW, NX), "plan"),
+            _fallback_shift=int(state["fallback_shift"]),
+            last=Prediction.from_dict(state["last"]),
+        )
+        self.qp.set_state(state["qp"])  # validates before it changes anything
+        for name, value in values.items():
+            setattr(self, name, value)
 
     # -- to be specialised ------------------------------------------------------
     def parameterisation(self) -> np.ndarray:

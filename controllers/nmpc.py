@@ -39,10 +39,18 @@ convex and makes SQP converge linearly to the same KKT point).  Full steps.
   solutions once the active set is identified).
 
 The QP is built once with its full sparsity pattern (``P`` and ``A`` in CSC,
-explicit zeros kept); each iteration only updates ``q``, ``l``, ``u``, the
-entries of ``A`` that hold the Jacobians (``Ax``) and, when the terminal weight
-changed, the 15 entries of its block in ``P`` (``Px``).  OSQP is warm-started
-with ``dz = 0`` and the previous duals shifted by one sample.
+explicit zeros kept); each iteration replaces ``q``, ``l``, ``u`` and the data of
+``A`` (the Jacobians) and ``P`` (the terminal block), all entries, through
+:mod:`controllers.qp` (the solver's state is then a function of the current
+data, its rho and the warm start).  OSQP is warm-started with
+``dz = 0`` and the previous duals shifted by one sample (zeros after a cold
+start or a fallback).
+
+Hidden state (:meth:`NonlinearMPC.get_state`, for FMU get/set state): the
+torque being applied, the shifted previous solution (states, torques, duals),
+the DARE cache (terminal weight, its linearisation point and rotation, the
+last linearisation), the number of neighbours the QP was built for and OSQP's
+rho.
 
 Terminal cost (``terminal_cost``): ``P_f`` solves the discrete algebraic Riccati
 equation (python-control ``control.dare``) of the RK4 map linearised at the
@@ -138,6 +146,8 @@ from wmr.config import ControllerConfig
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
+from . import qp as qp_solver
+from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
 
@@ -384,6 +394,7 @@ class NonlinearMPC:
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         self.solver: osqp.OSQP | None = None
         self._n_nb = -1  # neighbours the Hessian was built for
+        self._rho: float | None = None  # rho for the next QP setup (a restored state)
         self.reset()
 
     # -- state -------------------------------------------------------------------------
@@ -401,6 +412,63 @@ class NonlinearMPC:
         self.dare_count = 0  #: number of DARE solutions computed
         self._fresh_shift = False
         self._backup = None
+
+    def get_state(self) -> dict:
+        """Everything that affects the next outputs (module docstring), JSON-serialisable."""
+        lin = self.terminal_linearisation
+        rho = qp_solver.current_rho(self.solver) if self.solver is not None else self._rho
+        return {
+            "kind": "NonlinearMPC",
+            "u_prev": st.dump(self.u_prev),
+            "xbar": st.dump(self.xbar),
+            "ubar": st.dump(self.ubar),
+            "dual": st.dump(self.dual),
+            "fresh_shift": bool(self._fresh_shift),
+            "backup": None if self._backup is None else [st.dump(a) for a in self._backup],
+            "terminal_weight": st.dump(self.terminal_weight),
+            "terminal_linearisation": None if lin is None else [st.dump(a) for a in lin],
+            "term_key": st.dump(self._term_key),
+            "term_base": st.dump(self._term_base),
+            "term_turn": float(self._term_turn),
+            "dare_count": int(self.dare_count),
+            "n_nb": int(self._n_nb),
+            "rho": None if rho is None else float(rho),
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` result of a controller with the same parameters (the
+        dict is neither mutated nor kept); OSQP is set up afresh, with the saved rho, at the
+        next step."""
+        keys = ["u_prev", "xbar", "ubar", "dual", "fresh_shift", "backup", "terminal_weight",
+                "terminal_linearisation", "term_key", "term_base", "term_turn", "dare_count",
+                "n_nb", "rho"]
+        st.fields(state, "NonlinearMPC", keys)
+        n, m = self.horizon, self.layout.m
+        lin, backup = state["terminal_linearisation"], state["backup"]
+        rho = state["rho"]
+        if rho is not None and not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
+            raise ValueError(f"rho must be a finite number > 0 or None, got {rho!r}")
+        values = dict(
+            u_prev=st.load(state["u_prev"], (NU,), "u_prev"),
+            xbar=st.load(state["xbar"], (n, NX), "xbar"),
+            ubar=st.load(state["ubar"], (n, NU), "ubar"),
+            dual=st.load(state["dual"], (m,), "dual"),
+            _fresh_shift=bool(state["fresh_shift"]),
+            _backup=None if backup is None else (st.load(backup[0], (n, NX), "backup"),
+                                                 st.load(backup[1], (n, NU), "backup")),
+            terminal_weight=st.load(state["terminal_weight"], (NX, NX), "terminal_weight"),
+            terminal_linearisation=None if lin is None else (st.load(lin[0], (NX, NX), "terminal A"),
+                                                             st.load(lin[1], (NX, NU), "terminal B")),
+            _term_key=st.load(state["term_key"], (5,), "term_key"),
+            _term_base=st.load(state["term_base"], (NX, NX), "term_base"),
+            _term_turn=float(state["term_turn"]),
+            dare_count=int(state["dare_count"]),
+            _n_nb=int(state["n_nb"]),
+            _rho=None if rho is None else float(rho),
+        )
+        for name, value in values.items():
+            setattr(self, name, value)
+        self.solver = None
 
     # -- problem data --------------------------------------------------------------------
     def neighbour_errors(self, inp: ControllerInputs) -> np.ndarray:
@@ -464,23 +532,29 @@ class NonlinearMPC:
         self.terminal_linearisation = (a, b)
         return pf, True
 
-    def _ensure_qp(self, n_nb: int, pf: np.ndarray | None) -> None:
-        """Set up OSQP once (or again if the number of neighbours changed)."""
+    def _ensure_qp(self, n_nb: int) -> None:
+        """Set up OSQP once, again if the number of neighbours changed (the duals are then
+        dropped), or after :meth:`set_state` (with the saved rho)."""
         if self.solver is not None and n_nb == self._n_nb:
             return
         lay = self.layout
+        if n_nb != self._n_nb:
+            self.dual = None
         self._n_nb = n_nb
         self._w_stage = self.qd + n_nb * self.pd
         self._w_form = n_nb * np.diag(self.pd)
-        w_term = (pf if pf is not None else np.diag(self.qd)) + self._w_form
-        pmat = spa.csc_matrix((lay.hessian_values(self._w_stage, w_term, self.rd), lay.p_indices,
-                               lay.p_indptr), shape=(lay.nz, lay.nz))
-        amat = spa.csc_matrix((lay.a_const.copy(), lay.a_indices, lay.a_indptr), shape=(lay.m, lay.nz))
         self._a_data = lay.a_const.copy()
-        self.solver = osqp.OSQP()
-        self.solver.setup(P=pmat, q=np.zeros(lay.nz), A=amat, l=np.full(lay.m, -np.inf),
-                          u=np.full(lay.m, np.inf), **self.settings)
-        self.dual = None
+        pmat = spa.csc_matrix((self._hessian_data(self.terminal_weight), lay.p_indices, lay.p_indptr),
+                              shape=(lay.nz, lay.nz))
+        amat = spa.csc_matrix((self._a_data.copy(), lay.a_indices, lay.a_indptr), shape=(lay.m, lay.nz))
+        self.solver = qp_solver.setup(pmat, None, amat, np.full(lay.m, -np.inf), np.full(lay.m, np.inf),
+                                      self.settings, self._rho)
+        self._rho = None
+
+    def _hessian_data(self, pf: np.ndarray | None) -> np.ndarray:
+        """CSC data of the QP's P for the terminal weight ``pf`` (None: Q)."""
+        w_term = (pf if pf is not None and self.tuning.terminal_cost else np.diag(self.qd)) + self._w_form
+        return self.layout.hessian_values(self._w_stage, w_term, self.rd)
 
     # -- cost ------------------------------------------------------------------------------
     def errors(self, xbar: np.ndarray, xr: np.ndarray) -> np.ndarray:
@@ -537,12 +611,9 @@ class NonlinearMPC:
         ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
         n_nb = len(ej)
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
-        rebuilt = self.solver is None or n_nb != self._n_nb
-        self._ensure_qp(n_nb, pf)
-        px = {}  # a changed terminal weight goes with the first Ax update (one refactorisation)
-        if pf_new and not rebuilt:
-            w = pf + self._w_form
-            px = {"Px": 2.0 * w[lay.term_iu][lay.p_term_order], "Px_idx": lay.p_term_idx}
+        self._ensure_qp(n_nb)
+        p_data = self._hessian_data(pf)
+        a_data = self._a_data
         self._guess(x0)
         xbar, ubar = self.xbar, self.ubar
         self._backup = (xbar.copy(), ubar.copy())
@@ -552,7 +623,7 @@ class NonlinearMPC:
         qx = 2.0 * self.qd
         qf = 2.0 * self.pd
         r2 = 2.0 * self.rd
-        y = self.dual[self._dual_shift] if self.dual is not None else None
+        y = self.dual[self._dual_shift] if self.dual is not None else np.zeros(lay.m)
         e_star = self.terminal_target(ej)
         total_iter, it, step = 0, 0, math.inf
         status = None
@@ -585,8 +656,8 @@ class NonlinearMPC:
                 parts_u.append(lim_w - wf)
             lo, hi = np.concatenate(parts_l), np.concatenate(parts_u)
             avals = -np.concatenate([s[1:, :, 0:3].ravel(), s[:, :, 3:5].ravel()])
-            self.solver.update(q=q, l=lo, u=hi, Ax=avals[lay.a_var_order], Ax_idx=lay.a_var_idx, **px)
-            px = {}
+            a_data[lay.a_var_idx] = avals[lay.a_var_order]
+            qp_solver.update(self.solver, q, lo, hi, p_data, a_data)
             self.solver.warm_start(x=np.zeros(lay.nz), y=y)
             res = self.solver.solve(raise_error=False)
             status = res.info.status_val

@@ -10,26 +10,93 @@ pythonfmu 0.7.0 lacks or gets wrong for this project:
   issue 33), taken from :data:`UNITS`;
 - ``<ModelStructure><InitialUnknowns>`` (pythonfmu issue 193), so that
   ``fmpy validate`` reports no problems;
-- ``do_step`` never raises: a failing step is logged with its traceback and
-  returns fmi2Discard (an escaping exception is fmi2Fatal in pythonfmu and
-  drops the instance);
+- no FMI call ever raises (see "Errors" below): a failure is logged with its
+  reason (and traceback) and reported by the status pythonfmu lets us return;
+- FMU state (``fmi2Get/Set/Serialize/DeSerializeFMUstate``, built with
+  ``canGetAndSetFMUstate`` and ``canSerializeFMUstate``): the Real buffer, the
+  other variables, the life-cycle mode and the subclass's hidden state
+  (:meth:`FormationSlave.get_hidden_state`), as a JSON-serialisable dict;
 - the FMU's source hash, read from ``resources/source_hash.txt`` (written by
   :mod:`fmus.build`), becomes the modelDescription ``version``.
 
 A subclass registers its variables in ``__init__`` with :meth:`add_real`,
 :meth:`add_real_array`, :meth:`add_integer`, :meth:`add_boolean` and
 :meth:`add_string`, builds its derived objects in :meth:`setup` (called when
-initialisation mode is left, after the master has set the parameters) and
-advances in :meth:`step`.
+initialisation mode is left, after the master has set the parameters),
+advances in :meth:`step`, and saves and restores whatever else decides its next
+outputs in :meth:`get_hidden_state` / :meth:`set_hidden_state`.
+
+Errors: what pythonfmu 0.7.0 permits
+------------------------------------
+pythonfmu's C layer calls one Python method per FMI function and derives the
+status from it alone:
+
+- a Python exception escaping *any* method (``set_real``, ``get_real``,
+  ``exit_initialization_mode``, ``do_step``, ``_get_fmu_state``, ...) becomes
+  ``fmi2Fatal``; the logged text is only "Fatal py exception encountered:
+  [<call>] PyObject_CallMethod / unknown error" (the exception's message is
+  lost, messages the method logged before raising are delivered), and
+  pythonfmu releases a reference to the Python instance each time: later calls,
+  ``fmi2Terminate`` and ``fmi2FreeInstance`` are undefined (they may work, or
+  crash the process; measured both);
+- otherwise every call returns ``fmi2OK``, except ``fmi2DoStep``, which returns
+  ``fmi2Discard`` when ``do_step`` returns False; return values of the setters,
+  of ``exit_initialization_mode`` etc. are ignored.  There is no way to return
+  ``fmi2Error`` or ``fmi2Warning``;
+- messages reach the host only with ``loggingOn`` (fmpy:
+  ``instantiate(loggingOn=True)``), with the status given to :meth:`log`.
+
+So nothing here raises, and every refusal is an ``fmi2Error``-level log
+message now plus ``fmi2Discard`` from the next ``fmi2DoStep`` (which does not
+advance the instance):
+
+=======================================  ======================================================
+call                                     behaviour (FMI 2.0 asks for fmi2Error unless noted)
+=======================================  ======================================================
+setReal/Integer/Boolean/String with a    fmi2OK, logged, *nothing* of the call is stored; the
+non-finite Real, an unknown or           next fmi2DoStep returns fmi2Discard with the reason
+wrong-type value reference, or a         (refusals before initialisation ends make
+variable not settable in this mode       exitInitializationMode fail, see below)
+(an output, a calculated parameter, a
+fixed parameter after initialisation,
+anything after fmi2Terminate)
+getReal/... with an unknown or           fmi2OK, NaN (0, False, "") returned for those, logged;
+wrong-type value reference               the next fmi2DoStep returns fmi2Discard
+exitInitializationMode whose             fmi2OK, logged with the traceback; the instance stays
+:meth:`setup` fails (bad parameter)      unusable: every fmi2DoStep returns fmi2Discard with the
+                                         reason (until fmi2Reset or a valid fmi2SetFMUstate)
+fmi2DoStep before initialisation ends,   fmi2Discard, logged
+after fmi2Terminate, with a bad step
+size, whose step raises or gives
+non-finite outputs
+enterInitializationMode /                fmi2OK, logged; the next fmi2DoStep returns fmi2Discard
+exitInitializationMode out of order
+fmi2SetFMUstate with a malformed or      fmi2OK, logged, nothing restored; the next fmi2DoStep
+foreign state (other FMU, other          returns fmi2Discard
+sources), fmi2DeSerializeFMUstate of
+bytes that are not a state
+=======================================  ======================================================
+
+FMU state
+---------
+``_get_fmu_state`` returns a new dict (``format``, ``model``, ``source_hash``,
+``mode``, ``failure``, ``r``, ``iv`` and ``hidden``: :meth:`get_hidden_state`
+once set up) that shares nothing with the instance; ``_set_fmu_state`` checks
+it completely before changing anything, never mutates or keeps it, and
+restores by copying.  When the state's parameters differ from those the
+instance was set up with (e.g. a fresh instance), :meth:`setup` runs first on
+the restored parameters, then the saved buffer and hidden state are put back.
+pythonfmu serialises the dict with :mod:`json` (floats round-trip exactly).
 """
 from __future__ import annotations
 
+import json
 import math
 import traceback
 from abc import abstractmethod
 from functools import partial
 from pathlib import Path
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 from xml.etree.ElementTree import Element, SubElement
 
 import numpy as np
@@ -44,6 +111,14 @@ SOURCE_HASH_FILE = "source_hash.txt"
 
 #: number of distinct value-reference lists whose buffer indices are cached
 INDEX_CACHE_SIZE = 256
+
+#: life-cycle modes, in order (FMI 2.0 co-simulation states "instantiated", "initialization
+#: mode", "slave initialized" = step, "terminated")
+INSTANTIATED, INITIALISATION, STEP, TERMINATED = MODES = (
+    "instantiated", "initialisation", "step", "terminated")
+
+#: ``format`` entry of every FMU state of this component set
+STATE_FORMAT = "formation-fmu-state/1"
 
 #: every unit a Real variable may carry, with its SI base-unit exponents
 UNITS: dict[str, dict[str, int]] = {
@@ -104,6 +179,35 @@ def _defaults(causality: Fmi2Causality, variability, initial, real: bool):
     return variability or time_varying, initial or Fmi2Initial.calculated
 
 
+def _settable_modes(causality: Fmi2Causality, variability: Fmi2Variability,
+                    initial: Fmi2Initial | None) -> dict[str, bool]:
+    """In which modes FMI 2.0 allows ``fmi2Set<Type>`` on a variable (co-simulation state
+    machine): before initialisation, inputs and variables with an exact or approximate
+    start; in initialisation mode, inputs and exact ones; when stepping, inputs and tunable
+    parameters; never after fmi2Terminate, never a constant."""
+    if variability == Fmi2Variability.constant:
+        return dict.fromkeys(MODES, False)
+    is_input = causality == Fmi2Causality.input
+    return {INSTANTIATED: is_input or initial in (Fmi2Initial.exact, Fmi2Initial.approx),
+            INITIALISATION: is_input or initial == Fmi2Initial.exact,
+            STEP: is_input or (causality == Fmi2Causality.parameter
+                               and variability == Fmi2Variability.tunable),
+            TERMINATED: False}
+
+
+class _RealRefs(NamedTuple):
+    """A checked list of Real value references: buffer indices, and whether all of them may
+    be set in each mode."""
+
+    index: np.ndarray
+    vr: np.ndarray
+    settable: dict[str, bool]
+
+
+class StateError(ValueError):
+    """An FMU state that cannot be restored into this instance."""
+
+
 #: robot parameters shared by the FMUs: (name, unit, description); defaults from RobotParams
 ROBOT_PARAMETERS = (
     ("mass", "kg", "Robot mass m"),
@@ -143,7 +247,17 @@ class FormationSlave(Fmi2Slave):
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
         self._registered: set[str] = set()
-        self._index_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self._index_cache: dict[tuple[int, ...], _RealRefs] = {}
+        self._index_to_vr: list[int] = []  # per buffer index
+        self._settable = {mode: np.zeros(0, dtype=bool) for mode in MODES}  # per value reference
+        self._param_index: list[int] = []  # buffer indices of the Real parameters
+        self._param_names: list[str] = []  # names of the other parameters
+        self._convert: dict[str, type] = {}  # iv name -> type
+        self._mode = INSTANTIATED
+        self._initialised = False  # setup() succeeded and its objects are current
+        self._failure: str | None = None  # why the instance cannot step (sticky)
+        self._pending: list[str] = []  # refused calls, reported by the next doStep
+        self._setup_fingerprint: tuple | None = None  # parameters of the last successful setup()
         self.source_hash = read_source_hash(self.resources)
         if self.source_hash is not None:
             self.version = self.source_hash
@@ -229,6 +343,7 @@ class FormationSlave(Fmi2Slave):
         self._register(var_type, name, _as_enum(Fmi2Causality, causality), description,
                        variability, initial, convert=convert)
         self.iv[name] = convert(start)
+        self._convert[name] = convert
 
     def _register(self, var_type, name, causality, description, variability, initial,
                   index: int = -1, convert=None) -> None:
@@ -250,33 +365,43 @@ class FormationSlave(Fmi2Slave):
                        initial=initial, getter=getter, setter=setter)
         self.register_variable(var, nested=False)
         self._vr_to_index = np.append(self._vr_to_index, index)
+        for mode, ok in _settable_modes(causality, variability, initial).items():
+            self._settable[mode] = np.append(self._settable[mode], ok)
+        if index >= 0:
+            self._index_to_vr.append(var.value_reference)
+        if causality == Fmi2Causality.parameter:
+            if index >= 0:
+                self._param_index.append(index)
+            else:
+                self._param_names.append(name)
 
     def _get_scalar(self, index: int) -> float:
         return float(self.r[index])
 
     def _set_scalar(self, index: int, value: float) -> None:
-        self._store(np.array([index]), np.array([value], dtype=float))
+        self.set_real([self._index_to_vr[index]], [value])
 
     def _set_other(self, name: str, convert, value) -> None:
+        # direct store: pythonfmu's per-variable setter; the checked FMI path is set_integer etc.
         self.iv[name] = convert(value)
 
-    # Vectorised Real access --------------------------------------------------
-    def _real_index(self, vrs: Sequence[int]) -> np.ndarray:
-        """Buffer indices of Real value references; TypeError for any other.
+    # Vectorised access ---------------------------------------------------------
+    def _real_refs(self, vrs: Sequence[int]) -> _RealRefs:
+        """Checked Real value references; KeyError or TypeError for any other.
 
-        Masters repeat the same few reference lists every step: the indices
-        of the last :data:`INDEX_CACHE_SIZE` distinct lists are cached.
+        Masters repeat the same few reference lists every step: the last
+        :data:`INDEX_CACHE_SIZE` distinct lists are cached.
         """
         key = tuple(vrs)
-        index = self._index_cache.get(key)
-        if index is None:
-            index = self._lookup_real_index(key)
+        refs = self._index_cache.get(key)
+        if refs is None:
+            refs = self._lookup_real_refs(key)
             if len(self._index_cache) >= INDEX_CACHE_SIZE:
                 self._index_cache.clear()
-            self._index_cache[key] = index
-        return index
+            self._index_cache[key] = refs
+        return refs
 
-    def _lookup_real_index(self, vrs: tuple[int, ...]) -> np.ndarray:
+    def _lookup_real_refs(self, vrs: tuple[int, ...]) -> _RealRefs:
         vr = np.asarray(vrs, dtype=np.int64)
         if vr.size and (vr.min() < 0 or vr.max() >= self._vr_to_index.size):
             raise KeyError(f"unknown valueReference in {vr.tolist()}")
@@ -284,29 +409,116 @@ class FormationSlave(Fmi2Slave):
         if (index < 0).any():
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
-        return index
+        return _RealRefs(index, vr, {m: bool(self._settable[m][vr].all()) for m in MODES})
+
+    def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
+        """Describe the references of ``vrs`` that are unknown or not of ``var_type``."""
+        unknown = [int(vr) for vr in vrs if int(vr) not in self.vars]
+        wrong = [f"{self.vars[int(vr)].name} (valueReference {int(vr)})" for vr in vrs
+                 if int(vr) in self.vars and not isinstance(self.vars[int(vr)], var_type)]
+        out = [f"unknown value reference(s) {unknown}"] if unknown else []
+        if wrong:
+            out.append(f"not {var_type.__name__} variable(s): {', '.join(wrong)}")
+        return out
 
     def get_real(self, vrs: Sequence[int]) -> list[float]:
-        """Values of the Real variables ``vrs`` (a list, as the C side requires)."""
-        return self.r[self._real_index(vrs)].tolist()
+        """Values of the Real variables ``vrs`` (a list, as the C side requires).
+
+        An unknown or non-Real reference gives NaN, logged (never raises).
+        """
+        try:
+            return self.r[self._real_refs(vrs).index].tolist()
+        except (KeyError, TypeError):
+            pass
+        out = [float(self.r[self._vr_to_index[int(vr)]])
+               if 0 <= int(vr) < self._vr_to_index.size and self._vr_to_index[int(vr)] >= 0
+               else math.nan for vr in vrs]
+        self._refuse("fmi2GetReal", self._bad_refs(vrs, Real), "NaN returned for them")
+        return out
 
     def set_real(self, vrs: Sequence[int], values: Sequence[float]) -> None:
-        """Set Real variables; refuses (logs, raises ValueError) non-finite values.
+        """Set Real variables, or refuse the whole call (log, store nothing, never raise).
 
-        Nothing is stored when any value is NaN or infinite.
+        Refused: a NaN or infinite value, an unknown or non-Real reference, a
+        variable that may not be set in the current mode (:func:`_settable_modes`).
         """
-        self._store(self._real_index(vrs), np.asarray(values, dtype=float))
-
-    def _store(self, index: np.ndarray, values: np.ndarray) -> None:
-        """Write ``values`` at buffer ``index`` unless any is non-finite (then log, raise)."""
+        try:
+            refs = self._real_refs(vrs)
+        except (KeyError, TypeError):
+            return self._refuse("fmi2SetReal", self._bad_refs(vrs, Real))
+        values = np.asarray(values, dtype=float)
+        if refs.settable[self._mode] and np.isfinite(values).all():
+            self.r[refs.index] = values
+            return None
+        reasons = []
         bad = ~np.isfinite(values)
         if bad.any():
-            refused = ", ".join(f"{self._names[i]}={float(v)!r}"
-                                for i, v in zip(index[bad], values[bad]))
-            msg = f"{self.instance_name}: refused non-finite value(s) {refused}"
-            self.log(msg, Fmi2Status.error)
-            raise ValueError(msg)
-        self.r[index] = values
+            reasons.append("refused non-finite value(s) " + ", ".join(
+                f"{self._names[i]}={float(v)!r}" for i, v in zip(refs.index[bad], values[bad])))
+        reasons += self._not_settable(refs.vr)
+        return self._refuse("fmi2SetReal", reasons)
+
+    def _not_settable(self, vrs) -> list[str]:
+        """Describe the variables of ``vrs`` that may not be set in the current mode."""
+        names = [self.vars[int(vr)] for vr in vrs if not self._settable[self._mode][int(vr)]]
+        if not names:
+            return []
+        listed = ", ".join(f"{v.name} ({v.causality.name}, {v.variability.name})" for v in names)
+        return [f"refused to set {listed}: not settable in {self._mode} mode (FMI 2.0: inputs; "
+                "exact-start variables before initialisation ends; tunable parameters)"]
+
+    def get_integer(self, vrs: Sequence[int]) -> list[int]:
+        return self._get_other("fmi2GetInteger", Integer, vrs, 0)
+
+    def get_boolean(self, vrs: Sequence[int]) -> list[bool]:
+        return self._get_other("fmi2GetBoolean", Boolean, vrs, False)
+
+    def get_string(self, vrs: Sequence[int]) -> list[str]:
+        return self._get_other("fmi2GetString", String, vrs, "")
+
+    def set_integer(self, vrs: Sequence[int], values: Sequence[int]) -> None:
+        self._set_others("fmi2SetInteger", Integer, vrs, values)
+
+    def set_boolean(self, vrs: Sequence[int], values: Sequence[bool]) -> None:
+        self._set_others("fmi2SetBoolean", Boolean, vrs, values)
+
+    def set_string(self, vrs: Sequence[int], values: Sequence[str]) -> None:
+        self._set_others("fmi2SetString", String, vrs, values)
+
+    def _get_other(self, function: str, var_type, vrs, default) -> list:
+        """Values of Integer/Boolean/String variables; ``default`` (logged) for bad references."""
+        out, ok = [], True
+        for vr in vrs:
+            var = self.vars.get(int(vr))
+            if isinstance(var, var_type):
+                out.append(self.iv[var.name])
+            else:
+                out.append(default)
+                ok = False
+        if not ok:
+            self._refuse(function, self._bad_refs(vrs, var_type), f"{default!r} returned for them")
+        return out
+
+    def _set_others(self, function: str, var_type, vrs, values) -> None:
+        """Set Integer/Boolean/String variables, or refuse the whole call (log, never raise)."""
+        bad = self._bad_refs(vrs, var_type)
+        if bad:
+            return self._refuse(function, bad)
+        refused = self._not_settable(vrs)
+        if refused:
+            return self._refuse(function, refused)
+        for vr, value in zip(vrs, values):
+            name = self.vars[int(vr)].name
+            self.iv[name] = self._convert[name](value)
+        return None
+
+    def _refuse(self, function: str, reasons: Sequence[str], done: str = "nothing stored") -> None:
+        """Log a refused call at error level; the next doStep reports it (fmi2Discard)."""
+        consequence = ("exitInitializationMode will fail" if self._mode in (INSTANTIATED, INITIALISATION)
+                       else "the next fmi2DoStep returns fmi2Discard")
+        msg = f"{function} in {self._mode} mode: {'; '.join(reasons)} ({done}; {consequence})"
+        self.log(f"{self.instance_name}: {msg}", Fmi2Status.error)
+        self._pending.append(msg)
 
     # Model description -------------------------------------------------------
     def to_xml(self, model_options: dict[str, str] | None = None) -> Element:
@@ -358,28 +570,96 @@ class FormationSlave(Fmi2Slave):
     def setup(self) -> None:
         """Build derived objects from the parameters; write the initial outputs.
 
-        Called once when initialisation mode is left.  The default does nothing.
+        Called when initialisation mode is left, and by :meth:`_set_fmu_state`
+        when a state's parameters differ from those of the last setup.  The
+        default does nothing.
         """
 
     @abstractmethod
     def step(self, t: float, h: float) -> None:
         """Advance from ``t`` [s] to ``t + h`` [s] and write the outputs."""
 
+    def get_hidden_state(self) -> dict:
+        """Everything besides the variables that decides the next outputs, as a new
+        JSON-serialisable dict (lists, floats, ints, bools, str, None).  Called only once
+        :meth:`setup` has succeeded.  The default: nothing."""
+        return {}
+
+    def set_hidden_state(self, state: dict) -> None:
+        """Restore a :meth:`get_hidden_state` result; called after :meth:`setup` with the
+        state's parameters (and with the variables already restored).  Must neither mutate
+        nor keep ``state``; may raise for a malformed one."""
+
+    # Life cycle ----------------------------------------------------------------
+    def enter_initialization_mode(self, *args, **kwargs) -> None:
+        """Enter initialisation mode (only from the instantiated mode, else refused)."""
+        if self._mode != INSTANTIATED:
+            return self._refuse("fmi2EnterInitializationMode", ["allowed only once, after "
+                                                                "fmi2Instantiate or fmi2Reset"], "ignored")
+        self._mode = INITIALISATION
+        return None
+
     def exit_initialization_mode(self) -> None:
-        """Run :meth:`setup`; a failure is logged with its traceback and re-raised."""
+        """Run :meth:`setup` and enter step mode.  Never raises.
+
+        If a call was refused since instantiation, or :meth:`setup` fails (logged
+        with its traceback), the instance enters step mode unusable: every
+        ``fmi2DoStep`` returns fmi2Discard with the reason.  Out of order (after
+        initialisation): refused.
+        """
+        if self._mode not in (INSTANTIATED, INITIALISATION):
+            return self._refuse("fmi2ExitInitializationMode", ["not in initialisation mode"], "ignored")
+        self._mode = STEP
+        self._initialised = False
+        if self._pending:
+            refused = " | ".join(self._pending)
+            self._pending.clear()
+            return self._fail(f"initialisation refused because of earlier calls: {refused}")
         try:
-            self.setup()
+            self._run_setup()
         except Exception:
-            self.log(f"{self.instance_name}: setup failed:\n{traceback.format_exc()}",
-                     Fmi2Status.error)
-            raise
+            return self._fail(f"setup failed:\n{traceback.format_exc()}")
+        self._initialised = True
+        return None
+
+    def _run_setup(self) -> None:
+        self._setup_fingerprint = None
+        self.setup()
+        self._setup_fingerprint = self._parameter_fingerprint()
+
+    def _parameter_fingerprint(self) -> tuple:
+        return (self.r[self._param_index].tobytes(), tuple(self.iv[n] for n in self._param_names))
+
+    def _fail(self, reason: str) -> None:
+        """Make the instance unusable (sticky) and log why."""
+        self._failure = reason
+        self._initialised = False
+        self.log(f"{self.instance_name}: {reason}\n(every fmi2DoStep returns fmi2Discard until "
+                 "fmi2Reset or a valid fmi2SetFMUstate)", Fmi2Status.error)
+
+    def terminate(self) -> None:
+        if self._mode != STEP:
+            self._refuse("fmi2Terminate", ["called before initialisation ended"], "terminated anyway")
+        self._mode = TERMINATED
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         """Run :meth:`step`; log and return False (fmi2Discard) instead of failing.
 
-        Rejects a step size that is not finite and positive, an exception from
-        :meth:`step` (logged with its traceback) and non-finite Real outputs.
+        Discards (without stepping) a call outside step mode, on an unusable
+        instance, after a refused call since the last step, or with a step size
+        that is not finite and positive; discards an exception from :meth:`step`
+        (logged with its traceback) and non-finite Real outputs.
         """
+        if self._mode != STEP:
+            when = "after fmi2Terminate" if self._mode == TERMINATED else "before initialisation ended"
+            return self._discard(f"fmi2DoStep called {when} ({self._mode} mode)")
+        if self._failure is not None:
+            return self._discard(f"fmi2DoStep on an unusable instance: {self._failure}")
+        if self._pending:
+            refused = " | ".join(self._pending)
+            self._pending.clear()
+            return self._discard(f"step at t={current_time!r} s not taken: refused call(s) since the "
+                                 f"last step: {refused}")
         if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
             return self._discard(f"invalid step t={current_time!r} s, h={step_size!r} s "
                                  "(need finite t and finite h > 0)")
@@ -397,6 +677,102 @@ class FormationSlave(Fmi2Slave):
     def _discard(self, msg: str) -> bool:
         self.log(f"{self.instance_name}: {msg}", Fmi2Status.error)
         return False
+
+    # FMU state -------------------------------------------------------------------
+    def _get_fmu_state(self) -> dict[str, Any]:
+        """A new JSON-serialisable dict with everything the instance's future depends on."""
+        try:
+            return {"format": STATE_FORMAT, "model": self.modelName, "source_hash": self.source_hash,
+                    "mode": self._mode, "failure": self._failure, "r": self.r.tolist(),
+                    "iv": dict(self.iv),
+                    "hidden": self.get_hidden_state() if self._initialised else None}
+        except Exception:
+            reason = f"could not save the state:\n{traceback.format_exc()}"
+            self._refuse("fmi2GetFMUstate", [reason], "an invalid state returned")
+            return {"format": STATE_FORMAT, "invalid": reason}
+
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        """Restore a state of :meth:`_get_fmu_state` (checked first; never raises, never
+        mutates or keeps ``state``)."""
+        try:
+            r, iv, mode, failure, hidden = self._parse_state(state)
+        except Exception as exc:  # noqa: BLE001 -- anything malformed: refuse, change nothing
+            return self._refuse("fmi2SetFMUstate", [f"refused the FMU state: {exc}"], "nothing restored")
+        try:
+            self.r[:] = r
+            self.iv.update(iv)
+            self._mode, self._failure, self._initialised = mode, failure, False
+            self._pending.clear()
+            if hidden is not None:
+                if self._setup_fingerprint != self._parameter_fingerprint():
+                    self._run_setup()  # derived objects for the restored parameters
+                    self.r[:] = r  # setup wrote initial outputs
+                self.set_hidden_state(hidden)
+                self._initialised = True
+        except Exception:
+            self._fail(f"fmi2SetFMUstate failed while restoring:\n{traceback.format_exc()}")
+        return None
+
+    def _parse_state(self, state) -> tuple:
+        """The parts of ``state``, converted and checked against this instance; StateError."""
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise StateError(f"not an FMU state of this component set (format {STATE_FORMAT!r})")
+        if "invalid" in state:
+            raise StateError(f"the state is invalid: {state['invalid']}")
+        missing = [k for k in ("model", "source_hash", "mode", "failure", "r", "iv", "hidden")
+                   if k not in state]
+        if missing:
+            raise StateError(f"the state lacks {missing}")
+        if state["model"] != self.modelName:
+            raise StateError(f"the state is one of {state['model']!r}, this FMU is {self.modelName!r}")
+        saved_hash = state["source_hash"]
+        if saved_hash is not None and self.source_hash is not None and saved_hash != self.source_hash:
+            raise StateError(f"the state comes from an FMU built from other sources "
+                             f"({saved_hash[:12]}..., this one {self.source_hash[:12]}...)")
+        mode, failure, hidden = state["mode"], state["failure"], state["hidden"]
+        if mode not in MODES:
+            raise StateError(f"unknown mode {mode!r}")
+        if failure is not None and not isinstance(failure, str):
+            raise StateError("failure must be a string or null")
+        values = state["r"]
+        if not isinstance(values, list) or len(values) != self.r.size or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            raise StateError(f"r must be a list of {self.r.size} numbers")
+        ivs = state["iv"]
+        if not isinstance(ivs, dict) or set(ivs) != set(self.iv):
+            raise StateError("iv must hold exactly this FMU's Integer, Boolean and String variables")
+        iv = {}
+        for name, value in ivs.items():
+            convert = self._convert[name]
+            if convert is int and not (isinstance(value, int) and not isinstance(value, bool)) \
+                    or convert is not int and not isinstance(value, convert):
+                raise StateError(f"iv[{name!r}] must be {convert.__name__}, got {value!r}")
+            iv[name] = convert(value)
+        ready = mode in (STEP, TERMINATED) and failure is None
+        if ready != isinstance(hidden, dict) or (hidden is not None and not isinstance(hidden, dict)):
+            raise StateError("hidden state present exactly when the instance was set up")
+        return np.array(values, dtype=float), iv, mode, failure, hidden
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
+        """JSON (floats round-trip exactly); never raises."""
+        try:
+            return json.dumps(state, separators=(",", ":")).encode("utf-8")
+        except Exception as exc:  # noqa: BLE001
+            return json.dumps({"format": STATE_FORMAT,
+                               "invalid": f"could not serialise the state: {exc!r}"}).encode("utf-8")
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
+        """The state of :meth:`_fmu_state_to_bytes`; an invalid-state marker (refused by
+        ``fmi2SetFMUstate``) for anything else.  Never raises."""
+        try:
+            state = json.loads(bytes(data).decode("utf-8"))
+        except Exception as exc:  # noqa: BLE001
+            return {"format": STATE_FORMAT, "invalid": f"not a serialised FMU state ({exc})"}
+        if not isinstance(state, dict):
+            return {"format": STATE_FORMAT, "invalid": "not a serialised FMU state (not an object)"}
+        return state
 
 
 def _is_initial_unknown(var: ScalarVariable) -> bool:

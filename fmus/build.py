@@ -36,6 +36,9 @@ FMUS_DIR = REPO_ROOT / "fmus"
 SCRIPT_GLOB = "*_fmu.py"
 #: base class every FMU class derives from, by name
 SLAVE_BASES = ("FormationSlave", "ControllerSlave")
+#: pythonfmu model options (``FMI2_MODEL_OPTIONS`` names) every FMU is built with:
+#: fmi2Get/SetFMUstate and fmi2(De)SerializeFMUstate (fmus.base.FormationSlave)
+MODEL_OPTIONS = {"canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
 
 
 def source_files(root: Path = REPO_ROOT) -> list[Path]:
@@ -179,7 +182,7 @@ def _build_one(script: Path, stage: Path, target: Path) -> None:
     had_module = script.stem in sys.modules
     project_files = [stage / p for p in PACKAGES] + [stage / SOURCE_HASH_FILE]
     try:
-        FmuBuilder.build_FMU(script, dest=partial, project_files=project_files)
+        FmuBuilder.build_FMU(script, dest=partial, project_files=project_files, **MODEL_OPTIONS)
         os.replace(partial, target)
     finally:
         sys.path[:] = saved_path

@@ -3,7 +3,9 @@
 Every controller FMU derives from :class:`ControllerSlave`, which registers the
 shared ports and parameters; a concrete FMU only adds its own tuning
 parameters and returns its algorithm from :meth:`ControllerSlave.make_controller`.
-The algorithm is any object with ``compute(ControllerInputs) -> ControllerOutputs``.
+The algorithm is any object with ``compute(ControllerInputs) -> ControllerOutputs``
+and, for FMU get/set state, ``get_state() -> dict`` / ``set_state(dict)`` covering
+all its hidden state (the adapter itself holds none beyond its variables).
 """
 from __future__ import annotations
 
@@ -107,6 +109,12 @@ class ControllerSlave(FormationSlave):
             raise ValueError(f"n_neighbours must be 0..{MAX_NEIGHBOURS}, got {self.n_nb}")
         delay = int(self.iv["delay_steps"])
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
+
+    def get_hidden_state(self) -> dict:
+        return {"controller": self.ctrl.get_state()}
+
+    def set_hidden_state(self, state: dict) -> None:
+        self.ctrl.set_state(state["controller"])
 
     def inputs(self, t: float) -> ControllerInputs:
         """Current input ports as a :class:`ControllerInputs`."""

@@ -5,6 +5,10 @@ at the end of initialisation, from the parameters; each communication point
 then outputs the virtual centre's pose and, for every robot, its reference
 (pose, wheel speeds, feedforward torques) now and ``PREVIEW - 1`` samples
 ahead, ``preview_step`` seconds apart.
+
+Hidden state (FMU get/set state): none.  The plan is a function of the
+parameters; a restored instance whose parameters differ from those it was set
+up with (e.g. a fresh one) recomputes it in ``setup`` (``plan_cached``).
 """
 from __future__ import annotations
 

@@ -5,8 +5,13 @@ communication step are the commanded plus the disturbance torques, held
 constant and not clipped (the controllers respect the limits).  The true state
 and a noisy measurement of it (seeded Gaussian noise, drawn once per
 communication point) are outputs.
+
+Hidden state (FMU get/set state): the true state vector and the noise
+generator's bit-generator state; the rest derives from the parameters.
 """
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 
@@ -92,6 +97,18 @@ class Robot(FormationSlave):
             raise ValueError("every disturbance window needs stop >= start")
         self._windows = (start, stop, np.stack([amp_r, amp_l], axis=1))
         self._write_outputs()
+
+    def get_hidden_state(self) -> dict:
+        """True state and the noise generator's state (a new dict)."""
+        return {"x": self.x.tolist(), "rng": self.rng.bit_generator.state}
+
+    def set_hidden_state(self, state: dict) -> None:
+        x = np.array(state["x"], dtype=float)
+        if x.shape != (robot.NX,):
+            raise ValueError(f"x: expected {robot.NX} values, got shape {x.shape}")
+        rng = np.random.default_rng()
+        rng.bit_generator.state = copy.deepcopy(state["rng"])  # checks it; keeps nothing of it
+        self.x, self.rng = x, rng
 
     def step(self, t: float, h: float) -> None:
         """Integrate eq. 34 over [t, t + h] with the input torques held."""

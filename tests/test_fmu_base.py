@@ -7,6 +7,7 @@ from pythonfmu.enums import Fmi2Status
 
 from fmus.base import SOURCE_HASH_FILE, UNITS, FormationSlave
 from fmus.robot_fmu import Robot
+from wmr.params import RobotParams
 
 
 class _Demo(FormationSlave):
@@ -128,34 +129,68 @@ def test_get_set_real_round_trip(robot):
     assert robot.get_real(vrs) == [1.0, 2.0, 3.0]
 
 
-def test_get_real_of_non_real_raises_type_error(robot):
-    with pytest.raises(TypeError, match="not of type Real"):
-        robot.get_real([_vr(robot, "noise_seed")])
-    with pytest.raises(TypeError):
-        robot.set_real([_vr(robot, "noise_seed")], [1.0])
-    with pytest.raises(KeyError):
-        robot.get_real([len(robot.vars)])
+def test_bad_value_references_are_logged_not_raised(robot):
+    """pythonfmu turns any exception into fmi2Fatal: bad references give NaN / are refused."""
+    seed, tau = _vr(robot, "noise_seed"), _vr(robot, "tauR")
+    values = robot.get_real([tau, seed, len(robot.vars)])
+    assert values[0] == 0.0 and math.isnan(values[1]) and math.isnan(values[2])
+    msg = robot.log_queue[-1].msg
+    assert robot.log_queue[-1].status == Fmi2Status.error
+    assert "fmi2GetReal" in msg and "noise_seed" in msg and str(len(robot.vars)) in msg
+    robot.set_real([tau, seed], [0.5, 1.0])
+    assert robot.get_real([tau]) == [0.0]  # nothing of the call stored
+    assert "not Real variable(s): noise_seed" in robot.log_queue[-1].msg
+    assert robot.get_integer([tau]) == [0] and "fmi2GetInteger" in robot.log_queue[-1].msg
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_set_real_rejects_non_finite(robot, bad):
     vrs = [_vr(robot, "tauR"), _vr(robot, "tauL")]
     robot.set_real(vrs, [0.1, 0.2])
-    with pytest.raises(ValueError, match="tauL"):
-        robot.set_real(vrs, [0.3, bad])
+    robot.set_real(vrs, [0.3, bad])  # never raises
     assert robot.get_real(vrs) == [0.1, 0.2]  # nothing stored
     assert robot.log_queue[-1].status == Fmi2Status.error
-    assert "tauL" in robot.log_queue[-1].msg
+    assert f"refused non-finite value(s) tauL={bad!r}" in robot.log_queue[-1].msg
+
+
+def test_refusals_make_the_next_step_discard(robot):
+    robot.exit_initialization_mode()
+    tau = _vr(robot, "tauR")
+    robot.set_real([tau], [math.nan])
+    robot.set_real([_vr(robot, "mass")], [2.0])  # a fixed parameter, after initialisation
+    robot.set_real([_vr(robot, "x")], [1.0])  # an output
+    assert robot.do_step(0.0, 0.05) is False
+    msg = robot.log_queue[-1].msg
+    assert "not taken" in msg and "tauR=nan" in msg and "mass (parameter, fixed)" in msg
+    assert "x (output, continuous)" in msg
+    assert robot.get_real([_vr(robot, "mass"), _vr(robot, "x")]) == [RobotParams().mass, 0.0]
+    assert robot.do_step(0.0, 0.05) is True  # reported once; the instance goes on
+
+
+def test_calls_out_of_order_are_refused(robot):
+    assert robot.do_step(0.0, 0.05) is False
+    assert "before initialisation ended (instantiated mode)" in robot.log_queue[-1].msg
+    robot.enter_initialization_mode()
+    assert robot.do_step(0.0, 0.05) is False
+    robot.exit_initialization_mode()
+    robot.exit_initialization_mode()  # twice: refused, reported by the next step
+    assert "fmi2ExitInitializationMode in step mode" in robot.log_queue[-1].msg
+    assert robot.do_step(0.0, 0.05) is False
+    assert robot.do_step(0.0, 0.05) is True
+    robot.terminate()
+    assert robot.do_step(0.05, 0.05) is False
+    assert "after fmi2Terminate" in robot.log_queue[-1].msg
 
 
 def test_other_types_live_in_iv():
     slave = _Demo(instance_name="d", resources=".")
     assert slave.iv == {"count": 0, "enabled": True, "label": "demo"}
-    slave.set_integer([_vr(slave, "count")], [4])
     slave.set_boolean([_vr(slave, "enabled")], [False])
     slave.set_string([_vr(slave, "label")], ["x"])
-    assert slave.get_integer([_vr(slave, "count")]) == [4]
-    assert slave.iv == {"count": 4, "enabled": False, "label": "x"}
+    slave.set_integer([_vr(slave, "count")], [4])  # a calculated output: refused, logged
+    assert "refused to set count (output, discrete)" in slave.log_queue[-1].msg
+    assert slave.get_integer([_vr(slave, "count")]) == [0]
+    assert slave.iv == {"count": 0, "enabled": False, "label": "x"}
 
 
 def test_registration_checks():
@@ -204,12 +239,23 @@ def test_do_step_discards_non_finite_outputs(monkeypatch):
     assert "y[1]" in slave.log_queue[-1].msg
 
 
-def test_setup_failure_is_logged_and_reraised(robot):
+def test_setup_failure_is_logged_and_every_step_discarded(robot):
     robot.set_real([_vr(robot, "mass")], [-1.0])
-    with pytest.raises(ValueError, match="mass"):
-        robot.exit_initialization_mode()
-    assert "setup failed" in robot.log_queue[-1].msg
-    assert "Traceback" in robot.log_queue[-1].msg
+    robot.exit_initialization_mode()  # never raises (pythonfmu would make it fmi2Fatal)
+    msg = robot.log_queue[-1].msg
+    assert "setup failed" in msg and "Traceback" in msg and "mass" in msg
+    for _ in range(2):
+        assert robot.do_step(0.0, 0.05) is False
+        assert "unusable instance: setup failed" in robot.log_queue[-1].msg
+
+
+def test_refusal_during_initialisation_fails_it(robot):
+    robot.enter_initialization_mode()
+    robot.set_real([_vr(robot, "position_std")], [math.inf])
+    robot.exit_initialization_mode()
+    assert "initialisation refused because of earlier calls" in robot.log_queue[-1].msg
+    assert robot.do_step(0.0, 0.05) is False
+    assert "position_std=inf" in robot.log_queue[-1].msg
 
 
 def test_version_is_the_source_hash_from_resources(tmp_path, robot):

@@ -108,8 +108,10 @@ def test_noise_is_seeded_and_drawn_once_per_point():
 
 
 def test_negative_noise_std_fails_setup():
-    with pytest.raises(ValueError, match="standard deviations"):
-        _slave(heading_std=-1.0)
+    slave, _ = _slave(heading_std=-1.0)  # logged, not raised (pythonfmu: raising is fmi2Fatal)
+    assert "setup failed" in slave.log_queue[-1].msg
+    assert "standard deviations" in slave.log_queue[-1].msg
+    assert slave.do_step(0.0, H) is False
 
 
 # Built FMUs ------------------------------------------------------------------
@@ -220,23 +222,20 @@ def test_fmu_runs_from_its_own_bundled_sources(built_fmus, tmp_path):
 
 
 @pytest.mark.integration
-def test_non_finite_input_through_fmi_is_fatal_and_logged(built_fmus, tmp_path):
-    """pythonfmu turns the ValueError into fmi2Fatal: run it in a process of its own."""
-    script = textwrap.dedent(f"""
-        from fmpy import simulate_fmu
-        from fmpy.fmi1 import FMICallException
-        messages = []
-        try:
-            simulate_fmu({str(built_fmus["Robot"])!r}, stop_time=0.1, debug_logging=True,
-                         start_values={{"tauR": float("nan")}},
-                         logger=lambda env, name, status, cat, msg: messages.append(msg.decode()))
-        except FMICallException as e:
-            print(e.function, e.status, any("refused non-finite value(s) tauR=nan" in m
-                                            for m in messages))
-    """)
-    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
-    assert done.stdout.strip() == "fmi2SetReal 4 True", done.stderr
+def test_non_finite_start_value_through_fmi_is_refused_and_logged(built_fmus, tmp_path):
+    """The NaN is refused (logged, not stored; pythonfmu would make a raise fmi2Fatal), the
+    initialisation fails and the first fmi2DoStep is discarded: fmpy stops the run there."""
+    from fmpy import simulate_fmu
+    messages = []
+    result = simulate_fmu(str(built_fmus["Robot"]), stop_time=0.5, debug_logging=True,
+                          start_values={"tauR": float("nan")},
+                          logger=lambda env, name, status, cat, msg: messages.append((status, msg.decode())))
+    assert len(result) == 2 and result["time"][-1] == 0.0  # discarded at the first step
+    assert np.all(np.isfinite(result["x"]))
+    assert all(status == 3 for status, _ in messages)  # fmi2Error
+    assert "fmi2SetReal in instantiated mode: refused non-finite value(s) tauR=nan" in messages[0][1]
+    assert "initialisation refused" in messages[1][1]
+    assert "fmi2DoStep on an unusable instance" in messages[-1][1]
 
 
 @pytest.mark.integration
