@@ -1,4 +1,4 @@
-"""Command line: ``formation run`` and ``formation build``.
+"""Command line: ``formation run``, ``formation system``, ``formation build`` and ``formation report``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -39,20 +39,33 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message} (see --help)")
 
 
+def _scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that choose and adjust the scenario (``run`` and ``system``)."""
+    p.add_argument("--scenario", help="'paper' (built-in, the default) or a scenario TOML file")
+    p.add_argument("--controller", choices=("fl", "mpc", "laguerre", "nmpc"),
+                   help="controller kind (default: the scenario's)")
+    p.add_argument("--no-formation-cost", action="store_true", help="switch the formation term off")
+    p.add_argument("--stop-time", type=_positive, help="simulated time [s] (default: arrival + settle time)")
+    p.add_argument("--step-size", type=_positive, help="communication step Ts [s] (default 0.05)")
+    p.add_argument("--fmu-dir", type=Path, help=f"where FMUs are built (default: {DEFAULT_FMU_DIR})")
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="formation", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    run = sub.add_parser("run", help="simulate a scenario as a co-simulation of FMUs")
-    run.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
-    run.add_argument("--controller", choices=("fl", "mpc", "laguerre", "nmpc"),
-                     help="controller kind (default: the scenario's)")
-    run.add_argument("--no-formation-cost", action="store_true", help="switch the formation term off")
+    run = sub.add_parser("run", help="simulate a scenario (or an SSP file) as a co-simulation of FMUs")
+    _scenario_arguments(run)
+    run.add_argument("--system", type=Path, metavar="FILE.ssp",
+                     help="run this SSP archive instead of a scenario (step size and stop time from its SSD; "
+                          "no scenario options)")
     run.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
-    run.add_argument("--stop-time", type=_positive, help="simulated time [s] (default: arrival + settle time)")
-    run.add_argument("--step-size", type=_positive, help="communication step Ts [s] (default 0.05)")
     run.add_argument("--stepping", choices=("jacobi", "gauss-seidel"), help="master algorithm")
-    run.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
+                                           "(for libcosim, ecos and `run --system`)")
+    _scenario_arguments(system)
+    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--quiet", action="store_true", help="no build messages")
     build = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
     build.add_argument("--force", action="store_true", help="rebuild every FMU")
@@ -84,7 +97,7 @@ def cmd_build(args) -> int:
 
 
 def _scenario(args):
-    s = load_scenario(args.scenario)
+    s = load_scenario(args.scenario or "paper")
     overrides = {}
     if args.controller:
         overrides["controller_kind"] = args.controller
@@ -96,7 +109,7 @@ def _scenario(args):
         overrides["step_size"] = args.step_size
     if overrides:
         s = s.with_overrides(**overrides)
-    if args.stepping:
+    if getattr(args, "stepping", None):
         from dataclasses import replace
         s = replace(s, simulation=replace(s.simulation, stepping=args.stepping))
     return s
@@ -125,19 +138,55 @@ def stop_time_for(s, plan) -> float:
     return math.ceil(t / h - 1e-9) * h
 
 
+_SCENARIO_OPTIONS = (("scenario", "--scenario"), ("controller", "--controller"),
+                     ("no_formation_cost", "--no-formation-cost"), ("stop_time", "--stop-time"),
+                     ("step_size", "--step-size"), ("stepping", "--stepping"), ("fmu_dir", "--fmu-dir"))
+
+
+def _run_system(args):
+    from .runner import run_ssp
+
+    given = [flag for name, flag in _SCENARIO_OPTIONS if getattr(args, name, None)]
+    if given:
+        raise UsageError(f"formation run: {', '.join(given)} cannot be combined with --system "
+                         "(the SSP fixes the system, step size and stop time; see --help)")
+    if not args.system.is_file():
+        raise UsageError(f"formation run: --system {args.system}: no such file")
+    try:
+        return run_ssp(args.system, args.out, progress=not args.quiet)
+    except ValueError as exc:  # a bad archive or SSD: nothing was run
+        raise UsageError(f"formation: {' '.join(str(exc).split())}") from None
+
+
 def cmd_run(args) -> int:
     from .runner import run_scenario
 
-    s = _scenario(args)
-    plan = _plan(s)
-    stop = stop_time_for(s, plan)
-    fmus = _build(args.fmu_dir, quiet=args.quiet)
-    outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
+    if args.system is not None:
+        outcome = _run_system(args)
+    else:
+        s = _scenario(args)
+        plan = _plan(s)
+        stop = stop_time_for(s, plan)
+        fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+        outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
     for line in outcome.summary:
         print(line)
     if not outcome.completed:
         print(f"formation: run failed: {outcome.error}", file=sys.stderr)
         return EXIT_FAILED
+    return 0
+
+
+def cmd_system(args) -> int:
+    from .ssp import check_exportable, write_scenario_ssp
+
+    s = _scenario(args)
+    check_exportable(s)
+    stop = stop_time_for(s, _plan(s))
+    fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+    path = write_scenario_ssp(args.out, s, fmus, stop)
+    print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
+          f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
     return 0
 
 
@@ -168,6 +217,8 @@ def main(argv=None) -> int:
             return cmd_build(args)
         if args.command == "report":
             return cmd_report(args)
+        if args.command == "system":
+            return cmd_system(args)
         return cmd_run(args)
     except UsageError as exc:
         print(exc, file=sys.stderr)

@@ -38,6 +38,7 @@ from fmpy.fmi2 import (
     fmi2Warning,
 )
 
+from orchestrator.fmu_exit import guard_pythonfmu_exit
 from orchestrator.recorder import MemoryRecorder, Recorder
 
 __all__ = ["ComponentSpec", "Connection", "Master", "MasterError", "RunResult"]
@@ -699,6 +700,7 @@ class Master:
             raised after every instance is freed and the recorder is closed.
             Its ``result`` holds the steps completed before the failure.
         """
+        guard_pythonfmu_exit()
         recorder = MemoryRecorder() if recorder is None else recorder
         run = _Run(self, recorder, progress)
         return run.execute()
