@@ -3,36 +3,14 @@ import numpy as np
 import pytest
 
 from controllers.feedback_linearization import FeedbackLinearization, FLGains, output_terms
-from controllers.interface import PREVIEW, ControllerInputs, NO_PLAN, Status
+from controllers.interface import PREVIEW, Status
 from wmr import robot
 from wmr.params import RobotParams
+from controller_cases import circle_reference
+from controller_cases import controller_inputs as inputs
 
 P = RobotParams()
 TS = 0.05
-
-
-def circle_reference(t, v, rho, p=P):
-    """Reference (len(t), 7) for axle midpoint A on a circle of radius rho (inf: a line) at speed v."""
-    t = np.asarray(t, float)
-    w = 0.0 if np.isinf(rho) else v / rho
-    th = 0.3 + w * t
-    if np.isinf(rho):
-        ax, ay = v * t * np.cos(0.3), v * t * np.sin(0.3)
-    else:
-        ax, ay = rho * np.sin(th), -rho * np.cos(th)
-    wr, wl = robot.wheel_speeds(v, w, p)
-    tr, tl = robot.torques_for(v, w, 0.0, 0.0, p)
-    d = p.com_offset
-    ones = np.ones_like(t)
-    return np.stack([ax + d * np.cos(th), ay + d * np.sin(th), th, wr * ones, wl * ones, tr * ones, tl * ones], axis=1)
-
-
-def inputs(t, x, ref_fn, nb_state=None, nb_ref=None):
-    m = 0 if nb_state is None else len(nb_state)
-    return ControllerInputs(t=t, state=x, ref=ref_fn(t + TS * np.arange(PREVIEW)),
-                            nb_state=np.zeros((0, 5)) if nb_state is None else nb_state,
-                            nb_ref=np.zeros((0, 5)) if nb_ref is None else nb_ref,
-                            nb_plan_t0=np.full(m, NO_PLAN), nb_plan=np.zeros((m, PREVIEW, 5)))
 
 
 def closed_loop(ctrl, x0, ref_fn, steps, delay):

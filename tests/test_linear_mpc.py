@@ -14,6 +14,8 @@ from controllers.linear_prediction import MPCWeights
 from wmr import robot
 from wmr.formation import tracking_error
 from wmr.params import RobotParams
+from controller_cases import circle_reference
+from controller_cases import controller_inputs as inputs
 
 P = RobotParams()
 TS = 0.05
@@ -21,32 +23,6 @@ TS = 0.05
 TIGHT = dict(lp.OSQP_SETTINGS, eps_abs=1e-11, eps_rel=1e-11, max_iter=200000)
 #: limits that never bind
 HUGE = RobotParams(max_torque=1e6, max_wheel_speed=1e6)
-
-
-def circle_reference(t, v=0.3, rho=2.0, p=P, th0=0.3):
-    """Reference (len(t), 7) for axle midpoint A on a circle of radius rho (inf: a line) at speed v."""
-    t = np.asarray(t, float)
-    w = 0.0 if np.isinf(rho) else v / rho
-    th = th0 + w * t
-    if np.isinf(rho):
-        ax, ay = v * t * np.cos(th0), v * t * np.sin(th0)
-    else:
-        ax, ay = rho * np.sin(th), -rho * np.cos(th)
-    wr, wl = robot.wheel_speeds(v, w, p)
-    tr, tl = robot.torques_for(v, w, 0.0, 0.0, p)
-    d = p.com_offset
-    one = np.ones_like(t)
-    return np.stack([ax + d * np.cos(th), ay + d * np.sin(th), th, wr * one, wl * one, tr * one, tl * one], axis=1)
-
-
-def inputs(t, x, ref_fn, nb_state=None, nb_ref=None, nb_t0=None, nb_plan=None):
-    m = 0 if nb_state is None else len(nb_state)
-    return ControllerInputs(
-        t=t, state=np.asarray(x, float), ref=ref_fn(t + TS * np.arange(PREVIEW)),
-        nb_state=np.zeros((0, 5)) if nb_state is None else np.asarray(nb_state, float),
-        nb_ref=np.zeros((0, 5)) if nb_ref is None else np.asarray(nb_ref, float),
-        nb_plan_t0=np.full(m, NO_PLAN) if nb_t0 is None else np.asarray(nb_t0, float),
-        nb_plan=np.zeros((m, PREVIEW, 5)) if nb_plan is None else np.asarray(nb_plan, float))
 
 
 def closed_loop(ctrl, x0, ref_fn, steps, delay, disturbance=None):

@@ -14,35 +14,11 @@ from controllers.nmpc import CONVERGE_TOL, REST_SPEED, NMPCTuning, NonlinearMPC
 from wmr import robot
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
+from controller_cases import circle_reference as line_or_circle
+from controller_cases import controller_inputs as inputs
 
 P = RobotParams()
 TS = 0.05
-
-
-def line_or_circle(t, v, rho, heading=0.3):
-    """Reference (len(t), 7) for the axle midpoint on a circle of radius rho (inf: a line) at speed v."""
-    t = np.asarray(t, float)
-    w = 0.0 if np.isinf(rho) else v / rho
-    th = heading + w * t
-    if np.isinf(rho):
-        ax, ay = v * t * np.cos(heading), v * t * np.sin(heading)
-    else:
-        ax, ay = rho * np.sin(th), -rho * np.cos(th)
-    wr, wl = robot.wheel_speeds(v, w, P)
-    tr, tl = robot.torques_for(v, w, 0.0, 0.0, P)
-    d = P.com_offset
-    one = np.ones_like(t)
-    return np.stack([ax + d * np.cos(th), ay + d * np.sin(th), th, wr * one, wl * one, tr * one, tl * one], axis=1)
-
-
-def inputs(t, x, ref_fn, nb_state=None, nb_ref=None, nb_t0=None, nb_plan=None):
-    m = 0 if nb_state is None else len(nb_state)
-    return ControllerInputs(
-        t=t, state=np.asarray(x, float), ref=ref_fn(t + TS * np.arange(PREVIEW)),
-        nb_state=np.zeros((0, 5)) if nb_state is None else np.asarray(nb_state, float),
-        nb_ref=np.zeros((0, 5)) if nb_ref is None else np.asarray(nb_ref, float),
-        nb_plan_t0=np.full(m, NO_PLAN) if nb_t0 is None else np.asarray(nb_t0, float),
-        nb_plan=np.zeros((m, PREVIEW, 5)) if nb_plan is None else np.asarray(nb_plan, float))
 
 
 def closed_loop(ctrl, x0, ref_fn, steps):
