@@ -1,7 +1,7 @@
 """Run an SSP archive in other FMI masters: DNV's libcosim (libcosimpy) and ecos (ecospy).
 
 Both are installed with the test extra (``pip install '.[test]'``, also
-``'.[interop]'``); ecos needs Debian's ``libtbb12``.  :func:`run_libcosim` and
+``'.[interop]'``); ecos needs Intel TBB's runtime (the PyPI package ``tbb``, or Debian's ``libtbb12``).  :func:`run_libcosim` and
 :func:`run_ecos` load the same pythonfmu FMUs in this process;
 :func:`run_ecos_cli` runs the ``ecos`` command-line tool that ships in ecospy
 (a C++ host: libpython preloaded, our interpreter first on ``PATH``).  Results
@@ -20,6 +20,7 @@ import csv
 import ctypes
 import importlib.util
 import os
+import stat
 import subprocess
 import sys
 import sysconfig
@@ -34,9 +35,11 @@ from .fmu_exit import EXIT_WORKAROUND_ENV, guard_pythonfmu_exit
 from .metrics import RunTable
 from .ssp import PARAMETER_SET
 
-#: the TBB runtime ecos is linked against (Debian package ``libtbb12``)
+#: the TBB runtime ecos is linked against: the PyPI package ``tbb`` (in the test extra)
+#: installs it under ``<sys.prefix>/lib``; Debian's ``libtbb12`` puts it on the system path
 TBB_LIBRARY = "libtbb.so.12"
 TBB_PACKAGE = "libtbb12"
+TBB_PYPI = "tbb"
 _PACKAGE_ROOT = Path(__file__).resolve().parent.parent  #: the folder holding orchestrator/, wmr/, ...
 
 
@@ -89,14 +92,27 @@ def run_libcosim(ssp: Path, variables: Sequence[tuple[str, str]], step_size: flo
 
 
 # --------------------------------------------------------------------------- ecos
+def pip_tbb_dir() -> Path:
+    """Where the PyPI package ``tbb`` puts its libraries (``<sys.prefix>/lib``)."""
+    return Path(sys.prefix) / "lib"
+
+
 def require_libtbb() -> None:
-    """Raise RuntimeError naming the missing library unless ecos's TBB runtime can be loaded."""
+    """Load ecos's TBB runtime, from the system or from the PyPI package ``tbb``, or raise
+    RuntimeError naming the missing library and how to install it."""
     try:
         ctypes.CDLL(TBB_LIBRARY)
+        return
     except OSError as exc:
-        raise RuntimeError(
-            f"ecos needs Intel TBB's runtime {TBB_LIBRARY}, which cannot be loaded ({exc}); "
-            f"install Debian's {TBB_PACKAGE}: apt-get install -y {TBB_PACKAGE}") from None
+        system_error = exc
+    candidate = pip_tbb_dir() / TBB_LIBRARY
+    if candidate.is_file():
+        ctypes.CDLL(str(candidate), mode=ctypes.RTLD_GLOBAL)  # later loads find it by soname
+        return
+    raise RuntimeError(
+        f"ecos needs Intel TBB's runtime {TBB_LIBRARY}, which cannot be loaded ({system_error}); "
+        f"install the PyPI package {TBB_PYPI} (pip install {TBB_PYPI}, part of the test extra) "
+        f"or Debian's {TBB_PACKAGE}: apt-get install -y {TBB_PACKAGE}") from None
 
 
 def run_ecos(ssp: Path, variables: Sequence[tuple[str, str]], step_size: float, stop_time: float,
@@ -131,6 +147,11 @@ def ecos_executable() -> Path:
     exe = Path(list(spec.submodule_search_locations)[0]) / "binaries" / ("ecos.exe" if os.name == "nt" else "ecos")
     if not exe.is_file():
         raise RuntimeError(f"ecospy ships no ecos executable at {exe}")
+    if not os.access(exe, os.X_OK):  # pip installs ecospy's binaries without the executable bit
+        try:
+            exe.chmod(exe.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
+        except OSError as exc:
+            raise RuntimeError(f"{exe} is not executable and cannot be made so ({exc}): chmod +x it") from None
     return exe
 
 
@@ -153,6 +174,8 @@ def host_environment(base: dict | None = None) -> dict[str, str]:
       osqp, control), from the first ``python3`` on PATH;
     * ``PYTHONPATH``: the folder holding our packages (wmr, controllers, fmus),
       in case they are not installed;
+    * ``LD_LIBRARY_PATH``: ``<sys.prefix>/lib`` first, where the PyPI package
+      ``tbb`` puts the TBB runtime ecos needs;
     * :data:`EXIT_WORKAROUND_ENV` (see :func:`guard_pythonfmu_exit`).
     """
     env = dict(os.environ if base is None else base)
@@ -160,6 +183,8 @@ def host_environment(base: dict | None = None) -> dict[str, str]:
     env["LD_PRELOAD"] = " ".join(dict.fromkeys(preload))
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent)] + [p for p in env.get("PATH", "").split(os.pathsep) if p])
     env["PYTHONPATH"] = os.pathsep.join([str(_PACKAGE_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    env["LD_LIBRARY_PATH"] = os.pathsep.join(
+        [str(pip_tbb_dir())] + [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p])
     env.update(EXIT_WORKAROUND_ENV)
     return env
 

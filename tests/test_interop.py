@@ -10,8 +10,8 @@ Compared: x, y, phi, wR, wL of robot1..3 at every communication point (libcosim 
 before its first step, so from t = 0.05 s).  In-process masters must agree to 1e-9 (max abs);
 the ecos tool writes its CSV with 6 decimals, so it is compared at 1e-5.
 
-libcosimpy and ecospy come with the test extra; ecos needs Debian's libtbb12 (``.ci/run``
-installs it): without it the ecos tests fail with a message naming the library.
+libcosimpy, ecospy and tbb (ecos's TBB runtime) come with the test extra: without the TBB
+runtime the ecos tests fail with a message naming the library.
 """
 from __future__ import annotations
 
@@ -109,11 +109,16 @@ def test_ecos_command_line_tool_matches_our_master(paper, tmp_path):
     assert worst <= CSV_TOL, f"{where} differs by {worst:.3g}"
 
 
+def test_the_test_extra_brings_the_tbb_runtime():
+    """A machine with only Python and pip gets ecos's TBB runtime from the PyPI package tbb."""
+    assert (interop.pip_tbb_dir() / interop.TBB_LIBRARY).is_file()
+
+
 def test_missing_libtbb_fails_naming_the_library(monkeypatch, tmp_path):
     monkeypatch.setattr(interop, "TBB_LIBRARY", "libtbb-not-installed.so.12")
     for call in (lambda: interop.run_ecos(tmp_path / "x.ssp", [], STEP, 1.0),
                  lambda: interop.run_ecos_cli(tmp_path / "x.ssp", [], STEP, 1.0, tmp_path)):
-        with pytest.raises(RuntimeError, match=r"libtbb-not-installed\.so\.12.*apt-get install -y libtbb12"):
+        with pytest.raises(RuntimeError, match=r"libtbb-not-installed\.so\.12.*pip install tbb.*apt-get install -y libtbb12"):
             call()
 
 
