@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from wmr import robot
-from wmr.robot import ModelConstants, model_constants, rhs_and_jacobian  # noqa: F401 (re-exported)
+from wmr.robot import ModelConstants, rhs_and_jacobian  # noqa: F401 (re-exported)
 from wmr.params import RobotParams
 
 NX, NU = robot.NX, robot.NU

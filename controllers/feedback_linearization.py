@@ -33,7 +33,7 @@ from wmr.formation import tracking_error
 from wmr.params import RobotParams
 
 from . import state as st
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
+from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
 PREDICTION_SUBSTEPS = 4
@@ -84,10 +84,7 @@ class FeedbackLinearization:
 
     def __init__(self, params: RobotParams, step_size: float, gains: FLGains = FLGains(),
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10):
-        if delay_steps not in (0, 1):
-            raise ValueError(f"delay_steps must be 0 or 1, got {delay_steps!r}")
-        if not 1 <= horizon <= PREVIEW - 1:
-            raise ValueError(f"horizon must be 1..{PREVIEW - 1}, got {horizon!r}")
+        check_common_arguments(step_size, horizon, delay_steps)
         self.p = params
         self.ts = float(step_size)
         self.gains = gains

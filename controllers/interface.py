@@ -62,6 +62,17 @@ class Status(IntEnum):
     NOT_STARTED = -1  #: no step computed yet
 
 
+def check_common_arguments(step_size: float, horizon: int, delay_steps: int) -> None:
+    """Raise ValueError unless the arguments every controller takes are valid:
+    ``step_size > 0`` [s], ``1 <= horizon <= PREVIEW - 1``, ``delay_steps`` 0 or 1."""
+    if delay_steps not in (0, 1):
+        raise ValueError(f"delay_steps must be 0 or 1, got {delay_steps!r}")
+    if not 1 <= horizon <= PREVIEW - 1:
+        raise ValueError(f"horizon must be 1..{PREVIEW - 1}, got {horizon!r}")
+    if not step_size > 0:
+        raise ValueError(f"step_size must be > 0, got {step_size!r}")
+
+
 def ref_port(signal: str, k: int) -> str:
     return f"ref_{signal}[{k + 1}]"
 

@@ -111,7 +111,7 @@ from wmr.params import RobotParams
 
 from . import qp as qp_solver
 from . import state as st
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
+from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
 
 NX = robot.NX  #: error states
 NU = robot.NU  #: inputs
@@ -575,12 +575,7 @@ class IncrementalMPC:
                  horizon: int = 10, formation_cost: bool = True, delay_steps: int = 1,
                  wheel_speed_constraint: bool = True, du_max: float | None = None,
                  solver_settings: dict | None = None):
-        if delay_steps not in (0, 1):
-            raise ValueError(f"delay_steps must be 0 or 1, got {delay_steps!r}")
-        if not 1 <= horizon <= PREVIEW - 1:
-            raise ValueError(f"horizon must be 1..{PREVIEW - 1}, got {horizon!r}")
-        if not step_size > 0:
-            raise ValueError(f"step_size must be > 0, got {step_size!r}")
+        check_common_arguments(step_size, horizon, delay_steps)
         self.p = params
         self.ts = float(step_size)
         self.weights = weights

@@ -149,7 +149,7 @@ from wmr.params import RobotParams
 from . import qp as qp_solver
 from . import state as st
 from .discretisation import NU, NX, RK4Map
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
+from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
 
 #: run-to-convergence: stop when max |dz| is below this, or after CONVERGE_MAX_ITER iterations
 CONVERGE_TOL = 1e-8
@@ -363,12 +363,7 @@ class NonlinearMPC:
     def __init__(self, params: RobotParams, step_size: float, tuning: NMPCTuning = NMPCTuning(),
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
                  substeps: int = SQP_SUBSTEPS):
-        if delay_steps not in (0, 1):
-            raise ValueError(f"delay_steps must be 0 or 1, got {delay_steps!r}")
-        if not 1 <= horizon <= PREVIEW - 1:
-            raise ValueError(f"horizon must be 1..{PREVIEW - 1}, got {horizon!r}")
-        if not step_size > 0:
-            raise ValueError(f"step_size must be > 0, got {step_size!r}")
+        check_common_arguments(step_size, horizon, delay_steps)
         self.p = params
         self.ts = float(step_size)
         self.tuning = tuning
@@ -601,7 +596,7 @@ class NonlinearMPC:
         return x
 
     def _compute(self, inp: ControllerInputs) -> ControllerOutputs:
-        n, lay, p = self.horizon, self.layout, self.p
+        n, lay = self.horizon, self.layout
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref))):
