@@ -91,6 +91,29 @@ class ControllerSlave(FormationSlave):
         self.params: RobotParams | None = None
         self.n_nb = 0
 
+    def add_mpc_weights(self, defaults) -> None:
+        """Register the MPCs' shared tuning: ``q[1..5]``, ``p[1..5]``, ``r[1..2]`` and
+        ``wheel_speed_constraint``, with defaults from ``defaults`` (any object with those fields)."""
+        self._q = self.add_real_array("q", 5, "parameter", "1",
+                                      "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70) [1]",
+                                      defaults.q)
+        self._p = self.add_real_array("p", 5, "parameter", "1",
+                                      "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L) [1]",
+                                      defaults.p)
+        self._r = self.add_real_array("r", 2, "parameter", "1",
+                                      "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70) [1]",
+                                      defaults.r)
+        self.add_boolean("wheel_speed_constraint", "parameter",
+                         "Constrain the predicted wheel speeds to |w| <= max_wheel_speed (eqs. 74, 76)",
+                         start=defaults.wheel_speed_constraint)
+
+    def mpc_weights(self) -> dict:
+        """Values of the parameters registered by :meth:`add_mpc_weights`: q, p, r as tuples of
+        floats and wheel_speed_constraint as a bool."""
+        return {"q": tuple(float(v) for v in self.r[self._q]), "p": tuple(float(v) for v in self.r[self._p]),
+                "r": tuple(float(v) for v in self.r[self._r]),
+                "wheel_speed_constraint": bool(self.iv["wheel_speed_constraint"])}
+
     @abstractmethod
     def make_controller(self, params: RobotParams, step_size: float, horizon: int,
                         formation_cost: bool, delay_steps: int):

@@ -19,15 +19,7 @@ class LaguerreMPC(ControllerSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._q = self.add_real_array(
-            "q", 5, "parameter", "1", "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70) [1]", _CFG.q)
-        self._p = self.add_real_array(
-            "p", 5, "parameter", "1", "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L) [1]", _CFG.p)
-        self._r = self.add_real_array(
-            "r", 2, "parameter", "1", "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70) [1]", _CFG.r)
-        self.add_boolean("wheel_speed_constraint", "parameter",
-                         "Constrain the predicted wheel speeds to |w| <= max_wheel_speed (eqs. 74, 76)",
-                         start=_CFG.wheel_speed_constraint)
+        self.add_mpc_weights(_CFG)
         self._pole = self.add_real("laguerre_pole", "parameter", "1",
                                    "Pole a of the discrete Laguerre functions, 0 <= a < 1 (a = 0: standard MPC) [1]",
                                    _CFG.laguerre_pole)
@@ -35,8 +27,9 @@ class LaguerreMPC(ControllerSlave):
                          start=_CFG.laguerre_terms)
 
     def make_controller(self, params, step_size, horizon, formation_cost, delay_steps):
-        weights = MPCWeights(q=tuple(self.r[self._q]), p=tuple(self.r[self._p]), r=tuple(self.r[self._r]))
+        w = self.mpc_weights()
+        weights = MPCWeights(q=w["q"], p=w["p"], r=w["r"])
         return LaguerreMPCAlgorithm(params, step_size, weights, horizon=horizon,
                                     pole=float(self.r[self._pole]), terms=int(self.iv["laguerre_terms"]),
                                     formation_cost=formation_cost, delay_steps=delay_steps,
-                                    wheel_speed_constraint=bool(self.iv["wheel_speed_constraint"]))
+                                    wheel_speed_constraint=w["wheel_speed_constraint"])

@@ -8,7 +8,6 @@ from controllers.nmpc import NonlinearMPC as NMPCAlgorithm
 from fmus.controller_base import ControllerSlave
 
 _TUNING = NMPCTuning()
-_STATE_DESC = ("x position", "y position", "heading", "right wheel speed", "left wheel speed")
 
 
 class NonlinearMPC(ControllerSlave):
@@ -20,17 +19,7 @@ class NonlinearMPC(ControllerSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._q = self.add_real_array(
-            "q", 5, "parameter", "1",
-            "Tracking weight Q = diag(q) on the error in [x, y, phi, wR, wL] (SI units of the state)",
-            start=_TUNING.q)
-        self._p = self.add_real_array(
-            "p", 5, "parameter", "1",
-            "Formation weight P = diag(p) (the paper's L) on e_i - e_j in [x, y, phi, wR, wL]",
-            start=_TUNING.p)
-        self._r = self.add_real_array(
-            "r", 2, "parameter", "1",
-            "Weight R = diag(r) on the torque increments [tauR, tauL] (N.m)", start=_TUNING.r)
+        self.add_mpc_weights(_TUNING)
         self.add_integer("sqp_iterations", "parameter",
                          f"SQP iterations per sample (1 = real-time iteration; 1..{CONVERGE_MAX_ITER})",
                          start=_TUNING.sqp_iterations)
@@ -40,16 +29,10 @@ class NonlinearMPC(ControllerSlave):
         self.add_boolean("terminal_cost", "parameter",
                          "Quasi-infinite-horizon terminal cost from the discrete Riccati equation",
                          start=_TUNING.terminal_cost)
-        self.add_boolean("wheel_speed_constraint", "parameter",
-                         "Impose |wR|, |wL| <= max_wheel_speed on every predicted state",
-                         start=_TUNING.wheel_speed_constraint)
 
     def make_controller(self, params, step_size, horizon, formation_cost, delay_steps):
-        tuning = NMPCTuning(q=tuple(float(v) for v in self.r[self._q]),
-                            p=tuple(float(v) for v in self.r[self._p]),
-                            r=tuple(float(v) for v in self.r[self._r]),
+        tuning = NMPCTuning(**self.mpc_weights(),
                             sqp_iterations=int(self.iv["sqp_iterations"]),
                             sqp_converge=bool(self.iv["sqp_converge"]),
-                            terminal_cost=bool(self.iv["terminal_cost"]),
-                            wheel_speed_constraint=bool(self.iv["wheel_speed_constraint"]))
+                            terminal_cost=bool(self.iv["terminal_cost"]))
         return NMPCAlgorithm(params, step_size, tuning, formation_cost, delay_steps, horizon)
