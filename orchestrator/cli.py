@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``formation system``, ``formation build`` and ``formation report``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep`` and ``bench``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -80,7 +80,21 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"comma-separated controller kinds (default: {','.join(STUDY_KINDS)})")
     report.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
     report.add_argument("--quiet", action="store_true", help="no progress bar")
+    for name, (module, help_text) in _PLUGIN_COMMANDS.items():
+        _plugin(module).add_arguments(sub.add_parser(name, help=help_text))
     return ap
+
+
+# Commands that live in their own module: each has ``add_arguments(parser)`` and
+# ``command(args) -> int`` (raising UsageError or ScenarioError for bad input).
+_PLUGIN_COMMANDS: dict[str, tuple[str, str]] = {
+}
+
+
+def _plugin(module: str):
+    import importlib
+
+    return importlib.import_module(f".{module}", __package__)
 
 
 def _build(out: Path, force: bool = False, quiet: bool = False) -> dict:
@@ -219,6 +233,8 @@ def main(argv=None) -> int:
             return cmd_report(args)
         if args.command == "system":
             return cmd_system(args)
+        if args.command in _PLUGIN_COMMANDS:
+            return _plugin(_PLUGIN_COMMANDS[args.command][0]).command(args)
         return cmd_run(args)
     except UsageError as exc:
         print(exc, file=sys.stderr)
