@@ -1,4 +1,4 @@
-"""Nonlinear MPC: multiple-shooting SQP on eq. 34, QPs solved by OSQP.
+"""Nonlinear MPC: multiple-shooting SQP on eq. 34, condensed QPs solved by DAQP.
 
 Formulation (one robot i; a distributed MPC, see "Coupling" below)
 ------------------------------------------------------------------
@@ -32,32 +32,37 @@ convex and makes SQP converge linearly to the same KKT point).  Full steps.
 - real-time iteration (default, ``sqp_iterations`` = 1): ``sqp_iterations`` QPs
   per sample, starting from the previous solution shifted by one sample (the
   new last state is ``F(x_N, u_{N-1})`` of the previous solution, obtained for
-  free from the first linearisation); OSQP tolerances 1e-5 (absolute and
-  relative), no polishing;
+  free from the first linearisation);
 - run to convergence (``sqp_converge``): iterate until ``max|dz| < 1e-8`` or 50
-  iterations, with tight OSQP tolerances (1e-7) and solution polishing (exact QP
-  solutions once the active set is identified).
+  iterations.
 
-The QP is built once with its full sparsity pattern (``P`` and ``A`` in CSC,
-explicit zeros kept); each iteration replaces ``q``, ``l``, ``u`` and the data of
-``A`` (the Jacobians) and ``P`` (the terminal block), all entries, through
-:mod:`controllers.qp` (the solver's state is then a function of the current
-data, its rho and the warm start).  OSQP is warm-started with
-``dz = 0`` and the previous duals shifted by one sample (zeros after a cold
-start or a fallback).
+QP: the multiple-shooting QP in ``dz = (dx_1..dx_N, du_0..du_{N-1})`` is
+condensed onto the 2N torque steps (``dx_{k+1} = G_k du + c_k`` from the
+Jacobians and the defects of the iterate, :class:`_CondensedQP`): a dense,
+strictly convex QP in 2N = 20 variables with the torque limits as simple bounds
+and the 2N predicted wheel speeds as general rows.  DAQP (a dual active-set
+solver written for embedded MPC) solves it exactly (to rounding) in ~10 us; it
+keeps nothing between solves, so the QP needs no warm start and no solver
+state.  The same QP in its sparse form on OSQP (ADMM, tolerance 1e-5, about
+250 us with the history-free updates of :mod:`controllers.qp` that exact FMU
+state restore needs) gave the same closed loop on the paper scenario to 7e-7 m
+in position and 7e-5 rad/s in wheel speed (DAQP's solutions are the exact ones,
+OSQP's within its tolerance); the linear MPCs,
+whose QPs stay fixed in structure and are updated only, keep OSQP.
 
 Hidden state (:meth:`NonlinearMPC.get_state`, for FMU get/set state): the
-torque being applied, the shifted previous solution (states, torques, duals),
+torque being applied, the shifted previous solution (states, torques), and
 the DARE cache (terminal weight, its linearisation point and rotation, the
-last linearisation), the number of neighbours the QP was built for and OSQP's
-rho.
+last linearisation).
 
 Terminal cost (``terminal_cost``): ``P_f`` solves the discrete algebraic Riccati
-equation (python-control ``control.dare``) of the RK4 map linearised at the
+equation (:func:`solve_dare`: Newton's method warm-started from the previous
+P_f, python-control's ``control.dare`` when there is none or Newton does not
+converge) of the RK4 map linearised at the
 reference's last preview sample used by the horizon, with the weights Q and R
 (the quasi-infinite-horizon cost of the paper's stability section: an LQR
 cost-to-go, hence a local control Lyapunov function of the linearisation).
-A DARE (~1 ms) is solved only when that linearisation point moved by more
+A DARE (~0.1 ms warm-started, ~1 ms from scratch) is solved only when that linearisation point moved by more
 than :data:`TERMINAL_RELINEARISE` (heading 0.3 rad, wheel speeds 10 %,
 torques 0.05 N.m); in between, the last solution is rotated with the
 reference heading, ``P_f = T P_f0 T'`` with T the rotation of the (x, y) block:
@@ -95,15 +100,15 @@ when the QP's prediction is within 0.2 rad/s of the limit).  ``status`` is
 SATURATED when the command is at a limit (torque at its bound, a wheel at its
 speed limit one sample ahead, or the guard acted).
 
-Failures never raise: if OSQP does not return "solved" or "solved
-inaccurate", or the result is not finite, the controller applies the shifted
+Failures never raise: if DAQP does not return "optimal" (an infeasible QP,
+cycling, its iteration limit), or the result is not finite, the controller applies the shifted
 previous plan's next input, saturated to the limits (``status`` FALLBACK), and
 restarts the warm start from that shifted plan.
 
 Deviations from the paper (documented choices)
 ----------------------------------------------
 - The paper does not give the NMPC's discretisation, solver or Ts: RK4 over
-  Ts, multiple shooting, SQP / RTI with OSQP are this implementation's choices.
+  Ts, multiple shooting, SQP / RTI with condensed QPs on DAQP are this implementation's choices.
 - R weights torque *increments* (as in eq. 70 of the linear MPCs), including
   the first increment from the torque being applied; R on the torques
   themselves makes tracking sluggish (docs/NOTES).
@@ -135,18 +140,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import numpy as np
-import scipy.sparse as spa
-
 import control
-import osqp
+import daqp
+import numpy as np
 
 from wmr import robot
 from wmr.config import ControllerConfig
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
-from . import qp as qp_solver
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
@@ -173,15 +175,13 @@ WHEEL_GUARD_TOL = 1e-7
 #: a command within this fraction of the torque limit counts as saturated
 SATURATION_TOL = 1e-4
 
-_OSQP_COMMON = dict(verbose=False, warm_starting=True, scaling=10, adaptive_rho=True,
-                    adaptive_rho_interval=25, check_termination=5)
-#: OSQP settings of the real-time iteration
-RTI_SETTINGS = dict(_OSQP_COMMON, eps_abs=1e-5, eps_rel=1e-5, polishing=False, max_iter=4000)
-#: OSQP settings when running the SQP to convergence
-CONVERGE_SETTINGS = dict(_OSQP_COMMON, eps_abs=1e-7, eps_rel=1e-7, polishing=True,
-                         polish_refine_iter=10, max_iter=20000)
-
-_ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+#: Newton (Hewer) steps of the warm-started DARE before falling back to the Schur method
+DARE_NEWTON_STEPS = 8
+#: the warm-started DARE stops when P changes by less than this, relative to max |P|
+DARE_TOL = 1e-12
+#: DAQP exit flags (https://darnstrom.github.io/daqp/parameters); only 1 is accepted
+_DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+                -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
 _CFG = ControllerConfig()
 
 
@@ -213,106 +213,89 @@ class NMPCTuning:
         return cls(**{f.name: getattr(cfg, f.name) for f in fields(cls)})
 
 
-class _QPLayout:
-    """Sparsity pattern of the QP in ``dz = (dx_1..dx_N, du_0..du_{N-1})`` and where the
-    changing values live in OSQP's CSC arrays."""
+def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
+               guess: np.ndarray | None = None) -> np.ndarray:
+    """Stabilising solution P of ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q``.
 
-    def __init__(self, n: int, wheel: bool):
+    From a ``guess`` whose gain stabilises ``A`` (the previous terminal weight: the
+    linearisation point moved a little), Newton's method on the Riccati equation
+    (Hewer's iteration: one discrete Lyapunov equation per step) converges
+    quadratically, in 2-4 steps here; it stops when P changes by less than
+    :data:`DARE_TOL` relative.  Without a guess, or if the guess's gain does not
+    stabilise A or Newton does not converge in :data:`DARE_NEWTON_STEPS` steps,
+    python-control's ``dare`` (the Schur method) solves it from scratch.  Raises
+    when neither gives a finite solution.
+    """
+    if guess is not None and np.all(np.isfinite(guess)):
+        p = guess
+        n = len(a)
+        for i in range(DARE_NEWTON_STEPS):
+            bp = b.T @ p
+            k = np.linalg.solve(r + bp @ b, bp @ a)
+            acl = a - b @ k
+            # the first gain must stabilise A; Newton's later gains then do (Hewer 1971)
+            if i == 0 and not np.max(np.abs(np.linalg.eigvals(acl))) < 1.0:
+                break
+            # Lyapunov equation P = Acl' P Acl + Q + K'RK, row-major vec: (I - Acl' (x) Acl') vec P
+            kron = (acl.T[:, None, :, None] * acl.T[None, :, None, :]).reshape(n * n, n * n)
+            p_new = np.linalg.solve(np.eye(n * n) - kron, (q + k.T @ r @ k).ravel()).reshape(n, n)
+            p_new = 0.5 * (p_new + p_new.T)
+            done = np.max(np.abs(p_new - p)) <= DARE_TOL * np.max(np.abs(p_new))
+            p = p_new
+            if done:
+                return p
+    p, _, _ = control.dare(a, b, q, r)
+    p = 0.5 * (p + p.T)
+    if not np.all(np.isfinite(p)):
+        raise ValueError("non-finite DARE solution")
+    return p
+
+
+class _CondensedQP:
+    """The QP of one SQP iteration, condensed onto the torque steps ``du`` (2N,).
+
+    The linearised dynamics ``dx_{k+1} = A_k dx_k + B_k du_k + d_k`` (``dx_0 = 0``,
+    ``d_k = F(x_k, u_k) - x_{k+1}`` the defect of the iterate) give every state step
+    as ``dx_{k+1} = G_k du + c_k``; the cost ``1/2 dz' P dz + g' dz`` of the
+    multiple-shooting QP in ``dz = (dx, du)`` becomes
+
+        1/2 du' (sum_k G_k' W_k G_k + P_uu) du + (sum_k G_k' (W_k c_k + g_x,k) + g_u)' du
+
+    with ``W_k`` the state blocks of P (diagonal for k < N, the full terminal block
+    at k = N) and ``P_uu`` the constant tri-diagonal Hessian of the torque
+    increments.  The torque limits are simple bounds on ``du``; the wheel-speed
+    limits are the rows ``G_k[3:5] du + c_k[3:5]`` of the predicted wheel speeds.
+    Same QP, same solution as the sparse form, in 2N variables instead of 7N.
+    """
+
+    def __init__(self, n: int, r: np.ndarray, wheel: bool):
         self.n = n
-        nx = NX * n
-        self.nz = nx + NU * n
-        ix = lambda k, i: NX * (k - 1) + i  # noqa: E731  (state x_k, k = 1..N)
-        iu = lambda k, j: nx + NU * k + j  # noqa: E731  (input u_k, k = 0..N-1)
-        rows, cols, const = [], [], []
-        # dynamics rows 5k+i (x_{k+1}): +I on dx_{k+1}
-        for k in range(n):
-            for i in range(NX):
-                rows.append(NX * k + i), cols.append(ix(k + 1, i)), const.append(1.0)
-        # -A_k (k >= 1): X and Y columns are unit columns (constant), the rest dense
-        for k in range(1, n):
-            for i in range(2):
-                rows.append(NX * k + i), cols.append(ix(k, i)), const.append(-1.0)
-        n_const_a = len(rows)
-        for k in range(1, n):  # order (k, i, c) = S[1:, :, 0:3].ravel()
-            for i in range(NX):
-                for c in range(3):
-                    rows.append(NX * k + i), cols.append(ix(k, 2 + c)), const.append(0.0)
-        for k in range(n):  # order (k, i, j) = S[:, :, 3:5].ravel()
-            for i in range(NX):
-                for j in range(NU):
-                    rows.append(NX * k + i), cols.append(iu(k, j)), const.append(0.0)
-        n_var_end = len(rows)
-        # input bounds
-        r0 = NX * n
-        for k in range(n):
-            for j in range(NU):
-                rows.append(r0 + NU * k + j), cols.append(iu(k, j)), const.append(1.0)
-        self.m = r0 + NU * n
-        if wheel:
-            for k in range(1, n + 1):
-                for i in range(2):
-                    rows.append(self.m + 2 * (k - 1) + i), cols.append(ix(k, 3 + i)), const.append(1.0)
-            self.m += 2 * n
+        self.nu = NU * n
+        diff = np.eye(self.nu) - np.eye(self.nu, k=-NU)  # increments du_k - du_{k-1} (du_{-1} = 0)
+        #: Hessian of sum_k (u_k - u_{k-1})' R (u_k - u_{k-1}) in du (constant)
+        self.p_uu = 2.0 * diff.T @ (np.tile(np.asarray(r, float), n)[:, None] * diff)
         self.wheel = wheel
-        self.a_rows = np.array(rows)
-        self.a_cols = np.array(cols)
-        perm = _csc_positions(self.a_rows, self.a_cols, (self.m, self.nz))
-        self.a_indptr, self.a_indices, pos = perm
-        self.a_const = np.zeros(len(rows))
-        self.a_const[pos] = const
-        var_pos = pos[n_const_a:n_var_end]
-        order = np.argsort(var_pos)
-        self.a_var_idx = var_pos[order]  #: CSC positions of the Jacobian entries, sorted
-        self.a_var_order = order  #: Jacobian value vector -> sorted CSC order
-        # Hessian (upper triangle): x_1..x_{N-1} diagonal, x_N full 5x5, u tri-diagonal blocks
-        prow, pcol = [], []
-        for k in range(1, n):
-            for i in range(NX):
-                prow.append(ix(k, i)), pcol.append(ix(k, i))
-        n_diag = len(prow)
-        for i in range(NX):
-            for c in range(i, NX):
-                prow.append(ix(n, i)), pcol.append(ix(n, c))
-        n_term_end = len(prow)
-        for k in range(n):
-            for j in range(NU):
-                prow.append(iu(k, j)), pcol.append(iu(k, j))
-        for k in range(n - 1):
-            for j in range(NU):
-                prow.append(iu(k, j)), pcol.append(iu(k + 1, j))
-        self.p_rows, self.p_cols = np.array(prow), np.array(pcol)
-        self.p_indptr, self.p_indices, ppos = _csc_positions(self.p_rows, self.p_cols, (self.nz, self.nz))
-        self.p_pos = ppos  #: COO entry -> CSC position
-        self.n_x_diag = n_diag
-        tpos = ppos[n_diag:n_term_end]
-        torder = np.argsort(tpos)
-        self.p_term_idx = tpos[torder]
-        self.p_term_order = torder
-        self.term_iu = np.triu_indices(NX)
+        self.sense = np.zeros(self.nu * (2 if wheel else 1), dtype=np.intc)
+        self.no_rows = np.zeros((0, self.nu))
 
-    def hessian_values(self, w_stage: np.ndarray, w_term: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """CSC data of P for stage weights ``w_stage`` (5,) (diagonal), terminal (5, 5) and R (2,)."""
-        n = self.n
-        vals = [np.tile(2.0 * w_stage, n - 1), 2.0 * w_term[self.term_iu]]
-        ud = np.tile(4.0 * r, n)
-        ud[-NU:] = 2.0 * r
-        vals += [ud, np.tile(-2.0 * r, n - 1)]
-        coo = np.concatenate(vals)
-        data = np.empty_like(coo)
-        data[self.p_pos] = coo
-        return data
-
-
-def _csc_positions(rows, cols, shape):
-    """CSC structure (indptr, indices) of the pattern and the CSC position of each entry."""
-    marker = np.arange(1, len(rows) + 1, dtype=float)
-    m = spa.coo_matrix((marker, (rows, cols)), shape=shape).tocsc()
-    m.sort_indices()
-    if m.nnz != len(rows):
-        raise AssertionError("duplicate entries in the QP pattern")
-    pos = np.empty(len(rows), dtype=np.int64)
-    pos[m.data.astype(np.int64) - 1] = np.arange(m.nnz)
-    return m.indptr.copy(), m.indices.copy(), pos
+    def sensitivities(self, s: np.ndarray, dyn: np.ndarray) -> np.ndarray:
+        """``[G_k | c_k]`` (N, 5, 2N + 1) from the map's compact sensitivities ``s``
+        (N, 5, 5) and the defects ``dyn`` (N, 5): row block k is ``dx_{k+1}``."""
+        n, nu = self.n, self.nu
+        g = np.empty((n, NX, nu + 1))
+        g[0] = 0.0
+        g[0, :, 0:NU] = s[0, :, 3:5]
+        g[0, :, nu] = dyn[0]
+        for k in range(1, n):  # dx_{k+1} = A_k dx_k + B_k du_k + d_k
+            prev = g[k - 1]
+            gk = g[k]
+            # A_k = [e_X, e_Y, S_k[:, 0:3]]: X and Y carry over, phi and the wheels go through S_k
+            np.matmul(s[k, :, 0:3], prev[2:5], out=gk)
+            gk[0] += prev[0]
+            gk[1] += prev[1]
+            gk[:, nu] += dyn[k]
+            gk[:, NU * k:NU * k + NU] = s[k, :, 3:5]  # columns >= 2k of prev are zero
+        return g
 
 
 def _guard_correction(tau, w1, bw, w_aim, tmax):
@@ -347,7 +330,7 @@ def _guard_correction(tau, w1, bw, w_aim, tmax):
 
 
 class NonlinearMPC:
-    """Multiple-shooting nonlinear MPC (SQP / real-time iteration on OSQP).
+    """Multiple-shooting nonlinear MPC (SQP / real-time iteration, condensed QPs on DAQP).
 
     Parameters
     ----------
@@ -374,22 +357,13 @@ class NonlinearMPC:
         self.qd = np.array(tuning.q)
         self.pd = np.array(tuning.p)
         self.rd = np.array(tuning.r)
-        self.layout = _QPLayout(n, tuning.wheel_speed_constraint)
+        self.qp = _CondensedQP(n, self.rd, tuning.wheel_speed_constraint)
         #: reference rows used for x_0..x_N
         self.rows = np.clip(self.delay + np.arange(n + 1), 0, PREVIEW - 1)
         self._shift = np.minimum(np.arange(1, n + 1), n - 1)
-        lay = self.layout
-        dual_blocks = [np.arange(NX * n).reshape(n, NX), NX * n + np.arange(NU * n).reshape(n, NU)]
-        if lay.wheel:
-            dual_blocks.append((NX + NU) * n + np.arange(2 * n).reshape(n, 2))
-        self._dual_shift = np.concatenate([b[self._shift].ravel() for b in dual_blocks])
         self._lim_u = np.full(NU * n, params.max_torque)
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
-        self.settings = CONVERGE_SETTINGS if tuning.sqp_converge else RTI_SETTINGS
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
-        self.solver: osqp.OSQP | None = None
-        self._n_nb = -1  # neighbours the Hessian was built for
-        self._rho: float | None = None  # rho for the next QP setup (a restored state)
         self.reset()
 
     # -- state -------------------------------------------------------------------------
@@ -398,7 +372,6 @@ class NonlinearMPC:
         self.u_prev = np.zeros(NU)
         self.xbar: np.ndarray | None = None  # (N, 5) x_1..x_N
         self.ubar: np.ndarray | None = None  # (N, 2) u_0..u_{N-1}
-        self.dual: np.ndarray | None = None
         self.terminal_weight: np.ndarray | None = None  #: current P_f (5, 5)
         self.terminal_linearisation = None  #: (A, B) of the last DARE
         self._term_key: np.ndarray | None = None
@@ -411,13 +384,11 @@ class NonlinearMPC:
     def get_state(self) -> dict:
         """Everything that affects the next outputs (module docstring), JSON-serialisable."""
         lin = self.terminal_linearisation
-        rho = qp_solver.current_rho(self.solver) if self.solver is not None else self._rho
         return {
             "kind": "NonlinearMPC",
             "u_prev": st.dump(self.u_prev),
             "xbar": st.dump(self.xbar),
             "ubar": st.dump(self.ubar),
-            "dual": st.dump(self.dual),
             "fresh_shift": bool(self._fresh_shift),
             "backup": None if self._backup is None else [st.dump(a) for a in self._backup],
             "terminal_weight": st.dump(self.terminal_weight),
@@ -426,28 +397,21 @@ class NonlinearMPC:
             "term_base": st.dump(self._term_base),
             "term_turn": float(self._term_turn),
             "dare_count": int(self.dare_count),
-            "n_nb": int(self._n_nb),
-            "rho": None if rho is None else float(rho),
         }
 
     def set_state(self, state: dict) -> None:
         """Restore a :meth:`get_state` result of a controller with the same parameters (the
-        dict is neither mutated nor kept); OSQP is set up afresh, with the saved rho, at the
-        next step."""
-        keys = ["u_prev", "xbar", "ubar", "dual", "fresh_shift", "backup", "terminal_weight",
-                "terminal_linearisation", "term_key", "term_base", "term_turn", "dare_count",
-                "n_nb", "rho"]
+        dict is neither mutated nor kept).  The QP solver keeps nothing between samples
+        (an active-set solve of a fresh QP), so this is the whole state."""
+        keys = ["u_prev", "xbar", "ubar", "fresh_shift", "backup", "terminal_weight",
+                "terminal_linearisation", "term_key", "term_base", "term_turn", "dare_count"]
         st.fields(state, "NonlinearMPC", keys)
-        n, m = self.horizon, self.layout.m
+        n = self.horizon
         lin, backup = state["terminal_linearisation"], state["backup"]
-        rho = state["rho"]
-        if rho is not None and not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
-            raise ValueError(f"rho must be a finite number > 0 or None, got {rho!r}")
         values = dict(
             u_prev=st.load(state["u_prev"], (NU,), "u_prev"),
             xbar=st.load(state["xbar"], (n, NX), "xbar"),
             ubar=st.load(state["ubar"], (n, NU), "ubar"),
-            dual=st.load(state["dual"], (m,), "dual"),
             _fresh_shift=bool(state["fresh_shift"]),
             _backup=None if backup is None else (st.load(backup[0], (n, NX), "backup"),
                                                  st.load(backup[1], (n, NU), "backup")),
@@ -458,12 +422,9 @@ class NonlinearMPC:
             _term_base=st.load(state["term_base"], (NX, NX), "term_base"),
             _term_turn=float(state["term_turn"]),
             dare_count=int(state["dare_count"]),
-            _n_nb=int(state["n_nb"]),
-            _rho=None if rho is None else float(rho),
         )
         for name, value in values.items():
             setattr(self, name, value)
-        self.solver = None
 
     # -- problem data --------------------------------------------------------------------
     def neighbour_errors(self, inp: ControllerInputs) -> np.ndarray:
@@ -493,30 +454,34 @@ class NonlinearMPC:
         p = self.p
         xl = np.array(row[:NX], float)
         ul = np.array(row[NX:NX + NU], float)
-        v, om = robot.body_velocity(xl, p)
+        wr, wl = float(xl[3]), float(xl[4])
+        v = p.wheel_radius * (wr + wl) / 2.0
         if not v >= REST_SPEED:
-            xl[3], xl[4] = robot.wheel_speeds(REST_SPEED, om, p)
-        key = np.array([xl[2], xl[3], xl[4], ul[0], ul[1]])
+            om = p.wheel_radius * (wr - wl) / (2.0 * p.half_track)
+            wr, wl = (float(w) for w in robot.wheel_speeds(REST_SPEED, om, p))
+            xl[3], xl[4] = wr, wl
+        key = (float(xl[2]), wr, wl, float(ul[0]), float(ul[1]))
         if self._term_key is not None:
-            dk = np.abs(key - self._term_key)
-            turn = float(wrap_angle(key[0] - self._term_key[0]))
+            old = self._term_key.tolist()
+            turn = (key[0] - old[0] + math.pi) % (2.0 * math.pi) - math.pi
             tol = TERMINAL_RELINEARISE
-            w_tol = tol[1] * max(abs(self._term_key[1]), abs(self._term_key[2]))
-            if abs(turn) <= tol[0] and max(dk[1], dk[2]) <= w_tol and max(dk[3], dk[4]) <= tol[2]:
+            w_tol = tol[1] * max(abs(old[1]), abs(old[2]))
+            if (abs(turn) <= tol[0] and max(abs(key[1] - old[1]), abs(key[2] - old[2])) <= w_tol
+                    and max(abs(key[3] - old[3]), abs(key[4] - old[4])) <= tol[2]):
                 if turn == self._term_turn:
                     return self.terminal_weight, False
-                rot = np.eye(NX)
                 c, s = math.cos(turn), math.sin(turn)
-                rot[:2, :2] = ((c, -s), (s, c))
-                self.terminal_weight = rot @ self._term_base @ rot.T
+                rot = np.array([[c, -s], [s, c]])
+                pw = self._term_base.copy()  # T P T' with T = diag(rot, 1, 1, 1)
+                pw[:2] = rot @ pw[:2]
+                pw[:, :2] = pw[:, :2] @ rot.T
+                self.terminal_weight = pw
                 self._term_turn = turn
                 return self.terminal_weight, True
+        key = np.array(key)
         _, a, b = self.map.linearise(xl, ul)
         try:
-            pf, _, _ = control.dare(a, b, np.diag(self.qd), np.diag(self.rd))
-            pf = 0.5 * (pf + pf.T)
-            if not np.all(np.isfinite(pf)):
-                raise ValueError("non-finite DARE solution")
+            pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight)
         except Exception:  # noqa: BLE001  (not stabilisable / detectable): keep the previous weight
             pf = self.terminal_weight if self.terminal_weight is not None else np.diag(self.qd)
         self.dare_count += 1
@@ -527,29 +492,22 @@ class NonlinearMPC:
         self.terminal_linearisation = (a, b)
         return pf, True
 
-    def _ensure_qp(self, n_nb: int) -> None:
-        """Set up OSQP once, again if the number of neighbours changed (the duals are then
-        dropped), or after :meth:`set_state` (with the saved rho)."""
-        if self.solver is not None and n_nb == self._n_nb:
-            return
-        lay = self.layout
-        if n_nb != self._n_nb:
-            self.dual = None
-        self._n_nb = n_nb
-        self._w_stage = self.qd + n_nb * self.pd
-        self._w_form = n_nb * np.diag(self.pd)
-        self._a_data = lay.a_const.copy()
-        pmat = spa.csc_matrix((self._hessian_data(self.terminal_weight), lay.p_indices, lay.p_indptr),
-                              shape=(lay.nz, lay.nz))
-        amat = spa.csc_matrix((self._a_data.copy(), lay.a_indices, lay.a_indptr), shape=(lay.m, lay.nz))
-        self.solver = qp_solver.setup(pmat, None, amat, np.full(lay.m, -np.inf), np.full(lay.m, np.inf),
-                                      self.settings, self._rho)
-        self._rho = None
+    def _state_weights(self, n_nb: int, pf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian blocks of the cost in the predicted states: the stage diagonal (5,)
+        for x_1..x_{N-1} and the terminal block (5, 5) for x_N (P_f, or Q without the
+        terminal cost), both with the formation term of ``n_nb`` neighbours, times 2."""
+        w_stage = 2.0 * (self.qd + n_nb * self.pd)
+        w_term = pf if pf is not None and self.tuning.terminal_cost else np.diag(self.qd)
+        return w_stage, 2.0 * (w_term + n_nb * np.diag(self.pd))
 
-    def _hessian_data(self, pf: np.ndarray | None) -> np.ndarray:
-        """CSC data of the QP's P for the terminal weight ``pf`` (None: Q)."""
-        w_term = (pf if pf is not None and self.tuning.terminal_cost else np.diag(self.qd)) + self._w_form
-        return self.layout.hessian_values(self._w_stage, w_term, self.rd)
+    def _solve_qp(self, h: np.ndarray, f: np.ndarray, a: np.ndarray, hi: np.ndarray,
+                  lo: np.ndarray) -> tuple[np.ndarray | None, int, str]:
+        """``min 1/2 x'Hx + f'x`` with simple bounds ``lo[:2N] <= x <= hi[:2N]`` and rows
+        ``lo[2N:] <= a x <= hi[2N:]`` (DAQP, dual active set; exact up to rounding).
+        Returns (x or None on failure, iterations, status text)."""
+        x, _, flag, info = daqp.solve(h, f, a, hi, lo, self.qp.sense.copy())
+        status = _DAQP_STATUS.get(int(flag), f"exit flag {int(flag)}")
+        return (x if flag == 1 else None), int(info["iterations"]), status
 
     # -- cost ------------------------------------------------------------------------------
     def errors(self, xbar: np.ndarray, xr: np.ndarray) -> np.ndarray:
@@ -596,7 +554,7 @@ class NonlinearMPC:
         return x
 
     def _compute(self, inp: ControllerInputs) -> ControllerOutputs:
-        n, lay = self.horizon, self.layout
+        n, qp = self.horizon, self.qp
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref))):
@@ -606,9 +564,7 @@ class NonlinearMPC:
         ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
         n_nb = len(ej)
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
-        self._ensure_qp(n_nb)
-        p_data = self._hessian_data(pf)
-        a_data = self._a_data
+        w_stage, w_term = self._state_weights(n_nb, pf)
         self._guess(x0)
         xbar, ubar = self.xbar, self.ubar
         self._backup = (xbar.copy(), ubar.copy())
@@ -618,16 +574,17 @@ class NonlinearMPC:
         qx = 2.0 * self.qd
         qf = 2.0 * self.pd
         r2 = 2.0 * self.rd
-        y = self.dual[self._dual_shift] if self.dual is not None else np.zeros(lay.m)
         e_star = self.terminal_target(ej)
+        nu = qp.nu
         total_iter, it, step = 0, 0, math.inf
-        status = None
+        status = ""
         while it < self.max_iter:
             xs[1:] = xbar[:-1]
             f, s = self.map.linearise_compact(xs, ubar)
             if self._fresh_shift:
                 xbar[-1] = f[-1]  # shifted guess: last state = F(previous x_N, previous u_{N-1})
                 self._fresh_shift = False
+            # gradient of the cost in (dx_1..dx_N, du_0..du_{N-1})
             e = xbar - xr
             e[:, 2] = wrap_angle(e[:, 2])
             gx = qx * e
@@ -637,38 +594,43 @@ class NonlinearMPC:
                 dd = e[None] - ej
                 dd[..., 2] = wrap_angle(dd[..., 2])
                 gx += qf * dd.sum(axis=0)
-            du = np.diff(np.vstack([self.u_prev, ubar]), axis=0)
-            gdu = r2 * du
+            gdu = np.empty((n, NU))
+            gdu[0] = ubar[0] - self.u_prev
+            np.subtract(ubar[1:], ubar[:-1], out=gdu[1:])
+            gdu *= r2
             gu = gdu.copy()
             gu[:-1] -= gdu[1:]
-            q = np.concatenate([gx.ravel(), gu.ravel()])
-            dyn = (f - xbar).ravel()
+            # condensed QP: dx = G du + c
+            gc = qp.sensitivities(s, f - xbar)
+            g, c = gc[:, :, :nu], gc[:, :, nu]
+            wgc = w_stage[None, :, None] * gc
+            wgc[-1] = w_term @ gc[-1]
+            wgc[:, :, nu] += gx
+            # [H | f] = G' [W G | W c + g_x] summed over the horizon, plus the torque terms
+            hf = g.reshape(n * NX, nu).T @ wgc.reshape(n * NX, nu + 1)
+            h = hf[:, :nu]
+            h += qp.p_uu
+            h = 0.5 * (h + h.T)
+            lin = hf[:, nu] + gu.ravel()
             uf = ubar.ravel()
-            parts_l, parts_u = [dyn, -lim_u - uf], [dyn, lim_u - uf]
-            if lay.wheel:
-                wf = xbar[:, 3:5].ravel()
-                parts_l.append(-lim_w - wf)
-                parts_u.append(lim_w - wf)
-            lo, hi = np.concatenate(parts_l), np.concatenate(parts_u)
-            avals = -np.concatenate([s[1:, :, 0:3].ravel(), s[:, :, 3:5].ravel()])
-            a_data[lay.a_var_idx] = avals[lay.a_var_order]
-            qp_solver.update(self.solver, q, lo, hi, p_data, a_data)
-            self.solver.warm_start(x=np.zeros(lay.nz), y=y)
-            res = self.solver.solve(raise_error=False)
-            status = res.info.status_val
-            total_iter += int(res.info.iter)
+            if qp.wheel:
+                rows = g[:, 3:5, :].reshape(2 * n, nu)
+                wf = xbar[:, 3:5].ravel() + c[:, 3:5].ravel()
+                lo = np.concatenate([-lim_u - uf, -lim_w - wf])
+                hi = np.concatenate([lim_u - uf, lim_w - wf])
+            else:
+                rows, lo, hi = qp.no_rows, -lim_u - uf, lim_u - uf
+            dz, iters, status = self._solve_qp(h, lin, rows, hi, lo)
+            total_iter += iters
             it += 1
-            dz = res.x
-            if status not in _ACCEPTED or not np.all(np.isfinite(dz)):
-                return self._fallback(inp, f"OSQP: {res.info.status}", x0=x0, iterations=it,
-                                      osqp_iterations=total_iter)
-            y = res.y
-            xbar += dz[:NX * n].reshape(n, NX)
-            ubar += dz[NX * n:].reshape(n, NU)
-            step = float(np.max(np.abs(dz)))
+            if dz is None or not np.all(np.isfinite(dz)):
+                return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
+            dx = g @ dz + c
+            xbar += dx
+            ubar += dz.reshape(n, NU)
+            step = max(float(np.max(np.abs(dx))), float(np.max(np.abs(dz))))
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
-        self.dual = y.copy()
         tau, saturated, guarded = self._limit(x0, ubar[0].copy(), s[0])
         e_plan = self.errors(xbar, xr)
         plan = np.empty((PREVIEW, NX))
@@ -677,7 +639,7 @@ class NonlinearMPC:
         plan[n + 1:] = e_plan[-1]
         if not (np.all(np.isfinite(plan)) and np.all(np.isfinite(tau))):
             return self._fallback(inp, "non-finite solution", x0=x0)
-        extra = {"osqp_iterations": total_iter, "qp_status": str(osqp.SolverStatus(status).name),
+        extra = {"qp_iterations": total_iter, "qp_status": status,
                  "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
                  "x0": x0, "xbar": xbar.copy(), "ubar": ubar.copy()}
         self._backup = None
@@ -698,7 +660,6 @@ class NonlinearMPC:
                 x = self.map.step(x, self.ubar[k:k + 1])
                 xs[k] = x[0]
             self.xbar = xs
-            self.dual = None
             self._fresh_shift = False
             return
         # keep the heading of the iterate on the same branch as the measured one
@@ -720,7 +681,8 @@ class NonlinearMPC:
         tmax, wmax = p.max_torque, p.max_wheel_speed
         tau = np.clip(tau, -tmax, tmax)
         guarded = False
-        if self.layout.wheel and np.max(np.abs(self.xbar[0, 3:5])) > wmax - GUARD_MARGIN:
+        w_pred = max(abs(float(self.xbar[0, 3])), abs(float(self.xbar[0, 4])))
+        if self.qp.wheel and w_pred > wmax - GUARD_MARGIN:
             bw = s0[3:5, 3:5]  # d w_1 / d u_0 (at the linearisation point: Newton-like)
             w_aim = wmax - WHEEL_GUARD_TOL
             for _ in range(6):
@@ -729,12 +691,12 @@ class NonlinearMPC:
                     break
                 guarded = True
                 tau = _guard_correction(tau, w1, bw, w_aim - 0.1 * WHEEL_GUARD_TOL, tmax)
-        at_torque = bool(np.any(np.abs(tau) >= tmax * (1.0 - SATURATION_TOL)))
-        at_speed = bool(self.layout.wheel and np.any(np.abs(self.xbar[0, 3:5]) >= wmax - 1e-3))
-        return tau, at_torque or at_speed or guarded, guarded
+        at_torque = max(abs(float(tau[0])), abs(float(tau[1]))) >= tmax * (1.0 - SATURATION_TOL)
+        at_speed = self.qp.wheel and w_pred >= wmax - 1e-3
+        return tau, bool(at_torque or at_speed or guarded), guarded
 
     def _fallback(self, inp: ControllerInputs, reason: str, x0: np.ndarray | None = None,
-                  iterations: int = 0, osqp_iterations: int = 0) -> ControllerOutputs:
+                  iterations: int = 0, qp_iterations: int = 0) -> ControllerOutputs:
         """Apply the shifted previous plan's next input, saturated; never raises."""
         p, n = self.p, self.horizon
         tmax = p.max_torque
@@ -759,7 +721,6 @@ class NonlinearMPC:
             plan_ok = False
             tau = np.clip(np.nan_to_num(np.asarray(self.u_prev, float)), -tmax, tmax)
             plan = np.zeros((PREVIEW, NX))
-        self.dual = None
         self._backup = None
         if plan_ok:
             self._prepare_next(tau)
@@ -769,4 +730,4 @@ class NonlinearMPC:
         saturated = bool(np.any(np.abs(tau) >= tmax * (1.0 - SATURATION_TOL)))
         return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
                                  status=Status.FALLBACK, iterations=iterations, saturated=saturated,
-                                 extra={"reason": reason, "osqp_iterations": osqp_iterations})
+                                 extra={"reason": reason, "qp_iterations": qp_iterations})

@@ -83,7 +83,7 @@ def test_restored_state_reproduces_the_outputs_bit_for_bit(name, delay):
     _, x1 = run(ctrl, x0, 0, 12)
     state = ctrl.get_state()
     text = json.dumps(state)
-    if name != "fl":
+    if name in ("mpc", "laguerre"):  # OSQP's adapted rho is part of the state (NMPC's DAQP keeps none)
         assert '"rho"' in text
     first, _ = run(ctrl, x1, 12, 30)
     # restore into the same controller, from the JSON text
@@ -100,7 +100,7 @@ def test_restored_state_reproduces_the_outputs_bit_for_bit(name, delay):
     assert json.dumps(state) == text  # nor aliased: the fresh controller's steps did not change it
 
 
-@pytest.mark.parametrize("name", ["mpc", "nmpc"])
+@pytest.mark.parametrize("name", ["mpc"])
 def test_state_carries_an_adapted_rho(name):
     """The saved rho is the solver's current one (adaptive rho changes it while solving)."""
     ctrl = FACTORIES[name](1)
@@ -110,7 +110,7 @@ def test_state_carries_an_adapted_rho(name):
     for k in range(40):
         out = ctrl.compute(inputs(k * TS, x))
         x = robot.step(x, out.tau, TS, P)
-        rhos.add(ctrl.get_state()["qp"]["rho"] if name == "mpc" else ctrl.get_state()["rho"])
+        rhos.add(ctrl.get_state()["qp"]["rho"])
     assert len(rhos) > 1
 
 

@@ -309,28 +309,22 @@ def test_qp_failure_applies_the_shifted_previous_plan():
     first = ctrl.compute(inputs(0.0, x, ref_fn))
     plan_u = first.extra["ubar"].copy()
 
-    class Failed:
-        def __init__(self, solver):
-            self.solver = solver
+    working = ctrl._solve_qp
 
-        def __getattr__(self, name):
-            return getattr(self.solver, name)
+    def failed(*args):  # the QP solver reports the QP infeasible
+        _, iterations, _ = working(*args)
+        return None, iterations, "infeasible"
 
-        def solve(self, raise_error=False):
-            res = self.solver.solve(raise_error=False)
-            res.info.status_val = 3  # primal infeasible
-            res.info.status = "primal infeasible"
-            return res
-
-    ctrl.solver = Failed(ctrl.solver)
+    ctrl._solve_qp = failed
     out = ctrl.compute(inputs(TS, x, ref_fn))
+    assert out.extra["reason"] == "QP: infeasible"
     assert out.status == Status.FALLBACK
     np.testing.assert_allclose(out.tau, np.clip(plan_u[1], -P.max_torque, P.max_torque))
     assert np.all(np.isfinite(out.plan)) and out.plan.shape == (PREVIEW, 5)
     out2 = ctrl.compute(inputs(2 * TS, x, ref_fn))  # still failing: the plan keeps shifting
     assert out2.status == Status.FALLBACK
     np.testing.assert_allclose(out2.tau, np.clip(plan_u[2], -P.max_torque, P.max_torque))
-    ctrl.solver = ctrl.solver.solver  # solver back: normal operation resumes
+    ctrl._solve_qp = working  # solver back: normal operation resumes
     assert ctrl.compute(inputs(3 * TS, x, ref_fn)).status in (Status.OK, Status.SATURATED)
 
 
@@ -378,7 +372,7 @@ def test_published_plan_is_the_predicted_tracking_error():
     np.testing.assert_allclose(out.plan[1:11], tracking_error(out.extra["xbar"], ref[2:12]), atol=1e-12)
     np.testing.assert_array_equal(out.plan[11:], np.repeat(out.plan[10:11], PREVIEW - 11, axis=0))
     assert abs(out.plan[10, 0]) < abs(out.plan[0, 0])
-    assert out.iterations == 1 and out.extra["osqp_iterations"] > 0
+    assert out.iterations == 1 and out.extra["qp_iterations"] > 0
 
 
 def test_formation_term_pulls_towards_the_neighbours_errors():
