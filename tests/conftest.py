@@ -1,4 +1,5 @@
 """Shared fixtures."""
+import orchestrator  # noqa: F401  (first: one BLAS thread per process, before NumPy is imported)
 import pytest
 
 from fmus.build import build_fmus
