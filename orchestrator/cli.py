@@ -88,6 +88,7 @@ def _parser() -> argparse.ArgumentParser:
 # Commands that live in their own module: each has ``add_arguments(parser)`` and
 # ``command(args) -> int`` (raising UsageError or ScenarioError for bad input).
 _PLUGIN_COMMANDS: dict[str, tuple[str, str]] = {
+    "sweep": ("sweep", "run a batch study (Cartesian axes or Monte Carlo) on a Dask cluster"),
 }
 
 

@@ -1,0 +1,420 @@
+"""The results of a sweep: ``results.csv`` (streamed, resumable) and the summary.
+
+``DIR/results.csv`` has one row per finished run, appended and flushed as the
+run finishes, with the columns (:func:`result_columns`):
+
+* ``run_id``, ``status`` (``ok`` or ``failed``), ``error`` (empty when ok);
+* one column per parameter of the sweep (Monte Carlo: ``sample`` first), the
+  value as written in the sweep file (lists as JSON);
+* every metric of :func:`orchestrator.metrics.compute_metrics`, nested keys
+  joined with dots and per-robot lists named by component, e.g.
+  ``robots.robot1.tracking_iae.x`` or ``controller_step_ms.p95``; a metric that
+  is also a parameter (``controller``, ``formation_cost``) appears once; the
+  constant ``limits.*`` and the ``completed`` / ``error`` keys are left out;
+* ``task_wall_s`` (the whole task on its worker [s]) and ``worker`` (``host:pid``).
+
+Cells: empty for None, ``true`` / ``false``, integers as such, floats as
+``repr`` (the shortest text that reads back to the same double), so a rerun's
+file can be compared bit for bit.  :data:`WALL_CLOCK_COLUMNS` are the columns
+that measure wall-clock time and differ between identical runs.
+
+A rerun reads the file back: a run id with a row whose status is ``ok`` (and,
+without ``--retry-failed``, any row) is not run again; the last row of a run
+id is its result.  ``DIR/sweep.json`` records the sweep's fingerprint
+(:attr:`orchestrator.sweep.Sweep.fingerprint`): a directory holding another
+sweep's results is refused rather than mixed.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .sweep import Sweep, SweepRun
+
+__all__ = ["FIXED_COLUMNS", "TAIL_COLUMNS", "WALL_CLOCK_COLUMNS", "SUMMARY_METRICS", "flatten_metrics",
+           "result_columns", "encode_cell", "read_results", "ResultsFile", "write_summary", "metric_value"]
+
+FIXED_COLUMNS = ("run_id", "status", "error")
+TAIL_COLUMNS = ("task_wall_s", "worker")
+#: columns measuring wall-clock time or naming the worker: they differ between identical runs
+WALL_CLOCK_COLUMNS = ("wall_time_s", "real_time_factor", "controller_step_ms.median", "controller_step_ms.p95",
+                      "task_wall_s", "worker")
+#: metric keys left out of results.csv (constant per sweep, or given by status / error)
+_DROPPED = ("completed", "error")
+_DROPPED_PREFIXES = ("limits.",)
+#: component names of the per-robot list metrics
+_LIST_LABELS = {"control_effort": ("tauR", "tauL"), "tracking_iae": ("x", "y", "phi")}
+
+
+# =========================================================================== columns and cells
+def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
+    """Nested metrics -> ``{"a.b.c": value}``; lists become one key per component
+    (``tracking_iae.x``, ``.y``, ``.phi``; unknown lists ``[1]``, ``[2]``, ...)."""
+    flat: dict = {}
+    for name, value in metrics.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, dict):
+            flat.update(flatten_metrics(value, key + "."))
+        elif isinstance(value, (list, tuple)):
+            labels = _LIST_LABELS.get(str(name))
+            if labels is None or len(labels) != len(value):
+                labels = [f"[{k}]" for k in range(1, len(value) + 1)]
+            for label, v in zip(labels, value):
+                flat[f"{key}.{label}" if not label.startswith("[") else f"{key}{label}"] = v
+        else:
+            flat[key] = value
+    return flat
+
+
+def _template_metrics(scenario) -> dict:
+    """The metric keys of a run of ``scenario`` (those of a run that recorded nothing)."""
+    import numpy as np
+
+    from .metrics import RunTable, compute_metrics
+
+    empty = RunTable(time=np.empty(0), columns=(), data=np.empty((0, 0)))
+    return flatten_metrics(compute_metrics(empty, scenario, wall_time_s=0.0, completed=False))
+
+
+def _keep_metric(key: str, params) -> bool:
+    return key not in _DROPPED and not key.startswith(_DROPPED_PREFIXES) and key not in params
+
+
+def result_columns(sweep: Sweep) -> list[str]:
+    """The header of the sweep's ``results.csv``."""
+    params = list(sweep.parameters)
+    metrics = [k for k in _template_metrics(sweep.scenario) if _keep_metric(k, params)]
+    return list(FIXED_COLUMNS) + params + metrics + list(TAIL_COLUMNS)
+
+
+def encode_cell(value) -> str:
+    """One CSV cell: '' for None, true/false, int, float repr, JSON for lists, str otherwise."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, (list, tuple, dict)):
+        return json.dumps(value)
+    return " ".join(str(value).split()) if isinstance(value, str) and "\n" in value else str(value)
+
+
+def read_results(path: Path) -> tuple[list[str], list[dict]]:
+    """The header and rows of a ``results.csv`` (a last line cut short by a killed client is dropped)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return [], []
+    lines = list(csv.reader(text.splitlines(keepends=True)))
+    if not lines:
+        return [], []
+    header, rows = lines[0], []
+    for k, cells in enumerate(lines[1:], 1):
+        if len(cells) != len(header):
+            continue  # a line cut short
+        if k == len(lines) - 1 and not text.endswith("\n"):
+            continue  # the last line without its newline: cut inside its last cell
+        rows.append(dict(zip(header, cells)))
+    return header, rows
+
+
+# =========================================================================== the results file
+class ResultsFile:
+    """``DIR/results.csv`` of one sweep, opened for appending (a context manager).
+
+    Entering takes an exclusive lock on ``DIR/.sweep.lock`` (a second ``formation
+    sweep`` into the same directory is refused), checks ``DIR/sweep.json`` against the
+    sweep's fingerprint, rewrites the file when its header is not the current one
+    (rows kept, new columns empty) and reads the rows already there.
+    """
+
+    def __init__(self, out_dir: Path, sweep: Sweep):
+        self.out_dir = Path(out_dir)
+        self.sweep = sweep
+        self.path = self.out_dir / "results.csv"
+        self.columns = result_columns(sweep)
+        self.rows: list[dict] = []
+        self._file = None
+        self._lock = None
+
+    def __enter__(self) -> ResultsFile:
+        self._take_lock()
+        try:
+            self._check_fingerprint()
+            header, rows = read_results(self.path)
+            self.rows = rows
+            if header and header != self.columns:
+                self._rewrite(rows)
+            new = not self.path.is_file() or self.path.stat().st_size == 0
+            self._file = open(self.path, "a", encoding="utf-8", newline="")
+            self._writer = csv.writer(self._file, lineterminator="\n")
+            if new:
+                self._writer.writerow(self.columns)
+                self._file.flush()
+        except BaseException:
+            self._release()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._release()
+        return False
+
+    # ----------------------------------------------------------------- lock, fingerprint
+    def _take_lock(self) -> None:
+        import fcntl
+
+        from .cli import UsageError
+
+        self._lock = open(self.out_dir / ".sweep.lock", "a+", encoding="utf-8")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock.close()
+            self._lock = None
+            raise UsageError(f"formation sweep: {self.out_dir}: another sweep is writing into this directory") from None
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def _check_fingerprint(self) -> None:
+        from .cli import UsageError
+
+        record = self.out_dir / "sweep.json"
+        try:
+            known = json.loads(record.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            known = None
+        except (OSError, ValueError):
+            known = {}
+        if known is None and self.path.is_file():
+            raise UsageError(f"formation sweep: {self.out_dir}: holds a results.csv but no sweep.json "
+                             "(not a sweep's output directory?); use another --out")
+        if known is not None and known.get("fingerprint") != self.sweep.fingerprint:
+            raise UsageError(f"formation sweep: {self.out_dir}: holds the results of another sweep "
+                             f"({known.get('file', '?')}; its base scenario, overrides, seed, parameters or "
+                             "distributions differ); use another --out or delete that directory")
+        from fmus.build import source_hash
+
+        info = {"file": str(self.sweep.path), "fingerprint": self.sweep.fingerprint, "mode": self.sweep.mode,
+                "base": self.sweep.base, "base_path": str(self.sweep.base_path), "seed": self.sweep.seed,
+                "samples": self.sweep.samples, "parameters": list(self.sweep.parameters),
+                "runs": len(self.sweep.runs), "source_hash": source_hash()}
+        partial = self.out_dir / ".sweep.json.partial"
+        partial.write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+        os.replace(partial, record)
+
+    def _rewrite(self, rows: list[dict]) -> None:
+        partial = self.out_dir / ".results.csv.partial"
+        with open(partial, "w", encoding="utf-8", newline="") as f:
+            writer = csv.writer(f, lineterminator="\n")
+            writer.writerow(self.columns)
+            for row in rows:
+                writer.writerow([row.get(c, "") for c in self.columns])
+        os.replace(partial, self.path)
+
+    # ----------------------------------------------------------------- rows
+    def finished_ids(self, retry_failed: bool = False) -> set[str]:
+        """Run ids not to run again: with a row (``retry_failed``: with an ``ok`` last row)."""
+        last = self._last_rows()
+        return {rid for rid, row in last.items() if not retry_failed or row.get("status") == "ok"}
+
+    def _last_rows(self) -> dict[str, dict]:
+        last: dict[str, dict] = {}
+        for row in self.rows:
+            last[row["run_id"]] = row
+        return last
+
+    def current_rows(self) -> dict[str, dict]:
+        """run id -> last row, for the runs of the current sweep, in the sweep's order."""
+        last = self._last_rows()
+        return {r.run_id: last[r.run_id] for r in self.sweep.runs if r.run_id in last}
+
+    def append(self, run: SweepRun, outcome: dict) -> dict:
+        """Write the row of ``run`` from a task ``outcome`` and flush it; return the row (as text cells)."""
+        values = {"run_id": run.run_id, "status": outcome.get("status", "failed"),
+                  "error": outcome.get("error") or ""}
+        values.update(run.params)
+        metrics = outcome.get("metrics")
+        if metrics:
+            for key, value in flatten_metrics(metrics).items():
+                if _keep_metric(key, run.params):
+                    values[key] = value
+        else:  # no metrics: the controller columns from the scenario (the base one if the run has none)
+            c = (run.scenario or self.sweep.scenario).controller
+            values.setdefault("controller", run.params.get("controller.kind", c.kind))
+            values.setdefault("formation_cost", run.params.get("controller.formation_cost", c.formation_cost))
+        for key in TAIL_COLUMNS:
+            values[key] = outcome.get(key)
+        row = {c: encode_cell(values.get(c)) for c in self.columns}
+        self._writer.writerow([row[c] for c in self.columns])
+        self._file.flush()
+        self.rows.append(row)
+        return row
+
+
+# =========================================================================== summary
+def _number(cell) -> float | None:
+    try:
+        value = float(cell)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
+def _sum_of(row: dict, suffixes: tuple[str, ...]) -> float | None:
+    total, found = 0.0, False
+    for key, cell in row.items():
+        if key.startswith("robots.") and key.endswith(suffixes):
+            value = _number(cell)
+            if value is None:
+                return None
+            total += value
+            found = True
+    return total if found else None
+
+
+#: the metrics of summary.png and summary.md: (key, label, unit, how to read it from a row)
+SUMMARY_METRICS = (
+    ("formation_error_rms", "formation error RMS", "m", lambda r: _number(r.get("formation_error_rms"))),
+    ("tracking_iae_position", "tracking IAE, x + y, sum over robots", "m.s",
+     lambda r: _sum_of(r, (".tracking_iae.x", ".tracking_iae.y"))),
+    ("control_effort", "control effort, sum over robots and wheels", "N^2.m^2.s",
+     lambda r: _sum_of(r, (".control_effort.tauR", ".control_effort.tauL"))),
+    ("min_obstacle_clearance", "min obstacle clearance", "m", lambda r: _number(r.get("min_obstacle_clearance"))),
+    ("max_abs_torque", "max |torque|", "N.m", lambda r: _number(r.get("max_abs_torque"))),
+    ("max_abs_wheel_speed", "max |wheel speed|", "rad/s", lambda r: _number(r.get("max_abs_wheel_speed"))),
+)
+
+
+def metric_value(row: dict, key: str) -> float | None:
+    """The value of the summary metric ``key`` (a :data:`SUMMARY_METRICS` key) in a results row."""
+    for name, _, _, read in SUMMARY_METRICS:
+        if name == key:
+            return read(row)
+    raise KeyError(key)
+
+
+def _groups(rows: dict[str, dict]) -> dict[str, list[dict]]:
+    """Rows by controller kind, in the order fl, mpc, laguerre, nmpc (then any other)."""
+    from wmr.config import CONTROLLER_KINDS
+
+    groups: dict[str, list[dict]] = {}
+    for row in rows.values():
+        groups.setdefault(row.get("controller") or "?", []).append(row)
+    order = [k for k in CONTROLLER_KINDS if k in groups] + sorted(k for k in groups if k not in CONTROLLER_KINDS)
+    return {k: groups[k] for k in order}
+
+
+def _stats(values: list[float]) -> dict:
+    import numpy as np
+
+    if not values:
+        return {"n": 0}
+    q25, median, q75 = np.percentile(values, [25, 50, 75])
+    return {"n": len(values), "median": float(median), "q25": float(q25), "q75": float(q75),
+            "iqr": float(q75 - q25), "min": float(min(values)), "max": float(max(values))}
+
+
+def _g(value, digits: int = 4) -> str:
+    return "" if value is None else f"{value:.{digits}g}"
+
+
+def write_summary(sweep: Sweep, rows: dict[str, dict], png: Path, md: Path) -> None:
+    """Write ``summary.png`` (box plots of :data:`SUMMARY_METRICS` per controller, ok runs)
+    and ``summary.md`` (the table behind it, the counts and the failed runs).
+
+    Parameters
+    ----------
+    sweep : Sweep
+    rows : dict
+        run id -> row (text cells) of the runs of the sweep, as ``ResultsFile.current_rows``.
+    png, md : pathlib.Path
+    """
+    groups = _groups(rows)
+    ok = {k: [r for r in g if r.get("status") == "ok"] for k, g in groups.items()}
+    values = {key: {k: [v for v in (read(r) for r in ok[k]) if v is not None] for k in groups}
+              for key, _, _, read in SUMMARY_METRICS}
+    _plot(sweep, groups, ok, values, png)
+    md.write_text(_markdown(sweep, rows, groups, ok, values, png), encoding="utf-8")
+
+
+def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    kinds = list(groups)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
+    for ax, (key, label, unit, _) in zip(axes.ravel(), SUMMARY_METRICS):
+        data = [values[key][k] for k in kinds]
+        positions = [i + 1 for i, d in enumerate(data) if d]
+        if positions:
+            ax.boxplot([d for d in data if d], positions=positions, widths=0.5, showfliers=False,
+                       medianprops={"color": "tab:red", "linewidth": 1.5})
+            for pos, d in zip(positions, [d for d in data if d]):
+                offsets = (np.arange(len(d)) / max(len(d) - 1, 1) - 0.5) * 0.3 if len(d) > 1 else np.zeros(1)
+                ax.plot(pos + offsets, d, "o", color="tab:blue", alpha=0.5, markersize=3.5)
+        else:
+            ax.text(0.5, 0.5, "no successful runs", transform=ax.transAxes, ha="center", va="center")
+        ax.set_xticks(range(1, len(kinds) + 1))
+        ax.set_xticklabels([f"{k}\n(n={len(values[key][k])})" for k in kinds])
+        ax.set_xlim(0.4, len(kinds) + 0.6)
+        ax.set_title(label, fontsize=10)
+        ax.set_ylabel(f"[{unit}]")
+        ax.grid(True, axis="y", alpha=0.3)
+    n_ok = sum(len(g) for g in ok.values())
+    n_all = sum(len(g) for g in groups.values())
+    fig.suptitle(f"Sweep {sweep.path.name}: {n_ok} of {n_all} recorded runs ok "
+                 f"({len(sweep.runs)} in the sweep), per controller", fontsize=12)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def _markdown(sweep: Sweep, rows, groups, ok, values, png: Path) -> str:
+    n_ok = sum(len(g) for g in ok.values())
+    failed = [r for r in rows.values() if r.get("status") != "ok"]
+    out = [f"# Sweep summary: {sweep.path.name}", "",
+           f"- sweep file: `{sweep.path}`; base scenario `{sweep.base}` (`{sweep.base_path}`)",
+           f"- {sweep.mode.replace('_', ' ')}: {len(sweep.runs)} runs"
+           + (f" ({sweep.samples} samples, seed {sweep.seed})" if sweep.samples else f", seed {sweep.seed}")
+           + "; parameters " + ", ".join(f"`{p}`" for p in sweep.parameters),
+           f"- recorded: {len(rows)} of {len(sweep.runs)}; ok {n_ok}, failed {len(failed)}", "",
+           f"![summary]({png.name})", "", "## Runs per controller", "",
+           "| controller | recorded | ok | failed | goal reached |", "|---|---|---|---|---|"]
+    for kind, group in groups.items():
+        reached = sum(1 for r in ok[kind] if r.get("goal_reached") == "true")
+        out.append(f"| {kind} | {len(group)} | {len(ok[kind])} | {len(group) - len(ok[kind])} | "
+                   f"{reached} of {len(ok[kind])} |")
+    out += ["", "## Metrics of the ok runs", "",
+            "Median, quartiles (q25, q75), interquartile range, min and max over the ok runs of each controller.",
+            "", "| metric | controller | n | median | q25 | q75 | IQR | min | max |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for key, label, unit, _ in SUMMARY_METRICS:
+        for kind in groups:
+            s = _stats(values[key][kind])
+            out.append(f"| {label} [{unit}] | {kind} | {s['n']} | {_g(s.get('median'))} | {_g(s.get('q25'))} | "
+                       f"{_g(s.get('q75'))} | {_g(s.get('iqr'))} | {_g(s.get('min'))} | {_g(s.get('max'))} |")
+    if failed:
+        out += ["", "## Failed runs", "", "| run_id | parameters | error |", "|---|---|---|"]
+        for row in failed:
+            params = ", ".join(f"{p}={row.get(p, '')}" for p in sweep.parameters)
+            error = " ".join(row.get("error", "").split()).replace("|", "\\|")
+            out.append(f"| {row['run_id']} | {params} | {error[:300]} |")
+    out.append("")
+    return "\n".join(out)

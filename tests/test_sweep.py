@@ -1,0 +1,458 @@
+"""formation sweep: sweep files, their expansion, runs on a Dask LocalCluster, failures, resume, determinism."""
+import csv
+import math
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from orchestrator import cli
+from orchestrator.scenario import ScenarioError, load_scenario
+from orchestrator.sweep import TEST_HOOKS_ENV, load_sweep, run_sweep
+from orchestrator.sweep_results import WALL_CLOCK_COLUMNS, read_results
+
+REPO = Path(__file__).resolve().parent.parent
+EXAMPLE = REPO / "examples" / "sweep_16.toml"
+PAPER = load_scenario("paper")
+
+# Short runs for the cluster: no obstacles (the planner then plans in ~0.1 s instead of ~4 s)
+QUICK = """
+base = "paper"
+obstacles = []
+[simulation]
+stop_time = 2.0
+[noise]
+position_std = 0.01
+heading_std = 0.01
+wheel_speed_std = 0.1
+seed = 3
+"""
+
+
+def write(tmp_path, text, name="sweep.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def load_text(tmp_path, text, name="sweep.toml"):
+    return load_sweep(write(tmp_path, text, name))
+
+
+# =========================================================================== expansion
+def test_cartesian_product_ids_and_values():
+    sweep = load_sweep(EXAMPLE)
+    assert sweep.mode == "axes" and sweep.parameters == ("controller", "formation_cost", "noise_seed")
+    assert len(sweep.runs) == 16
+    combos = {(r.params["controller"], r.params["formation_cost"], r.params["noise_seed"]) for r in sweep.runs}
+    assert combos == {(k, f, n) for k in ("fl", "mpc", "laguerre", "nmpc") for f in (True, False) for n in (1, 2)}
+    ids = [r.run_id for r in sweep.runs]
+    assert len(set(ids)) == 16 and all(len(i) == 12 and int(i, 16) >= 0 for i in ids)
+    for r in sweep.runs:
+        s = r.scenario
+        assert s.controller.kind == r.params["controller"]
+        assert s.controller.formation_cost is r.params["formation_cost"]
+        assert s.noise.seed == r.params["noise_seed"] and s.noise.position_std == 0.01
+        assert s.simulation.stop_time == 20.0 and s.obstacles == PAPER.obstacles
+    again = load_sweep(EXAMPLE)  # stable ids and scenarios
+    assert [r.run_id for r in again.runs] == ids and [r.scenario for r in again.runs] == [r.scenario for r in sweep.runs]
+    assert again.fingerprint == sweep.fingerprint
+
+
+def test_named_and_dotted_parameters_are_applied(tmp_path):
+    sweep = load_text(tmp_path, """
+base = "paper"
+[axes]
+disturbance_torque = [[0.05, -0.05]]
+disturbance_interval = [[3.0, 4.5]]
+disturbance_robot = ["robot2"]
+step_size = [0.025]
+"controller.kp" = [2.5, 6.0]
+planner.cruise_speed = [0.2]
+""")
+    assert sweep.parameters == ("disturbance_torque", "disturbance_interval", "disturbance_robot", "step_size",
+                                "controller.kp", "planner.cruise_speed")
+    assert [r.scenario.controller.kp for r in sweep.runs] == [2.5, 6.0]
+    s = sweep.runs[0].scenario
+    (d,) = s.disturbances
+    assert (d.robot, d.start, d.stop, d.torque) == ("robot2", 3.0, 4.5, (0.05, -0.05))
+    assert s.simulation.step_size == 0.025 and s.planner.cruise_speed == 0.2
+
+
+def test_disturbance_parameter_adds_one_when_the_base_has_none(tmp_path):
+    sweep = load_text(tmp_path, 'base = "paper"\ndisturbances = []\n[axes]\ndisturbance_torque = [[0.2, 0.0]]\n')
+    (d,) = sweep.runs[0].scenario.disturbances
+    assert (d.robot, d.start, d.stop, d.torque) == ("robot1", 10.0, 12.0, (0.2, 0.0))
+
+
+def test_perturbations_move_by_the_stated_amount_with_common_random_numbers(tmp_path):
+    sweep = load_text(tmp_path, """
+base = "paper"
+seed = 11
+[axes]
+controller = ["fl", "mpc"]
+initial_pose_perturbation = [0.0, 0.04, [0.08, 0.1]]
+obstacle_jitter = [0.0, 0.03]
+perturbation_seed = [0, 1]
+""")
+    assert len(sweep.runs) == 2 * 3 * 2 * 2
+    for r in sweep.runs:
+        assert r.scenario is not None, r.error
+        distance, heading = r.params["initial_pose_perturbation"]
+        for base, robot in zip(PAPER.robots, r.scenario.robots):
+            dx, dy = robot.initial_pose[0] - base.initial_pose[0], robot.initial_pose[1] - base.initial_pose[1]
+            assert math.hypot(dx, dy) == pytest.approx(distance, abs=1e-12)
+            assert abs(robot.initial_pose[2] - base.initial_pose[2]) == pytest.approx(heading, abs=1e-12)
+        for base, ob in zip(PAPER.obstacles, r.scenario.obstacles):
+            assert math.dist(base.center, ob.center) == pytest.approx(r.params["obstacle_jitter"], abs=1e-12)
+            assert ob.radius == base.radius
+
+    def poses(controller, magnitude, seed):
+        (run,) = [r for r in sweep.runs if r.params["controller"] == controller and r.params["obstacle_jitter"] == 0
+                  and r.params["initial_pose_perturbation"] == magnitude and r.params["perturbation_seed"] == seed]
+        return [rb.initial_pose for rb in run.scenario.robots]
+
+    assert poses("fl", [0.04, 0.0], 0) == poses("mpc", [0.04, 0.0], 0)  # every controller meets the same starts
+    assert poses("fl", [0.04, 0.0], 0) != poses("fl", [0.04, 0.0], 1)   # another draw
+    assert load_text(tmp_path, (tmp_path / "sweep.toml").read_text().replace("seed = 11", "seed = 12")).runs[5] \
+        .scenario != sweep.runs[5].scenario                                 # the sweep seed matters
+
+
+def test_an_infeasible_perturbation_is_a_failed_run_not_a_bad_file(tmp_path):
+    sweep = load_text(tmp_path, 'base = "paper"\n[axes]\ninitial_pose_perturbation = [0.0, 1.5]\n'
+                                'perturbation_seed = [0, 1, 2, 3]\n')
+    bad = [r for r in sweep.runs if r.scenario is None]
+    assert bad and all(r.params["initial_pose_perturbation"] == [1.5, 0.0] for r in bad)
+    assert all("perturbed scenario is invalid" in r.error and "initial_pose: expected" in r.error for r in bad)
+    assert len(bad) < 4 and all(r.scenario is not None for r in sweep.runs if r.params["initial_pose_perturbation"]
+                                == [0.0, 0.0])
+
+
+MC = """
+base = "paper"
+[monte_carlo]
+samples = {n}
+seed = {seed}
+controller = {{ distribution = "choice", values = ["fl", "nmpc"] }}
+noise_seed = {{ distribution = "integers", low = 5, high = 9 }}
+obstacle_jitter = {{ distribution = "uniform", low = 0.0, high = 0.05 }}
+disturbance_torque = {{ distribution = "normal", mean = [0.1, -0.1], std = 0.01 }}
+initial_pose_perturbation = {{ distribution = "constant", value = [0.02, 0.01] }}
+"""
+
+
+def test_monte_carlo_samples_are_reproducible_and_extendable(tmp_path):
+    sweep = load_text(tmp_path, MC.format(n=40, seed=7))
+    assert sweep.mode == "monte_carlo" and sweep.samples == 40 and len(sweep.runs) == 40
+    assert sweep.parameters[0] == "sample" and [r.params["sample"] for r in sweep.runs] == list(range(40))
+    controllers = {r.params["controller"] for r in sweep.runs}
+    assert controllers == {"fl", "nmpc"}
+    assert {r.params["noise_seed"] for r in sweep.runs} <= set(range(5, 10))
+    assert all(0.0 <= r.params["obstacle_jitter"] < 0.05 for r in sweep.runs)
+    torques = [r.params["disturbance_torque"] for r in sweep.runs]
+    assert all(abs(t[0] - 0.1) < 0.06 and abs(t[1] + 0.1) < 0.06 for t in torques)
+    assert len({tuple(t) for t in torques}) == 40
+    for r in sweep.runs:
+        assert r.scenario.controller.kind == r.params["controller"]
+        assert r.scenario.disturbances[0].torque == tuple(r.params["disturbance_torque"])
+        assert r.params["initial_pose_perturbation"] == [0.02, 0.01]
+    same = load_text(tmp_path, MC.format(n=40, seed=7), "again.toml")
+    assert [r.params for r in same.runs] == [r.params for r in sweep.runs]
+    longer = load_text(tmp_path, MC.format(n=50, seed=7), "longer.toml")  # more samples: the first ones unchanged
+    assert [r.run_id for r in longer.runs[:40]] == [r.run_id for r in sweep.runs]
+    assert longer.fingerprint == sweep.fingerprint
+    other = load_text(tmp_path, MC.format(n=40, seed=8), "other.toml")
+    assert [r.params for r in other.runs] != [r.params for r in sweep.runs]
+
+
+# =========================================================================== bad input
+BASE = 'base = "paper"\n'
+
+
+@pytest.mark.parametrize("text,key,needle", [
+    ("[axes]\ncontroller = ['fl']\n", "base", "required key missing"),
+    ("base = 3\n[axes]\ncontroller = ['fl']\n", "base", "built-in scenario name"),
+    ("base = 'papr'\n[axes]\ncontroller = ['fl']\n", "base", "did you mean 'paper'"),
+    ("base = 'missing.toml'\n[axes]\ncontroller = ['fl']\n", "base", "no file"),
+    (BASE + "[axis]\ncontroller = ['fl']\n", "axis", "did you mean 'axes'"),
+    (BASE, "axes", "required table missing"),
+    (BASE + "[axes]\ncontroller = ['fl']\n[monte_carlo]\nsamples = 2\nseed = 1\n", "monte_carlo", "not both"),
+    (BASE + "[axes]\n", "axes", "at least one parameter"),
+    (BASE + "[axes]\ncontroler = ['fl']\n", "axes.controler", "did you mean 'controller'"),
+    (BASE + "[axes]\ncontroller = 'fl'\n", "axes.controller", "non-empty list"),
+    (BASE + "[axes]\ncontroller = []\n", "axes.controller", "non-empty list"),
+    (BASE + "[axes]\ncontroller = ['pid']\n", "axes.controller[1]", "controller kind"),
+    (BASE + "[axes]\ncontroller = ['fl', 'fl']\n", "axes.controller[2]", "not already in the list"),
+    (BASE + "[axes]\nnoise_seed = [1, 'a']\n", "axes.noise_seed[2]", "an integer from 0"),
+    (BASE + "[axes]\nnoise_seed = [1.5]\n", "axes.noise_seed[1]", "an integer"),
+    (BASE + "[axes]\nnoise_seed = [-1]\n", "axes.noise_seed[1]", "an integer from 0"),
+    (BASE + "[axes]\nformation_cost = [1]\n", "axes.formation_cost[1]", "true or false"),
+    (BASE + "[axes]\ndisturbance_torque = [[nan, 0.1]]\n", "axes.disturbance_torque[1]", "finite"),
+    (BASE + "[axes]\ndisturbance_torque = [0.1, 0.1]\n", "axes.disturbance_torque[1]", "2 finite numbers"),
+    (BASE + "[axes]\ndisturbance_interval = [[12.0, 10.0]]\n", "axes.disturbance_interval[1]", "start < stop"),
+    (BASE + "[axes]\ndisturbance_robot = ['robot9']\n", "axes.disturbance_robot[1]", "valid scenario"),
+    (BASE + "[axes]\nstep_size = [inf]\n", "axes.step_size[1]", "finite"),
+    (BASE + "[axes]\nobstacle_jitter = [-0.1]\n", "axes.obstacle_jitter[1]", ">= 0"),
+    (BASE + "[axes]\ninitial_pose_perturbation = [[0.1]]\n", "axes.initial_pose_perturbation[1]", "distance"),
+    (BASE + "[axes]\n'controller.kp' = [-1.0]\n", 'axes."controller.kp"[1]', "valid scenario"),
+    (BASE + "[axes]\ncontroller.kp = ['x']\n", 'axes."controller.kp"[1]', "a finite number"),
+    (BASE + "[axes]\n'controller.nope' = [1]\n", 'axes."controller.nope"', "a parameter"),
+    (BASE + "[axes]\ncontroller = ['fl']\n'controller.kind' = ['mpc']\n", 'axes."controller.kind"',
+     "same key as axes.controller"),
+    (BASE + "[axes]\nstep_size = [0.05, 0.5]\n'simulation.stop_time' = [0.3, 1.0]\n", "axes",
+     "every combination"),
+    (BASE + "seed = -1\n[axes]\ncontroller = ['fl']\n", "seed", "an integer from 0"),
+    (BASE + "seed = 1.5\n[axes]\ncontroller = ['fl']\n", "seed", "an integer from 0"),
+    (BASE + "[simulation]\nstop_time = -1.0\n[axes]\ncontroller = ['fl']\n", "simulation.stop_time", "time"),
+    (BASE + "[controller]\nkp2 = 3.0\n[axes]\ncontroller = ['fl']\n", "controller.kp2", "did you mean 'kp'"),
+    (BASE + "[axes]\n" + "".join(f"'controller.{k}' = [{', '.join(str(1.0 + i) for i in range(12))}]\n"
+                                 for k in ("kp", "kd", "kf", "kfd", "laguerre_pole")[:4])
+     + "step_size = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06]\n", "axes", "at most 100000 runs"),
+    (BASE + "[monte_carlo]\nseed = 1\ncontroller = { distribution = 'choice', values = ['fl'] }\n",
+     "monte_carlo.samples", "required key missing"),
+    (BASE + "[monte_carlo]\nsamples = 0\nseed = 1\n", "monte_carlo.samples", "from 1 to"),
+    (BASE + "[monte_carlo]\nsamples = 2.5\nseed = 1\n", "monte_carlo.samples", "an integer"),
+    (BASE + "[monte_carlo]\nsamples = 2\n", "monte_carlo.seed", "required key missing"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 'x'\n", "monte_carlo.seed", "an integer"),
+    (BASE + "seed = 1\n[monte_carlo]\nsamples = 2\nseed = 1\nnoise_seed = { distribution = 'integers', low = 0, "
+            "high = 3 }\n", "seed", "no top-level seed"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\n", "monte_carlo", "at least one parameter"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ncontroller = 'fl'\n", "monte_carlo.controller",
+     "distribution table"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ncontroller = { values = ['fl'] }\n",
+     "monte_carlo.controller.distribution", "required key missing"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'gauss', mean = 0, std = 1 }\n",
+     "monte_carlo.obstacle_jitter.distribution", "one of 'choice'"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ncontroller = { distribution = 'normal', mean = 0, std = 1 }\n",
+     "monte_carlo.controller.distribution", "for a str parameter"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'integers', low = 0, "
+            "high = 1 }\n", "monte_carlo.obstacle_jitter.distribution", "for a float parameter"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'normal', mean = 0.1 }\n",
+     "monte_carlo.obstacle_jitter.std", "required key missing"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'normal', mean = 0.1, "
+            "sd = 0.1 }\n", "monte_carlo.obstacle_jitter.sd", "did you mean 'std'"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'normal', mean = nan, "
+            "std = 0.1 }\n", "monte_carlo.obstacle_jitter.mean", "finite"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'normal', mean = 0.1, "
+            "std = -0.1 }\n", "monte_carlo.obstacle_jitter.std", ">= 0"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'uniform', low = 0.2, "
+            "high = 0.1 }\n", "monte_carlo.obstacle_jitter.high", ">= low"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ndisturbance_torque = { distribution = 'uniform', "
+            "low = [0.0, 0.0, 0.0], high = 0.1 }\n", "monte_carlo.disturbance_torque.low", "list of 2"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ncontroller = { distribution = 'choice', values = [] }\n",
+     "monte_carlo.controller.values", "non-empty list"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\ncontroller = { distribution = 'choice', values = ['fl', 'x'] }\n",
+     "monte_carlo.controller.values[2]", "controller kind"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nnoise_seed = { distribution = 'integers', low = 5, high = 1 }\n",
+     "monte_carlo.noise_seed.high", ">= low"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nperturbation_seed = { distribution = 'integers', low = 0, "
+            "high = 1 }\n", "monte_carlo.perturbation_seed", "every sample draws"),
+    (BASE + "[axes]\ncontroller = ['fl'\n", "end of document", "valid TOML (Unclosed array)"),
+    (BASE + "[axes]\ncontroller == ['fl']\n", "line 3, column 13", "valid TOML (Invalid value)"),
+    (BASE + "[axes]\ntest_fault = ['crash']\n", "axes.test_fault", "a parameter"),  # test hook off
+])
+def test_bad_sweep_files_raise_one_line_errors(tmp_path, monkeypatch, text, key, needle):
+    monkeypatch.delenv(TEST_HOOKS_ENV, raising=False)
+    path = write(tmp_path, text)
+    with pytest.raises(ScenarioError) as info:
+        load_sweep(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: {key}: expected "), message
+    assert needle in message, message
+
+
+def test_missing_file_and_base_errors_name_their_file(tmp_path):
+    with pytest.raises(ScenarioError, match=r"nowhere\.toml: <file>: expected a readable sweep file"):
+        load_sweep(tmp_path / "nowhere.toml")
+    bad_base = write(tmp_path, "[[robots]]\nname = 'a'\noffset = [0, 0]\ninitial_pose = [0, 0, 0]\n", "base.toml")
+    with pytest.raises(ScenarioError) as info:
+        load_sweep(write(tmp_path, "base = 'base.toml'\n[axes]\ncontroller = ['fl']\n"))
+    assert str(info.value).startswith(f"{bad_base}: planner: expected")  # the base's own error names the base
+
+
+def test_a_sampled_value_out_of_range_is_a_failed_run(tmp_path):
+    sweep = load_text(tmp_path, BASE + "[monte_carlo]\nsamples = 30\nseed = 2\n"
+                                       "obstacle_jitter = { distribution = 'normal', mean = 0.0, std = 0.01 }\n")
+    bad = [r for r in sweep.runs if r.scenario is None]
+    assert bad and all(r.params["obstacle_jitter"] < 0 for r in bad)
+    assert all("monte_carlo.obstacle_jitter: sample" in r.error and ">= 0" in r.error for r in bad)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["sweep"], "FILE"),
+    (["sweep", "x.toml", "--workers", "0"], "--workers"),
+    (["sweep", "x.toml", "--scheduler", "not an address"], "--scheduler"),
+    (["sweep", "x.toml", "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"], "not allowed with"),
+])
+def test_cli_bad_arguments_exit_2(capsys, argv, needle):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
+
+
+def test_cli_bad_sweep_file_exits_2_with_one_line(tmp_path, capsys):
+    path = write(tmp_path, BASE + "[axes]\nnoise_seed = [1, 'a']\n")
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [f"formation: {path}: axes.noise_seed[2]: expected an integer from 0 to "
+                                        f"2147483647, got 'a'"]
+    assert not out.exists()
+
+
+def test_cli_unreachable_scheduler_exits_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("orchestrator.sweep.CONNECT_TIMEOUT_S", 1.0)
+    path = write(tmp_path, QUICK + "[axes]\nnoise_seed = [1]\n")
+    code = cli.main(["sweep", str(path), "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path / "o"),
+                     "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "cannot connect" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+# =========================================================================== on a cluster
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client
+
+    from orchestrator.sweep import new_local_cluster
+
+    cluster = new_local_cluster(2)
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+def rows_of(out):
+    header, rows = read_results(Path(out) / "results.csv")
+    return header, {r["run_id"]: r for r in rows}
+
+
+def deterministic(header):
+    return [c for c in header if c not in WALL_CLOCK_COLUMNS]
+
+
+DETERMINISM = QUICK + """
+[axes]
+controller = ["fl", "mpc"]
+initial_pose_perturbation = [0.0, [0.05, 0.02]]
+"""
+
+
+def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmus):
+    path = write(tmp_path, DETERMINISM)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    result = run_sweep(sweep, out, client=client, fmus=built_fmus, progress=False)
+    assert (result.executed, result.skipped, result.ok, result.failed) == (4, 0, 4, 0)
+    header, rows = rows_of(out)
+    assert set(rows) == {r.run_id for r in sweep.runs}
+    assert header[:5] == ["run_id", "status", "error", "controller", "initial_pose_perturbation"]
+    for run in sweep.runs:
+        row = rows[run.run_id]
+        assert row["status"] == "ok" and row["error"] == ""
+        assert row["controller"] == run.params["controller"]
+        assert float(row["final_time"]) == pytest.approx(2.0)
+        assert float(row["formation_error_rms"]) > 0 and float(row["max_abs_torque"]) <= 0.25 + 1e-9
+        # the perturbation reached the simulation: the recorded start is the perturbed initial pose
+        with open(out / "runs" / run.run_id / "trajectories.csv") as f:
+            first = next(csv.DictReader(f))
+        for robot in run.scenario.robots:
+            assert float(first[f"{robot.name}.x"]) == pytest.approx(robot.initial_pose[0], abs=1e-9)
+            assert float(first[f"{robot.name}.y"]) == pytest.approx(robot.initial_pose[1], abs=1e-9)
+    assert len({rows[r.run_id]["worker"] for r in sweep.runs}) == 2  # both workers took runs
+    for name in ("summary.png", "summary.md"):
+        assert (out / name).stat().st_size > 1000
+    summary = (out / "summary.md").read_text()
+    assert "| fl | 2 | 2 | 0 |" in summary and "| mpc | 2 | 2 | 0 |" in summary
+
+    before = (out / "results.csv").read_bytes()
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/run.json")}
+    again = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
+    assert (again.executed, again.skipped, again.ok) == (0, 4, 4)
+    assert (out / "results.csv").read_bytes() == before
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/run.json")} == stamps
+
+    path.write_text(DETERMINISM.replace('["fl", "mpc"]', '["fl", "mpc", "laguerre"]'))
+    extended = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
+    assert (extended.executed, extended.skipped, extended.ok) == (2, 4, 6)
+    assert (out / "results.csv").read_bytes().startswith(before)  # rows appended, none rewritten
+    assert len(rows_of(out)[1]) == 6
+
+    path.write_text(DETERMINISM.replace("stop_time = 2.0", "stop_time = 3.0"))  # another sweep: refused
+    with pytest.raises(cli.UsageError, match="holds the results of another sweep"):
+        run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
+
+
+def test_same_seed_same_results_on_one_worker(tmp_path, client, built_fmus):
+    """The sweep above, on a new 1-worker LocalCluster, twice: bit-identical metrics
+    (wall-clock columns excluded), and equal to the 2-worker run."""
+    path = write(tmp_path, DETERMINISM)
+    two = tmp_path / "two"
+    run_sweep(load_sweep(path), two, client=client, fmus=built_fmus, progress=False)
+    one = tmp_path / "one"
+    result = run_sweep(load_sweep(path), one, workers=1, fmus=built_fmus, progress=False)
+    assert (result.workers, result.executed, result.ok) == (1, 4, 4)
+    h1, rows1 = rows_of(one)
+    h2, rows2 = rows_of(two)
+    assert h1 == h2 and set(rows1) == set(rows2)
+    columns = deterministic(h1)
+    assert "formation_error_rms" in columns and "wall_time_s" not in columns
+    for rid in rows1:
+        assert [rows1[rid][c] for c in columns] == [rows2[rid][c] for c in columns]
+    assert len({rows1[rid]["worker"] for rid in rows1}) == 1
+    for rid in rows1:  # the trajectories too, bit for bit (solve times aside)
+        t1 = [line.split(",") for line in (one / "runs" / rid / "trajectories.csv").read_text().splitlines()]
+        t2 = [line.split(",") for line in (two / "runs" / rid / "trajectories.csv").read_text().splitlines()]
+        keep = [k for k, name in enumerate(t1[0]) if not name.endswith(".solve_time")]
+        assert [[row[k] for k in keep] for row in t1] == [[row[k] for k in keep] for row in t2]
+
+
+def test_a_failing_and_a_crashing_run_are_recorded_and_the_others_finish(tmp_path, client, built_fmus,
+                                                                          monkeypatch):
+    monkeypatch.setenv(TEST_HOOKS_ENV, "1")
+    text = QUICK.replace("stop_time = 2.0", "stop_time = 1.0") + """
+[axes]
+test_fault = ["none", "raise", "crash"]
+noise_seed = [1, 2]
+"""
+    path = write(tmp_path, text)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    result = run_sweep(sweep, out, client=client, fmus=built_fmus, progress=False)
+    assert (result.executed, result.ok, result.failed) == (6, 2, 4)
+    _, rows = rows_of(out)
+    for run in sweep.runs:
+        row = rows[run.run_id]
+        fault = run.params["test_fault"]
+        if fault == "none":
+            assert row["status"] == "ok" and float(row["final_time"]) == pytest.approx(1.0)
+        elif fault == "raise":
+            assert row["status"] == "failed" and row["error"].startswith("RuntimeError: test fault")
+        else:
+            assert row["status"] == "failed" and "KilledWorker" in row["error"]
+            assert (out / "runs" / run.run_id / "run.json").is_file()
+    assert "## Failed runs" in (out / "summary.md").read_text()
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the crashed workers
+
+    again = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
+    assert (again.executed, again.skipped) == (0, 6)  # failed runs are not retried by default
+    path.write_text(text.replace('"none", "raise", "crash"', '"none", "raise"'))
+    retried = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False, retry_failed=True)
+    assert (retried.total, retried.executed, retried.skipped, retried.ok, retried.failed) == (4, 2, 2, 2, 2)
+    _, rows = rows_of(out)
+    assert len(rows) == 6  # the crash rows stay in results.csv; the summary covers the current runs
+
+
+def test_formation_sweep_command_on_a_local_cluster(tmp_path, capsys, built_fmus):
+    path = write(tmp_path, QUICK.replace("stop_time = 2.0", "stop_time = 0.5") + "[axes]\nformation_cost = [true]\n")
+    out = tmp_path / "out"
+    fmu_dir = next(iter(built_fmus.values())).parent
+    code = cli.main(["sweep", str(path), "--workers", "1", "--out", str(out), "--fmu-dir", str(fmu_dir), "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "1 ok, 0 failed" in captured.out
+    assert len(read_results(out / "results.csv")[1]) == 1
