@@ -109,3 +109,45 @@ def test_torques_for_inverts_the_dynamics():
 def test_step_rejects_non_positive_step():
     with pytest.raises(ValueError, match="step size"):
         robot.step(np.zeros(5), np.zeros(2), 0.0, P)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_scalar_model_equals_the_batched_model(seed):
+    """ScalarModel (floats, body-velocity form) against dynamics and jacobian to 1e-12."""
+    rng = np.random.default_rng(100 + seed)
+    sm = robot.scalar_model(P)
+    x = np.r_[rng.normal(size=2), rng.uniform(-np.pi, np.pi), rng.uniform(-12, 12, 2)]
+    u = rng.uniform(-0.5, 0.5, 2)
+    phi, wr, wl = x[2:].tolist()
+    f = robot.dynamics(x, u, P)
+    a, b = robot.jacobian(x, u, P)
+    tol = dict(rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(sm.rhs(phi, wr, wl, *u.tolist()), f, **tol)
+    np.testing.assert_allclose(sm.wheel_drift(wr, wl), robot.dynamics(x, np.zeros(2), P)[3:5], **tol)
+    np.testing.assert_allclose(sm.c_velocity(phi, wr, wl), f[:2], **tol)
+    # C's acceleration p'' = J_p x' (rows 0, 1 of A) and its torque sensitivity J_p B
+    np.testing.assert_allclose(sm.c_motion(phi, wr, wl, *u.tolist()), np.r_[f[:2], a[:2] @ f], **tol)
+    np.testing.assert_allclose(sm.c_input_matrix(phi), (a[:2] @ b).ravel(), **tol)
+    assert all(type(v) is float for v in sm.c_motion(phi, wr, wl, *u.tolist()))
+
+
+@pytest.mark.parametrize("dt, substeps", [(0.05, 4), (0.05, 20), (0.1, 1), (0.013, 3)])
+def test_scalar_step_equals_step(dt, substeps):
+    rng = np.random.default_rng(7)
+    sm = robot.scalar_model(P)
+    for _ in range(20):
+        x = np.r_[rng.normal(size=2), rng.uniform(-np.pi, np.pi), rng.uniform(-12, 12, 2)]
+        u = rng.uniform(-0.25, 0.25, 2)
+        got = sm.step(tuple(x.tolist()), u[0], u[1], dt, substeps)
+        np.testing.assert_allclose(got, robot.step(x, u, dt, P, substeps=substeps), rtol=1e-12, atol=1e-12)
+
+
+def test_scalar_model_of_other_parameters_and_singular_decoupling():
+    p = RobotParams(mass=3.0, inertia=0.1, half_track=0.2, wheel_radius=0.07, com_offset=0.05)
+    sm = robot.scalar_model(p)
+    assert robot.scalar_model(p) is sm  # cached
+    x, u = np.array([0.3, -0.2, 1.1, 4.0, -2.0]), np.array([0.1, 0.05])
+    np.testing.assert_allclose(sm.rhs(*x[2:].tolist(), *u.tolist()), robot.dynamics(x, u, p), rtol=1e-12, atol=1e-12)
+    # d = 0: the C-point output has no relative degree 2 in both torques
+    b = robot.scalar_model(RobotParams(com_offset=0.0)).c_input_matrix(0.7)
+    assert b[0] * b[3] - b[1] * b[2] == 0.0

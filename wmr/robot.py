@@ -233,6 +233,151 @@ def _step_scalar(x, tr, tl, h, n, p):
     return X, Y, phi, wr, wl
 
 
+class ScalarModel:
+    """Eq. 34 for ONE robot in Python floats (no NumPy): the fast path of a controller's
+    own prediction, where NumPy's per-call overhead on 5-vectors would dominate.
+
+    Written in the body velocities of the axle midpoint A, ``v = r (wR + wL) / 2``
+    and ``omega = r (wR - wL) / (2 b)`` (:func:`body_velocity`), in which eq. 34
+    is the Newton-Euler form that :func:`torques_for` inverts::
+
+        v'     = d omega^2 + (tauR + tauL) / (m r)
+        omega' = (b (tauR - tauL) / r - m d v omega) / (I + m d^2)
+        X' + i Y' = exp(i phi) (v + i d omega),   phi' = omega
+
+    ``(v, omega)`` is a linear change of the wheel speeds, so RK4 in these
+    coordinates is RK4 of eq. 34 up to rounding.  Every method agrees with
+    :func:`dynamics`, :func:`jacobian` and :func:`step` to 1e-12
+    (``tests/test_robot_model.py``).  Get one with :func:`scalar_model`.
+
+    The point C (the state's ``X, Y``) is the output a feedback-linearising
+    controller tracks: :meth:`c_motion` gives its velocity and acceleration,
+    :meth:`c_input_matrix` how the acceleration depends on the torques.
+    """
+
+    __slots__ = ("params", "r", "b", "d", "kv", "kw", "mr", "rj", "kappa", "one_m_dkappa", "_step_k")
+
+    def __init__(self, p: RobotParams):
+        m, r, b, d, inertia = p.mass, p.wheel_radius, p.half_track, p.com_offset, p.inertia
+        j = inertia + m * d * d
+        self.params = p
+        self.r, self.b, self.d = r, b, d
+        self.kv = 0.5 * r  #: v per (wR + wL)
+        self.kw = r / (2.0 * b)  #: omega per (wR - wL)
+        self.mr = m * r  #: v' per (tauR + tauL) is 1 / mr
+        self.rj = r * j / b  #: omega' per (tauR - tauL) is 1 / rj
+        self.kappa = m * d / j  #: omega' = ... - kappa v omega
+        self.one_m_dkappa = 1.0 - d * self.kappa  #: I / (I + m d^2)
+        self._step_k = (self.kv, self.kw, self.mr, self.rj, d, self.kappa, b, r)
+
+    def rhs(self, phi: float, wr: float, wl: float, tr: float, tl: float) -> tuple:
+        """``x'`` of eq. 34 (5 floats, as :func:`dynamics`); X and Y do not enter."""
+        b, r, d = self.b, self.r, self.d
+        v = self.kv * (wr + wl)
+        om = self.kw * (wr - wl)
+        vd = d * om * om + (tr + tl) / self.mr
+        omd = (tr - tl) / self.rj - self.kappa * v * om
+        c, s = math.cos(phi), math.sin(phi)
+        q = d * om
+        return v * c - q * s, v * s + q * c, om, (vd + b * omd) / r, (vd - b * omd) / r
+
+    def wheel_drift(self, wr: float, wl: float) -> tuple[float, float]:
+        """Wheel accelerations (wR', wL') at zero torque [rad/s^2] (rows 3, 4 of :func:`dynamics`)."""
+        v = self.kv * (wr + wl)
+        om = self.kw * (wr - wl)
+        vd = self.d * om * om
+        bomd = -self.b * self.kappa * v * om
+        return (vd + bomd) / self.r, (vd - bomd) / self.r
+
+    def step(self, x, tr: float, tl: float, dt: float, substeps: int) -> tuple:
+        """:func:`step` for one state ``x`` (5 floats): ``substeps`` RK4 sub-steps over
+        ``dt`` [s] with the torques held; returns 5 floats."""
+        kv, kw, mr, rj, d, kappa, b, r = self._step_k
+        cos, sin = math.cos, math.sin
+        X, Y, phi, wr, wl = x
+        n = int(substeps)
+        h = dt / n
+        hh = 0.5 * h
+        s6 = h / 6.0
+        gv = (tr + tl) / mr
+        go = (tr - tl) / rj
+        v = kv * (wr + wl)
+        om = kw * (wr - wl)
+        for _ in range(n):
+            # stages k1..k4 of (v, omega); phi's stages are the omegas; C's velocity per stage
+            v1 = d * om * om + gv
+            o1 = go - kappa * v * om
+            c, s = cos(phi), sin(phi)
+            q = d * om
+            x1, y1 = v * c - q * s, v * s + q * c
+            va, oa = v + hh * v1, om + hh * o1
+            v2 = d * oa * oa + gv
+            o2 = go - kappa * va * oa
+            p = phi + hh * om
+            c, s = cos(p), sin(p)
+            q = d * oa
+            x2, y2 = va * c - q * s, va * s + q * c
+            vb, ob = v + hh * v2, om + hh * o2
+            v3 = d * ob * ob + gv
+            o3 = go - kappa * vb * ob
+            p = phi + hh * oa
+            c, s = cos(p), sin(p)
+            q = d * ob
+            x3, y3 = vb * c - q * s, vb * s + q * c
+            vc, oc = v + h * v3, om + h * o3
+            v4 = d * oc * oc + gv
+            o4 = go - kappa * vc * oc
+            p = phi + h * ob
+            c, s = cos(p), sin(p)
+            q = d * oc
+            x4, y4 = vc * c - q * s, vc * s + q * c
+            X += s6 * (x1 + 2.0 * (x2 + x3) + x4)
+            Y += s6 * (y1 + 2.0 * (y2 + y3) + y4)
+            phi += s6 * (om + 2.0 * (oa + ob) + oc)
+            v += s6 * (v1 + 2.0 * (v2 + v3) + v4)
+            om += s6 * (o1 + 2.0 * (o2 + o3) + o4)
+        bo = b * om
+        return X, Y, phi, (v + bo) / r, (v - bo) / r
+
+    def c_velocity(self, phi: float, wr: float, wl: float) -> tuple[float, float]:
+        """Velocity (X', Y') of C [m/s] (rows 0, 1 of :func:`dynamics`)."""
+        v = self.kv * (wr + wl)
+        q = self.d * self.kw * (wr - wl)
+        c, s = math.cos(phi), math.sin(phi)
+        return v * c - q * s, v * s + q * c
+
+    def c_motion(self, phi: float, wr: float, wl: float, tr: float, tl: float) -> tuple:
+        """Velocity (X', Y') [m/s] and acceleration (X'', Y'') [m/s^2] of C under the torques
+        (tauR, tauL): ``p'' = J_p(x) x'`` with ``J_p`` rows 0, 1 of :func:`jacobian`.
+
+        With ``z = X + i Y``: ``z'' = exp(i phi) [(tauR + tauL)/(m r)
+        + i (v omega I/(I + m d^2) + d b (tauR - tauL)/(r (I + m d^2)))]``
+        (the ``d omega^2`` terms cancel)."""
+        d = self.d
+        v = self.kv * (wr + wl)
+        om = self.kw * (wr - wl)
+        c, s = math.cos(phi), math.sin(phi)
+        q = d * om
+        pa = (tr + tl) / self.mr
+        qa = self.one_m_dkappa * v * om + d * (tr - tl) / self.rj
+        return v * c - q * s, v * s + q * c, pa * c - qa * s, pa * s + qa * c
+
+    def c_input_matrix(self, phi: float) -> tuple[float, float, float, float]:
+        """``B = d(X'', Y'')/d(tauR, tauL)`` as (B11, B12, B21, B22): rows 0, 1 of
+        :func:`jacobian`'s A, wheel columns, times G's wheel rows.  Its determinant
+        ``-2 d / (m r rj)`` vanishes iff d = 0."""
+        c, s = math.cos(phi), math.sin(phi)
+        pa = 1.0 / self.mr
+        qa = self.d / self.rj
+        return pa * c - qa * s, pa * c + qa * s, pa * s + qa * c, pa * s - qa * c
+
+
+@functools.lru_cache(maxsize=32)
+def scalar_model(p: RobotParams) -> ScalarModel:
+    """:class:`ScalarModel` of ``p`` (cached: RobotParams is frozen)."""
+    return ScalarModel(p)
+
+
 def kinetic_energy(x: np.ndarray, p: RobotParams) -> np.ndarray:
     """Kinetic energy 1/2 m |v_C|^2 + 1/2 I omega^2 [J] (eq. 19)."""
     xd = dynamics(x, np.zeros(np.shape(x)[:-1] + (NU,)), p)
