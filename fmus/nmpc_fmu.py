@@ -1,5 +1,5 @@
-"""NonlinearMPC FMU: the multiple-shooting nonlinear MPC (SQP / real-time iteration on
-OSQP, controllers/nmpc.py) behind the shared controller interface
+"""NonlinearMPC FMU: the multiple-shooting nonlinear MPC (SQP / real-time iteration,
+condensed QPs on DAQP, controllers/nmpc.py) behind the shared controller interface
 (fmus/controller_base.py, controllers/interface.py)."""
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ _TUNING = NMPCTuning()
 
 
 class NonlinearMPC(ControllerSlave):
-    """Nonlinear MPC on eq. 34 (RK4, multiple shooting, SQP with OSQP), formation term, limits."""
+    """Nonlinear MPC on eq. 34 (RK4, multiple shooting, SQP with DAQP), formation term, limits."""
 
     description = ("Nonlinear MPC: eq. 34 discretised by RK4, multiple shooting, SQP (real-time "
-                   "iteration by default) with OSQP QPs; tracking, torque-increment and formation "
+                   "iteration by default) with condensed QPs on DAQP; tracking, torque-increment and formation "
                    "costs, DARE terminal cost, torque and wheel-speed limits")
 
     def __init__(self, **kwargs):

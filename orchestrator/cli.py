@@ -88,6 +88,7 @@ def _parser() -> argparse.ArgumentParser:
 # Commands that live in their own module: each has ``add_arguments(parser)`` and
 # ``command(args) -> int`` (raising UsageError or ScenarioError for bad input).
 _PLUGIN_COMMANDS: dict[str, tuple[str, str]] = {
+    "bench": ("bench", "measure solve times, master overhead and real-time factors; print a table, write JSON"),
     "sweep": ("sweep", "run a batch study (Cartesian axes or Monte Carlo) on a Dask cluster"),
 }
 

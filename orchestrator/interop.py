@@ -25,6 +25,7 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 from typing import Sequence
@@ -57,9 +58,10 @@ def _table(step_size: float, variables, data) -> RunTable:
 
 # --------------------------------------------------------------------------- libcosim
 def run_libcosim(ssp: Path, variables: Sequence[tuple[str, str]], step_size: float,
-                 stop_time: float) -> RunTable:
+                 stop_time: float, step_times: list | None = None) -> RunTable:
     """Simulate ``ssp`` with libcosim's fixed-step (Jacobi) algorithm, recording ``variables``
-    (Real outputs) at every communication point."""
+    (Real outputs) at every communication point; the wall time [s] of each step (libcosim's
+    step and the reading of the recorded values) is appended to ``step_times`` if given."""
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimObserver import CosimObserver
@@ -82,10 +84,14 @@ def run_libcosim(ssp: Path, variables: Sequence[tuple[str, str]], step_size: flo
             groups.setdefault(comp, []).append(refs[comp][var])
             columns.setdefault(comp, []).append(col)
         data = np.full((n + 1, len(variables)), np.nan)
+        clock = time.perf_counter
         for k in range(1, n + 1):
+            began = clock()
             ex.step()
             for comp, vrs in groups.items():
                 data[k, columns[comp]] = observer.last_real_values(index[comp], vrs)
+            if step_times is not None:
+                step_times.append(clock() - began)
         ex.stop()
         del ex, observer
     return _table(step_size, variables, data)

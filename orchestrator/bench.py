@@ -1,0 +1,351 @@
+"""``formation bench``: what the product costs, measured in one run on this machine.
+
+Printed as a table and written as JSON (``--out``, default ``bench.json``).  Nothing
+here is a pass/fail test: machines are shared and noisy, so compare the ratios taken
+within one run, and read ``machine.load_average`` before trusting absolute times.
+
+Sections (JSON keys):
+
+``controllers.<kind>``
+    The paper scenario (formation term on, the disturbance on robot 1, full length)
+    co-simulated with each controller through the fmpy master: ``median_ms`` /
+    ``p95_ms`` of the controllers' solve time per robot-step (the ``solve_time``
+    output, after each controller's first sample), and ``closed_loop_cost``: the
+    NMPC's stage cost summed over the run and the robots, ``sum e'Qe + du'R du``
+    with the scenario's Q and R, e the true state minus the reference, du the change
+    of the commanded torque (:func:`orchestrator.bench_ipopt.closed_loop_cost`).
+``end_to_end.<kind>``
+    ``real_time_factor``: simulated time over the master's wall time (FMU loading,
+    instantiation, initialisation and stepping; the plan is computed once per
+    process, timed as ``planner.plan_s``); ``loop_real_time_factor``: over the
+    stepping alone.
+``nmpc_vs_ipopt``
+    Our NMPC against an independent CasADi + IPOPT implementation of the same
+    optimal control problem, robot 1 of the paper scenario in closed loop
+    (:func:`orchestrator.bench_ipopt.compare_nmpc_ipopt`; needs ``casadi``, the
+    ``bench`` extra).
+``master``
+    The paper's system with trivial controllers (the HoldTorque FMU, zero torque)
+    exported as one SSP and stepped by our master and by libcosim (the ``interop``
+    extra).  ``us_per_fmu_step`` is the master's own cost per FMU and step: the
+    stepping wall time minus the time spent inside the FMUs' ``fmi2DoStep``, over
+    FMUs x steps.  libcosim's is its stepping wall time minus the same doStep time
+    (the same FMUs do the same work there), over FMUs x steps.
+``scaling.<robots>``
+    ``real_time_factor`` (and ``loop_real_time_factor``) with NMPC for 3, 5 and 8
+    robots on a regular polygon of radius 1 m, the paper's start and goal, no
+    obstacles, :data:`SCALING_STOP_TIME` s simulated.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+DEFAULT_OUT = Path("bench.json")
+KINDS = ("fl", "mpc", "laguerre", "nmpc")
+SCALING_ROBOTS = (3, 5, 8)
+#: simulated time of each scaling run [s] (a rate does not need the whole path)
+SCALING_STOP_TIME = 20.0
+#: radius of the scaling formations [m]
+SCALING_RADIUS = 1.0
+#: targets of issue 6 (reported beside the measurements, never asserted)
+TARGETS = {"nmpc_median_ms": 0.25, "nmpc_speedup_vs_ipopt": 7.0, "nmpc_cost_rel_diff": 0.01,
+           "master_us_per_fmu_step": 10.0, "master_speedup_vs_libcosim": 5.0,
+           "paper_nmpc_real_time_factor": 30.0, "eight_robots_nmpc_real_time_factor": 5.0}
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"JSON file to write (default {DEFAULT_OUT})")
+    p.add_argument("--fmu-dir", type=Path, help="where FMUs are built (default build/fmus)")
+    p.add_argument("--stop-time", type=float, help="simulated time of the paper runs [s] "
+                                                   "(default: the whole run, arrival + settle time)")
+    p.add_argument("--ipopt-steps", type=int, help="samples of the IPOPT comparison (default: the whole run)")
+    p.add_argument("--skip", default="", help="comma-separated sections to leave out: "
+                                              "controllers, ipopt, master, scaling")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def command(args) -> int:
+    from .cli import DEFAULT_FMU_DIR, UsageError, _build
+
+    skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    unknown = skip - {"controllers", "ipopt", "master", "scaling"}
+    if unknown:
+        raise UsageError(f"formation bench: --skip: unknown section(s) {sorted(unknown)} "
+                         "(expected controllers, ipopt, master, scaling)")
+    for name, value in (("--stop-time", args.stop_time), ("--ipopt-steps", args.ipopt_steps)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"formation bench: {name}: expected a number > 0, got {value!r}")
+    if "ipopt" not in skip:
+        try:
+            import casadi  # noqa: F401
+        except ImportError:
+            raise UsageError("formation bench: casadi is not installed: pip install '.[bench]' "
+                             "(or --skip ipopt)") from None
+    if "master" not in skip:
+        try:
+            import libcosimpy  # noqa: F401
+        except ImportError:
+            raise UsageError("formation bench: libcosimpy is not installed: pip install '.[interop]' "
+                             "(or --skip master)") from None
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+    result = run_bench(fmus, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps, skip=skip, say=say)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    for line in table_lines(result):
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
+
+
+# --------------------------------------------------------------------------- measurements
+def run_bench(fmus: dict, *, stop_time: float | None = None, ipopt_steps: int | None = None,
+              skip=(), say=print) -> dict:
+    """Every section of the module docstring; returns the JSON document."""
+    from .scenario import load_scenario
+
+    paper = load_scenario("paper")
+    result = {"machine": _machine(), "targets": TARGETS}
+    started = time.perf_counter()
+    result["planner"] = {"plan_s": _time_plan(paper)}
+    say(f"plan: {result['planner']['plan_s']:.2f} s")
+    if "controllers" not in skip:
+        result["controllers"], result["end_to_end"] = {}, {}
+        for kind in KINDS:
+            say(f"paper scenario, {kind} ...")
+            run = _cosimulate(paper.with_overrides(controller_kind=kind), fmus, stop_time)
+            result["controllers"][kind] = {k: run[k] for k in ("median_ms", "p95_ms", "closed_loop_cost",
+                                                               "solver_failures", "goal_reached")}
+            result["end_to_end"][kind] = {k: run[k] for k in ("real_time_factor", "loop_real_time_factor",
+                                                              "simulated_s", "wall_s")}
+    if "ipopt" not in skip:
+        say("NMPC against CasADi + IPOPT ...")
+        from .bench_ipopt import compare_nmpc_ipopt
+
+        cmp = compare_nmpc_ipopt(ipopt_steps, converged=False)
+        result["nmpc_vs_ipopt"] = {k: v for k, v in cmp.items() if k != "runs"}
+    if "master" not in skip:
+        say("master overhead: ours and libcosim on one SSP ...")
+        result["master"] = master_overhead(paper, fmus, stop_time)
+    if "scaling" not in skip:
+        result["scaling"] = {}
+        for n in SCALING_ROBOTS:
+            say(f"scaling: {n} robots, nmpc ...")
+            run = _cosimulate(scaling_scenario(n), fmus, SCALING_STOP_TIME)
+            result["scaling"][str(n)] = {k: run[k] for k in ("real_time_factor", "loop_real_time_factor",
+                                                             "median_ms", "simulated_s", "wall_s")}
+    result["machine"]["load_average_after"] = _load()
+    result["bench_wall_s"] = time.perf_counter() - started
+    return result
+
+
+def _machine() -> dict:
+    return {"cpu_count": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
+            "load_average_before": _load(),
+            "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")}
+
+
+def _load() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def _time_plan(s) -> float:
+    """Wall time of one plan of ``s`` [s] (:func:`wmr.planner.plan`, bypassing the cache)."""
+    import numpy as np
+
+    from wmr.planner import plan
+
+    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
+    radii = np.array([o.radius for o in s.obstacles], float)
+    offsets = np.array([r.offset for r in s.robots], float)
+    start = time.perf_counter()
+    plan(s.planner, centers, radii, offsets, s.robot)
+    return time.perf_counter() - start
+
+
+def _cosimulate(s, fmus: dict, stop_time: float | None) -> dict:
+    """One co-simulation of ``s`` through the master (nothing written to disk)."""
+    import numpy as np
+
+    from .cli import _plan, stop_time_for
+    from .master import Master
+    from .metrics import RunTable, compute_metrics
+    from .recorder import MemoryRecorder
+    from .system import build_system
+
+    plan = _plan(s)
+    stop = stop_time_for(s, plan) if stop_time is None else stop_time_for(s.with_overrides(stop_time=stop_time), plan)
+    system = build_system(s, fmus)
+    master = Master(system.components, system.connections, s.simulation.step_size, stop,
+                    stepping=s.simulation.stepping, order=system.order, record=system.record)
+    rec = MemoryRecorder()
+    res = master.run(rec)
+    table = RunTable.from_recorder(rec)
+    metrics = compute_metrics(table, s, wall_time_s=res.wall_time_s, stop_time=stop)
+    simulated = float(table.time[-1] - table.time[0])
+    loop = float(np.sum(res.step_wall_times))
+    return {"median_ms": metrics["controller_step_ms"]["median"], "p95_ms": metrics["controller_step_ms"]["p95"],
+            "closed_loop_cost": closed_loop_cost(table, s), "solver_failures": metrics["solver_failures"],
+            "goal_reached": metrics["goal_reached"], "simulated_s": simulated, "wall_s": res.wall_time_s,
+            "real_time_factor": simulated / res.wall_time_s, "loop_real_time_factor": simulated / loop}
+
+
+def closed_loop_cost(table, s) -> float:
+    """``sum e'Qe + du'R du`` over the robots and the run (see the module docstring)."""
+    import numpy as np
+
+    from .bench_ipopt import closed_loop_cost as cost
+
+    total = 0.0
+    for i, r in enumerate(s.robots, start=1):
+        states = np.stack([table.column(f"{r.name}.{v}") for v in ("x", "y", "phi", "wR", "wL")], axis=1)
+        refs = np.stack([table.column(f"planner.r{i}_ref_{v}[1]") for v in ("x", "y", "phi", "wR", "wL")], axis=1)
+        tau = np.stack([table.column(f"{r.name}_controller.{v}") for v in ("tauR", "tauL")], axis=1)
+        # the torque a robot integrates over [t_k, t_k+1]: under Jacobi the controller output
+        # recorded at t_k (computed from the state at t_k-1); under Gauss-Seidel the one
+        # computed from the state at t_k in the same step, recorded at t_k+1
+        applied = tau[:-1] if s.simulation.stepping == "jacobi" else tau[1:]
+        total += cost(states, refs, applied, s.controller.q, s.controller.r)
+    return total
+
+
+def hold_system(s, fmus: dict):
+    """The block diagram of ``s`` with every controller replaced by the HoldTorque FMU
+    (same ports and connections; the other controller's tuning parameters dropped)."""
+    from dataclasses import replace
+
+    from .system import CONTROLLER_PARAMETERS, build_system
+
+    system = build_system(s, fmus)
+    tuning = set(CONTROLLER_PARAMETERS[s.controller.kind])
+    controllers = {c.name for c in system.components if c.name.endswith("_controller")}
+    comps = tuple(replace(c, fmu=fmus["HoldTorque"],
+                          parameters={k: v for k, v in c.parameters.items() if k not in tuning})
+                  if c.name in controllers else c for c in system.components)
+    return replace(system, components=comps)
+
+
+def master_overhead(s, fmus: dict, stop_time: float | None = None) -> dict:
+    """Our master's and libcosim's own cost per FMU and step on one SSP (module docstring)."""
+    import numpy as np
+
+    from . import master as master_module
+    from .cli import _plan, stop_time_for
+    from .interop import run_libcosim
+    from .master import Master
+    from .recorder import MemoryRecorder
+    from .ssp import write_ssp
+
+    plan = _plan(s)
+    stop = stop_time_for(s, plan) if stop_time is None else stop_time_for(s.with_overrides(stop_time=stop_time), plan)
+    system = hold_system(s, fmus)
+    record = [(r.name, v) for r in s.robots for v in ("x", "y", "phi")]
+    n_fmus = len(system.components)
+    with tempfile.TemporaryDirectory(prefix="bench_") as tmp:
+        ssp = write_ssp(Path(tmp) / "hold.ssp", system.components, system.connections,
+                        s.simulation.step_size, stop, record=record)
+        # ours: the same components and connections, timing every fmi2DoStep call
+        do_step_time = [0.0]
+        original = master_module._Slave.do_step
+
+        def timed(self, *a, **k):
+            began = time.perf_counter()
+            try:
+                return original(self, *a, **k)
+            finally:
+                do_step_time[0] += time.perf_counter() - began
+
+        master_module._Slave.do_step = timed
+        try:
+            m = Master(system.components, system.connections, s.simulation.step_size, stop,
+                       stepping="jacobi", record=record)
+            res = m.run(MemoryRecorder())
+        finally:
+            master_module._Slave.do_step = original
+        steps = res.steps
+        ours_loop = float(np.sum(res.step_wall_times))
+        model = do_step_time[0]
+        lib_times: list[float] = []
+        run_libcosim(ssp, record, s.simulation.step_size, stop, step_times=lib_times)
+        lib_loop = float(np.sum(lib_times))
+    ours = (ours_loop - model) / (n_fmus * steps) * 1e6
+    lib = (lib_loop - model) / (n_fmus * steps) * 1e6
+    return {"us_per_fmu_step": ours, "libcosim_us_per_fmu_step": lib, "speedup_vs_libcosim": lib / ours,
+            "fmus": n_fmus, "steps": steps, "do_step_us_per_fmu_step": model / (n_fmus * steps) * 1e6,
+            "ours_step_us": ours_loop / steps * 1e6, "libcosim_step_us": lib_loop / steps * 1e6,
+            "recorded_variables": len(record)}
+
+
+def scaling_scenario(n: int):
+    """``n`` robots on a regular polygon (radius :data:`SCALING_RADIUS`) around the paper's
+    virtual centre, each starting on its slot, no obstacles, NMPC."""
+    from .scenario import BUILTIN_DIR, scenario_from_dict
+
+    doc = tomllib.loads((BUILTIN_DIR / "paper.toml").read_text())
+    x0, y0, phi0 = doc["planner"]["start"]
+    robots = []
+    for i in range(n):
+        a = 2.0 * math.pi * i / n
+        ox, oy = SCALING_RADIUS * math.cos(a), SCALING_RADIUS * math.sin(a)
+        px = x0 + math.cos(phi0) * ox - math.sin(phi0) * oy
+        py = y0 + math.sin(phi0) * ox + math.cos(phi0) * oy
+        robots.append({"name": f"robot{i + 1}", "offset": [round(ox, 6), round(oy, 6)],
+                       "initial_pose": [round(px, 6), round(py, 6), phi0]})
+    doc["robots"] = robots
+    doc["obstacles"] = []
+    doc["disturbances"] = []
+    doc["controller"]["kind"] = "nmpc"
+    return scenario_from_dict(doc, f"<bench: {n} robots>")
+
+
+# --------------------------------------------------------------------------- report
+def table_lines(r: dict) -> list[str]:
+    """The measurements as a Markdown table, with the issue's targets."""
+    rows = ["| quantity | measured | target |", "|---|---|---|"]
+
+    def row(name, value, fmt, target=""):
+        rows.append(f"| {name} | {'-' if value is None else format(value, fmt)} | {target} |")
+
+    t = r.get("targets", TARGETS)
+    row("plan of the paper scenario [s]", r.get("planner", {}).get("plan_s"), ".2f")
+    for kind, c in r.get("controllers", {}).items():
+        row(f"{kind}: solve time median / p95 [ms]", None, "")
+        rows[-1] = (f"| {kind}: solve time median / p95 [ms] | {c['median_ms']:.3f} / {c['p95_ms']:.3f} | "
+                    f"{'<= ' + str(t['nmpc_median_ms']) if kind == 'nmpc' else ''} |")
+        row(f"{kind}: closed-loop cost", c["closed_loop_cost"], ".1f")
+    for kind, e in r.get("end_to_end", {}).items():
+        rows.append(f"| {kind}: real-time factor, whole run / stepping | {e['real_time_factor']:.1f} / "
+                    f"{e['loop_real_time_factor']:.1f} | {'>= ' + str(t['paper_nmpc_real_time_factor']) if kind == 'nmpc' else ''} |")
+    if "nmpc_vs_ipopt" in r:
+        v = r["nmpc_vs_ipopt"]
+        rows.append(f"| NMPC vs CasADi + IPOPT: median [ms] | {v['ours_median_ms']:.3f} vs {v['ipopt_median_ms']:.3f} | |")
+        row("NMPC vs CasADi + IPOPT: speed-up (wall)", v["speedup"], ".1f", f">= {t['nmpc_speedup_vs_ipopt']}")
+        if "speedup_cpu" in v:
+            row("NMPC vs CasADi + IPOPT: speed-up (CPU time)", v["speedup_cpu"], ".1f")
+        row("NMPC vs CasADi + IPOPT: closed-loop cost difference [%]", 100 * v["cost_rel_diff"], "+.3f",
+            f"within +-{100 * t['nmpc_cost_rel_diff']:.0f}")
+    if "master" in r:
+        m = r["master"]
+        row("master overhead per FMU and step [us]", m["us_per_fmu_step"], ".2f", f"<= {t['master_us_per_fmu_step']}")
+        row("libcosim overhead per FMU and step [us]", m["libcosim_us_per_fmu_step"], ".2f")
+        row("master vs libcosim", m["speedup_vs_libcosim"], ".1f", f">= {t['master_speedup_vs_libcosim']}")
+    for n, sc in r.get("scaling", {}).items():
+        rows.append(f"| {n} robots, nmpc: real-time factor, whole run / stepping | {sc['real_time_factor']:.1f} / "
+                    f"{sc['loop_real_time_factor']:.1f} | {'>= ' + str(t['eight_robots_nmpc_real_time_factor']) if n == '8' else ''} |")
+    m = r.get("machine", {})
+    rows.append(f"\nmachine: {m.get('cpu_count')} cores, load average {m.get('load_average_before')} before, "
+                f"{m.get('load_average_after')} after; bench {r.get('bench_wall_s', float('nan')):.0f} s")
+    return rows
