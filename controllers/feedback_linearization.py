@@ -80,6 +80,11 @@ class FeedbackLinearization:
     formation_cost : bool  include the formation coupling
     delay_steps : int  0 (Gauss-Seidel) or 1 (Jacobi: command applies one step later)
     horizon : int  length of the published plan (samples), <= PREVIEW - 1
+
+    One robot's law, limit and prediction run on Python floats through
+    :class:`wmr.robot.ScalarModel` (NumPy's overhead on 2-vectors would dominate);
+    they equal :func:`output_terms` / :func:`reference_output` and ``np.linalg.solve``
+    up to rounding (``tests/test_feedback_linearization.py``).
     """
 
     def __init__(self, params: RobotParams, step_size: float, gains: FLGains = FLGains(),
@@ -92,6 +97,15 @@ class FeedbackLinearization:
         self.delay = int(delay_steps)
         self.horizon = int(horizon)
         self.u_prev = np.zeros(2)
+        # constants of the float path
+        self._model = robot.scalar_model(params)
+        g = robot.input_matrix(params)[3:5]  # wheel rows of G
+        (g11, g12), (g21, g22) = g.tolist()
+        det = g11 * g22 - g12 * g21
+        self._g = (g11, g12, g21, g22)
+        self._g_inv = (g22 / det, -g12 / det, -g21 / det, g11 / det)
+        self._w_lim = WHEEL_SPEED_GUARD * params.max_wheel_speed
+        self._tau_max = float(params.max_torque)
 
     # -- hidden state (FMU get/set state) ----------------------------------------
     def get_state(self) -> dict:
@@ -103,71 +117,131 @@ class FeedbackLinearization:
         st.fields(state, "FeedbackLinearization", ["u_prev"])
         self.u_prev = st.load(state["u_prev"], (2,), "u_prev")
 
-    # -- the control law -------------------------------------------------------
+    # -- the control law on floats ------------------------------------------------
+    def _law(self, x, ref, cx: float, cy: float) -> tuple[float, float]:
+        """:meth:`law` for floats: state ``x`` (5), reference row ``ref`` (7), coupling (cx, cy)."""
+        m, g = self._model, self.gains
+        X, Y, phi, wr, wl = x
+        rvx, rvy, rax, ray = m.c_motion(ref[2], ref[3], ref[4], ref[5], ref[6])
+        vx, vy, ax, ay = m.c_motion(phi, wr, wl, 0.0, 0.0)
+        b11, b12, b21, b22 = m.c_input_matrix(phi)
+        kp, kd = g.kp, g.kd
+        qx = rax - kd * (vx - rvx) - kp * (X - ref[0]) + cx - ax
+        qy = ray - kd * (vy - rvy) - kp * (Y - ref[1]) + cy - ay
+        det = b11 * b22 - b12 * b21
+        if det == 0.0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return (b22 * qx - b12 * qy) / det, (b11 * qy - b21 * qx) / det
+
+    def _limit(self, wr: float, wl: float, t0: float, t1: float) -> tuple[float, float, bool]:
+        """:meth:`limit` for floats: wheel speeds (wr, wl), torques (t0, t1)."""
+        d0, d1 = self._model.wheel_drift(wr, wl)
+        g11, g12, g21, g22 = self._g
+        a0 = d0 + (g11 * t0 + g12 * t1)
+        a1 = d1 + (g21 * t0 + g22 * t1)
+        w_lim, ts = self._w_lim, self.ts
+        lo, hi = (-w_lim - wr) / ts, (w_lim - wr) / ts
+        c0 = lo if a0 < lo else (hi if a0 > hi else a0)
+        lo, hi = (-w_lim - wl) / ts, (w_lim - wl) / ts
+        c1 = lo if a1 < lo else (hi if a1 > hi else a1)
+        clipped = c0 != a0 or c1 != a1
+        if clipped:
+            i11, i12, i21, i22 = self._g_inv
+            e0, e1 = c0 - d0, c1 - d1
+            t0, t1 = i11 * e0 + i12 * e1, i21 * e0 + i22 * e1
+        tm = self._tau_max
+        o0 = -tm if t0 < -tm else (tm if t0 > tm else t0)
+        o1 = -tm if t1 < -tm else (tm if t1 > tm else t1)
+        return o0, o1, clipped or o0 != t0 or o1 != t1
+
+    def _coupling(self, x, v_own: tuple[float, float], ref, nb_state, nb_ref) -> tuple[float, float]:
+        """:meth:`coupling` for floats; ``v_own`` is C's velocity at ``x``, the rows are lists."""
+        if not self.formation_cost or len(nb_state) == 0:
+            return 0.0, 0.0
+        m, g = self._model, self.gains
+        kf, kfd = g.kf, g.kfd
+        rvx, rvy = m.c_velocity(ref[2], ref[3], ref[4])
+        ex, ey = x[0] - ref[0], x[1] - ref[1]
+        vx, vy = v_own[0] - rvx, v_own[1] - rvy
+        sx = sy = None
+        for s, r in zip(nb_state, nb_ref):
+            nvx, nvy = m.c_velocity(s[2], s[3], s[4])
+            nrx, nry = m.c_velocity(r[2], r[3], r[4])
+            tx = kf * (ex - (s[0] - r[0])) + kfd * (vx - (nvx - nrx))
+            ty = kf * (ey - (s[1] - r[1])) + kfd * (vy - (nvy - nry))
+            if sx is None:
+                sx, sy = tx, ty
+            else:
+                sx, sy = sx + tx, sy + ty
+        return -sx, -sy
+
+    def _predict(self, x, ref: np.ndarray, rows, tau: tuple[float, float], k0: int) -> np.ndarray:
+        """:meth:`predict` with ``x`` 5 floats and ``rows`` the reference ``ref`` as lists."""
+        step, law, limit, ts = self._model.step, self._law, self._limit, self.ts
+        last = min(self.horizon, PREVIEW - 1 - k0)
+        states = [x]
+        t0, t1 = tau
+        for k in range(1, last + 1):
+            x = step(x, t0, t1, ts, PREDICTION_SUBSTEPS)
+            states.append(x)
+            if k < last:  # the torque after the last sample is not needed
+                t0, t1, _ = limit(x[3], x[4], *law(x, rows[k0 + k], 0.0, 0.0))
+        plan = np.empty((PREVIEW, 5))
+        plan[: last + 1] = tracking_error(states, ref[k0: k0 + last + 1])
+        plan[last + 1:] = plan[last]
+        return plan
+
+    # -- the control law (array interface) ----------------------------------------
     def law(self, x: np.ndarray, ref: np.ndarray, coupling: np.ndarray) -> np.ndarray:
         """Unlimited torque (2,) for state ``x`` and reference row ``ref`` (7,),
         with ``coupling`` (2,) the formation term f_form [m/s^2]."""
-        g = self.gains
-        pd_dot, pd_ddot = reference_output(ref[:5], ref[5:7], self.p)
-        p_dot, a, b = output_terms(x, self.p)
-        e = x[:2] - ref[:2]
-        nu = pd_ddot - g.kd * (p_dot - pd_dot) - g.kp * e + coupling
-        return np.linalg.solve(b, nu - a)
+        c = np.asarray(coupling, float).tolist()
+        return np.array(self._law(np.asarray(x, float).tolist(), np.asarray(ref, float).tolist(), c[0], c[1]))
 
     def limit(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, bool]:
         """Clip wheel accelerations so the wheel speeds stay within their limit one
         step ahead, then torques to their limit.  Returns (tau, saturated)."""
-        p = self.p
-        g = robot.input_matrix(p)[3:5]
-        drift = robot.dynamics(x, np.zeros(2), p)[3:5]
-        acc = drift + g @ tau
-        w = x[3:5]
-        w_lim = WHEEL_SPEED_GUARD * p.max_wheel_speed
-        lo = (-w_lim - w) / self.ts
-        hi = (w_lim - w) / self.ts
-        acc_c = np.clip(acc, np.minimum(lo, hi), np.maximum(lo, hi))
-        out = np.linalg.solve(g, acc_c - drift) if np.any(acc_c != acc) else tau
-        out_c = np.clip(out, -p.max_torque, p.max_torque)
-        return out_c, bool(np.any(acc_c != acc) or np.any(out_c != out))
+        x = np.asarray(x, float)
+        t0, t1 = np.asarray(tau, float).tolist()
+        o0, o1, saturated = self._limit(float(x[3]), float(x[4]), t0, t1)
+        return np.array([o0, o1]), bool(saturated)
 
     def coupling(self, x: np.ndarray, ref: np.ndarray, inp: ControllerInputs) -> np.ndarray:
         """Formation term f_form (2,) from the neighbours' current states and references."""
-        if not self.formation_cost or len(inp.nb_state) == 0:
-            return np.zeros(2)
-        g = self.gains
-        e_i = x[:2] - ref[:2]
-        v_i = robot.dynamics(x, np.zeros(2), self.p)[:2] - reference_output(ref[:5], ref[5:7], self.p)[0]
-        nb_v = robot.dynamics(inp.nb_state, np.zeros((len(inp.nb_state), 2)), self.p)[:, :2]
-        nb_ref_v = robot.dynamics(inp.nb_ref, np.zeros((len(inp.nb_ref), 2)), self.p)[:, :2]
-        e_j = inp.nb_state[:, :2] - inp.nb_ref[:, :2]
-        v_j = nb_v - nb_ref_v
-        return -np.sum(g.kf * (e_i - e_j) + g.kfd * (v_i - v_j), axis=0)
-
-    # -- one sampling instant ----------------------------------------------------
-    def compute(self, inp: ControllerInputs) -> ControllerOutputs:
-        x = np.asarray(inp.state, float)
-        ref = np.asarray(inp.ref, float)
-        if self.delay:
-            x = robot.step(x, self.u_prev, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
-        k0 = self.delay
-        tau = self.law(x, ref[k0], self.coupling(x, ref[k0], inp))
-        tau, saturated = self.limit(x, tau)
-        plan = self.predict(x, ref, tau, k0)
-        self.u_prev = tau
-        return ControllerOutputs(tau=tau, plan_t0=inp.t + k0 * self.ts, plan=plan,
-                                 status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=0, saturated=saturated)
+        x = np.asarray(x, float).tolist()
+        v_own = self._model.c_velocity(x[2], x[3], x[4])
+        nb_state = np.asarray(inp.nb_state, float).tolist()
+        nb_ref = np.asarray(inp.nb_ref, float).tolist()
+        return np.array(self._coupling(x, v_own, np.asarray(ref, float).tolist(), nb_state, nb_ref))
 
     def predict(self, x: np.ndarray, ref: np.ndarray, tau0: np.ndarray, k0: int) -> np.ndarray:
         """Predicted tracking error (PREVIEW, 5) of the closed loop (no neighbours),
         row k at time t + (k0 + k) Ts; rows beyond the horizon repeat the last one."""
-        plan = np.empty((PREVIEW, 5))
-        plan[0] = tracking_error(x, ref[k0])
-        tau = tau0
-        last = min(self.horizon, PREVIEW - 1 - k0)
-        for k in range(1, last + 1):
-            x = robot.step(x, tau, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
-            plan[k] = tracking_error(x, ref[k0 + k])
-            tau, _ = self.limit(x, self.law(x, ref[k0 + k], np.zeros(2)))
-        plan[last + 1:] = plan[last]
-        return plan
+        ref = np.asarray(ref, float)
+        return self._predict(tuple(np.asarray(x, float).tolist()), ref, ref.tolist(),
+                             tuple(np.asarray(tau0, float).tolist()), k0)
+
+    # -- one sampling instant ----------------------------------------------------
+    def compute(self, inp: ControllerInputs) -> ControllerOutputs:
+        x = tuple(np.asarray(inp.state, float).tolist())
+        ref_arr = np.asarray(inp.ref, float)
+        rows = ref_arr.tolist()
+        if self.delay:
+            u = self.u_prev
+            x = self._model.step(x, float(u[0]), float(u[1]), self.ts, PREDICTION_SUBSTEPS)
+        k0 = self.delay
+        ref = rows[k0]
+        if self.formation_cost and len(inp.nb_state):
+            v_own = self._model.c_velocity(x[2], x[3], x[4])
+            cx, cy = self._coupling(x, v_own, ref, np.asarray(inp.nb_state, float).tolist(),
+                                    np.asarray(inp.nb_ref, float).tolist())
+        else:
+            cx = cy = 0.0
+        t0, t1, saturated = self._limit(x[3], x[4], *self._law(x, ref, cx, cy))
+        saturated = bool(saturated)
+        plan = self._predict(x, ref_arr, rows, (t0, t1), k0)
+        tau = np.array([t0, t1])
+        self.u_prev = tau
+        return ControllerOutputs(tau=tau, plan_t0=inp.t + k0 * self.ts, plan=plan,
+                                 status=Status.SATURATED if saturated else Status.OK,
+                                 iterations=0, saturated=saturated)
