@@ -57,6 +57,60 @@ def test_formation_force_matches_finite_differences(q, phi):
     np.testing.assert_allclose(apf.formation_force(q, phi, OFFSETS, fld), -grad, rtol=1e-6, atol=1e-8)
 
 
+def _fields():
+    """Fields covering both readings, no obstacles, an obstacle whose influence covers the goal
+    and a different n."""
+    yield planner.build_field(PlannerConfig(), CENTERS, RADII, P)
+    yield paper_field(0.5)
+    yield apf.Field.build((2.2, 4.8), np.zeros((0, 2)), 0.0, 1.0, 1.0, 1.0, 2.0, 1.0)
+    yield apf.Field.build((0.5, 0.5), [[0.0, 0.0], [3.0, 1.0]], [0.8, 0.5], [2.0, 0.7], 0.7, 1.3, 1.5, 0.6)
+
+
+@pytest.mark.parametrize("vortex", [0.0, 2.0])
+@pytest.mark.parametrize("sense", [1, -1])
+def test_scalar_formation_force_equals_the_vectorised_one(vortex, sense):
+    """The planner's float fast path computes formation_force to 1e-12 at random points,
+    including points inside clearance discs (clamped rho_ob), beyond every influence and at the goal."""
+    rng = np.random.default_rng(7)
+    for fld in _fields():
+        offsets = OFFSETS if len(fld.centers) != 2 else np.array([(0.3, 0.0), (-0.2, 0.4)])
+        force = apf.formation_force_function(offsets, fld, vortex, sense)
+        points = np.vstack([rng.uniform([-5.0, -4.0], [6.0, 7.0], (400, 2)),
+                            fld.centers + rng.uniform(-0.5, 0.5, fld.centers.shape), fld.goal[None]])
+        for q in points:
+            phi = rng.uniform(-4.0, 4.0)
+            ref = apf.formation_force(q, phi, offsets, fld, vortex, sense)
+            got = np.array(force(float(q[0]), float(q[1]), phi))
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(ref)))))
+
+
+def test_references_equal_per_robot_reference(paper_plan):
+    """Plan.references (one time-law and path evaluation for all robots) and Plan.preview
+    give exactly what Plan.reference and the trajectory's pose give robot by robot."""
+    for t in (np.arange(-1.0, paper_plan.arrival_time + 2.0, 0.0137),  # every phase of the time law
+              1.2 + 0.05 * np.arange(21), 30.0 + 0.05 * np.arange(21), paper_plan.arrival_time + 0.05 * np.arange(21),
+              np.linspace(0.0, paper_plan.arrival_time, 42).reshape(6, 7), 12.3):
+        refs = paper_plan.references(t)
+        pose, prefs = paper_plan.preview(t)
+        assert refs.shape == (3,) + np.shape(t) + (7,)
+        np.testing.assert_array_equal(prefs, refs)
+        for i in range(3):
+            np.testing.assert_allclose(refs[i], paper_plan.reference(i, t), rtol=0, atol=1e-12)
+        single = paper_plan.trajectory.pose(t)
+        for k, v in single.items():
+            np.testing.assert_allclose(pose[k], v, rtol=0, atol=1e-12)
+
+
+def test_time_law_shortcuts_equal_the_general_expressions():
+    """TimeLaw's cruise and at-rest shortcuts give what its general expressions give."""
+    law = path.TimeLaw(10.0, 0.25, 3.0)
+    for t0 in np.arange(-1.0, law.duration + 2.0, 0.05):
+        t = t0 + 0.05 * np.arange(21)
+        general = law(np.concatenate([t, [-1.0]]))  # the sample at -1 s forces the general branch
+        for got, ref in zip(law(t), general):
+            np.testing.assert_array_equal(got, ref[:-1])
+
+
 def descend(f, start=(-0.2, -1.5), ds=0.01, n=4000):
     """Plain normalised gradient descent on the paper's field (no escape)."""
     q = np.array(start, float)

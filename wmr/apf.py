@@ -22,9 +22,16 @@ obstacle's *clearance disc* of radius ``a_k``.  Two readings are supported:
   centre's goal distance, so the whole field vanishes at the goal.
 
 Positions are in metres; points may be shape (2,) or (..., 2).
+
+The NumPy functions are the definition.  :func:`formation_force_function`
+is the same force evaluated in plain floats at one point, for the planner's
+arc-length ODE (tens of thousands of evaluations per plan, where NumPy's
+per-call overhead on 2-vectors dominates); ``tests/test_apf_planner.py``
+checks that it equals :func:`formation_force` to 1e-12 at random points.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,3 +199,73 @@ def vortex_gain(attraction: np.ndarray, repulsion: np.ndarray, vortex: float) ->
         return 0.0
     return vortex * max(0.0, -float(attraction @ repulsion) / (na * nr))
 
+
+def formation_force_function(offsets, f: Field, vortex: float = 0.0, sense: float = 1.0):
+    """:func:`formation_force` at one point in plain floats: returns ``force(x, y, phi) -> (Fx, Fy)``.
+
+    The operations of :func:`attractive_gradient`, :func:`repulsive_gradients`
+    and :func:`vortex_gain`, in the same order, on Python floats with the
+    constants bound once; terms that are exactly zero (a slot beyond an
+    obstacle's influence, or the centre too far from it for any slot to be
+    within) are skipped.  The result equals :func:`formation_force` to
+    rounding (NumPy's norm and dot may round differently).
+    """
+    gx0, gy0 = (float(v) for v in f.goal)
+    xi, eta, n, d = f.xi, f.eta, f.n, f.saturation_distance
+    slots = tuple((float(ox), float(oy)) for ox, oy in np.asarray(offsets, float).reshape(-1, 2))
+    # a slot is within |o_i| <= reach of the centre: obstacles whose influence
+    # the centre is farther than reach from act on no slot (1e-6 m allows for rounding)
+    reach = max((math.hypot(ox, oy) for ox, oy in slots), default=0.0)
+    obstacles = tuple((cx, cy, a, rho0, 1.0 / rho0, (a + rho0 + reach + 1e-6) ** 2)
+                      for cx, cy, a, rho0 in zip(f.centers[:, 0].tolist(), f.centers[:, 1].tolist(),
+                                                 f.clearance.tolist(), f.rho0.tolist()))
+    vortex, sense = float(vortex), float(sense)
+    d_xi, neg_eta, half_n_eta, n1 = d * xi, -eta, 0.5 * n * eta, n - 1.0
+    sqrt, cos, sin = math.sqrt, math.cos, math.sin
+
+    def force(x, y, phi):
+        # attraction, eq. 49: -grad U_att
+        gx, gy = x - gx0, y - gy0
+        rho_g = sqrt(gx * gx + gy * gy)
+        scale = xi if rho_g <= d else d_xi / (rho_g if rho_g > 1e-300 else 1e-300)
+        fx, fy = -(scale * gx), -(scale * gy)
+        if not obstacles:
+            return fx, fy
+        # repulsion of every obstacle on every slot, eq. 52 (repulsive_gradients)
+        tx = ty = 0.0
+        pts = None
+        for cx, cy, a, rho0, inv_rho0, far2 in obstacles:
+            ex, ey = x - cx, y - cy
+            if ex * ex + ey * ey > far2:
+                continue  # no slot within the influence: zero terms
+            if pts is None:
+                c, s = cos(phi), sin(phi)
+                pts = [(x + (c * ox - s * oy), y + (s * ox + c * oy)) for ox, oy in slots]
+                pow_g = rho_g ** n
+                safe_rg = rho_g if rho_g > 1e-300 else 1e-300
+                dgx, dgy = gx / safe_rg, gy / safe_rg
+                pow_g1 = safe_rg ** n1
+            for px, py in pts:
+                dx, dy = px - cx, py - cy
+                dist = sqrt(dx * dx + dy * dy)
+                rho = dist - a
+                if rho > rho0:
+                    continue  # outside the influence: zero term
+                rho_c = rho if rho > MIN_RHO else MIN_RHO
+                w = 1.0 / rho_c - inv_rho0
+                sd = dist if dist > 1e-300 else 1e-300
+                t1 = neg_eta * w / (rho_c * rho_c) * pow_g
+                t2 = half_n_eta * w * w * pow_g1
+                tx -= t1 * (dx / sd) + t2 * dgx
+                ty -= t1 * (dy / sd) + t2 * dgy
+        fx, fy = fx + tx, fy + ty
+        if vortex:
+            # vortex_gain(force - total, total, vortex) * sense * rotate90(total)
+            ax, ay = fx - tx, fy - ty
+            na, nr = sqrt(ax * ax + ay * ay), sqrt(tx * tx + ty * ty)
+            if na != 0.0 and nr != 0.0:
+                gs = vortex * max(0.0, -(ax * tx + ay * ty) / (na * nr)) * sense
+                fx, fy = fx + gs * -ty, fy + gs * tx
+        return fx, fy
+
+    return force

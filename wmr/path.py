@@ -70,33 +70,35 @@ class GeometricPath:
     def length(self) -> float:
         return float(self.s[-1])
 
+    #: quantities interpolated by :attr:`_spline`, in its column order
+    _SPLINED = ("x", "y", "phi", "kappa", "dkappa")
+
     @functools.cached_property
-    def _splines(self):
-        """Cubic Hermite interpolants that use the known derivatives in s, so that
-        the interpolated x, y, phi, kappa are mutually consistent to O(ds^3)."""
-        h = CubicHermiteSpline
-        return {"x": h(self.s, self.x, np.cos(self.phi)), "y": h(self.s, self.y, np.sin(self.phi)),
-                "phi": h(self.s, self.phi, self.kappa), "kappa": h(self.s, self.kappa, self.dkappa),
-                "dkappa": h(self.s, self.dkappa, self.ddkappa)}
+    def _spline(self):
+        """One vector-valued cubic Hermite interpolant of x, y, phi, kappa, dkappa that
+        uses their known derivatives in s (cos phi, sin phi, kappa, dkappa,
+        ddkappa), so that the interpolated values are mutually consistent to O(ds^3)."""
+        values = np.stack([self.x, self.y, self.phi, self.kappa, self.dkappa], axis=-1)
+        slopes = np.stack([np.cos(self.phi), np.sin(self.phi), self.kappa, self.dkappa, self.ddkappa], axis=-1)
+        return CubicHermiteSpline(self.s, values, slopes)
 
     def sample(self, s) -> dict[str, np.ndarray]:
         """Every quantity at arc lengths ``s`` (clipped to the path)."""
-        s = np.clip(np.asarray(s, float), 0.0, self.length)
-        out = {k: sp(s) for k, sp in self._splines.items()}
+        s = np.minimum(np.maximum(np.asarray(s, float), 0.0), self.length)  # np.clip, without its overhead
+        v = self._spline(s)
+        out = {k: v[..., i] for i, k in enumerate(self._SPLINED)}
         out["ddkappa"] = np.interp(s, self.s, self.ddkappa)
         return out
-
-
-def _wrap(a):
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def steer_path(force, start, goal, kappa_max: float,
                sp: SteeringParams = SteeringParams(), sense: int = 0) -> GeometricPath:
     """Integrate the steered unicycle from ``start = (x, y, phi)`` until it reaches ``goal``.
 
-    ``force(q, phi) -> F`` (2,) is the artificial force whose direction the
-    heading follows (see :func:`wmr.apf.formation_force`).
+    ``force(x, y, phi) -> (Fx, Fy)`` (floats) is the artificial force whose
+    direction the heading follows (see :func:`wmr.apf.formation_force_function`).
+    The state ``(x, y, phi, kappa, lag 2, lag 3)`` is integrated by classical
+    RK4 with step ``sp.ds`` in plain floats (one call of ``force`` per stage).
 
     Raises
     ------
@@ -106,22 +108,26 @@ def steer_path(force, start, goal, kappa_max: float,
     """
     lam, kh, ds = sp.lag, sp.heading_gain, sp.ds
     goal = np.asarray(goal, float)
+    gx, gy = float(goal[0]), float(goal[1])
+    kappa_max = float(kappa_max)
+    pi, two_pi = math.pi, 2.0 * math.pi
+    cos, sin, atan2 = math.cos, math.sin, math.atan2
 
-    def deriv(z):
-        x, y, phi, k0, k1, k2 = z
-        f = force(np.array([x, y]), phi)
-        kcmd = float(np.clip(kh * _wrap(math.atan2(f[1], f[0]) - phi), -kappa_max, kappa_max))
-        return np.array([math.cos(phi), math.sin(phi), k0, (k1 - k0) / lam, (k2 - k1) / lam,
-                         (kcmd - k2) / lam])
+    def deriv(x, y, phi, k0, k1, k2):
+        fx, fy = force(x, y, phi)
+        kcmd = kh * ((atan2(fy, fx) - phi + pi) % two_pi - pi)  # heading error wrapped to [-pi, pi)
+        kcmd = kappa_max if kcmd > kappa_max else (-kappa_max if kcmd < -kappa_max else kcmd)
+        return cos(phi), sin(phi), k0, (k1 - k0) / lam, (k2 - k1) / lam, (kcmd - k2) / lam
 
-    z = np.array([start[0], start[1], start[2], 0.0, 0.0, 0.0], float)
+    z = (float(start[0]), float(start[1]), float(start[2]), 0.0, 0.0, 0.0)
     dist0 = float(np.hypot(*(np.asarray(start[:2], float) - goal)))
     n_max = int(sp.max_length_factor * max(dist0, 1.0) / ds) + 1
     rows = [z]
     best, best_at = math.inf, 0
     n_stall = int(sp.stall_length / ds)
+    half, sixth = 0.5 * ds, ds / 6.0
     for k in range(n_max):
-        dist = math.hypot(z[0] - goal[0], z[1] - goal[1])
+        dist = math.hypot(z[0] - gx, z[1] - gy)
         if dist <= sp.goal_tolerance:
             break
         if dist < best - 0.05:
@@ -130,11 +136,15 @@ def steer_path(force, start, goal, kappa_max: float,
             raise PlanningError(
                 f"virtual centre did not reach the goal (trapped near ({z[0]:.2f}, {z[1]:.2f}) m: no "
                 f"progress over {sp.stall_length:.0f} m of path)", np.array(rows)[:, :2])
-        k1 = deriv(z)
-        k2 = deriv(z + 0.5 * ds * k1)
-        k3 = deriv(z + 0.5 * ds * k2)
-        k4 = deriv(z + ds * k3)
-        z = z + (ds / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        x, y, phi, q0, q1, q2 = z
+        a = deriv(*z)
+        b = deriv(x + half * a[0], y + half * a[1], phi + half * a[2],
+                  q0 + half * a[3], q1 + half * a[4], q2 + half * a[5])
+        c = deriv(x + half * b[0], y + half * b[1], phi + half * b[2],
+                  q0 + half * b[3], q1 + half * b[4], q2 + half * b[5])
+        d = deriv(x + ds * c[0], y + ds * c[1], phi + ds * c[2],
+                  q0 + ds * c[3], q1 + ds * c[4], q2 + ds * c[5])
+        z = tuple([zi + sixth * (ai + 2.0 * bi + 2.0 * ci + di) for zi, ai, bi, ci, di in zip(z, a, b, c, d)])
         rows.append(z)
     else:
         raise PlanningError(
@@ -176,16 +186,28 @@ class TimeLaw:
         if total == 0.0:
             z = np.zeros_like(t)
             return z, z, z
-        tau_up = np.clip(t / tr, 0.0, 1.0)
-        tau_dn = np.clip((total - t) / tr, 0.0, 1.0)
-        H = lambda x: x**4 * (2.5 - 3.0 * x + x * x)  # integral of smoothstep
-        h = lambda x: x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
-        dh = lambda x: 30.0 * x * x * (1.0 - x) ** 2
-        s_up = v * tr * H(tau_up) + v * np.clip(t - tr, 0.0, None)
+        if t.size:  # shortcuts, equal to the general expressions below
+            lo = t.min()
+            if lo >= total:  # at rest on the goal
+                return np.full_like(t, self.length), np.zeros_like(t), np.zeros_like(t)
+            if tr < lo and t.max() < total - tr:  # cruise only (most of a run): tau = 1, H = 1/2
+                return np.asarray(0.5 * (v * tr) + v * (t - tr)), np.full_like(t, v), np.zeros_like(t)
+        # both ramps at once: tau[0] rises over the first ramp, tau[1] falls over the last
+        tau = np.empty((2,) + t.shape)
+        np.divide(t, tr, out=tau[0, ...])
+        np.divide(total - t, tr, out=tau[1, ...])
+        np.minimum(np.maximum(tau, 0.0, out=tau), 1.0, out=tau)  # np.clip(tau, 0, 1)
+        tau2 = tau * tau
+        H = tau**4 * (2.5 - 3.0 * tau + tau2)  # integral of the smoothstep
+        h = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)  # quintic smoothstep
+        dh = 30.0 * tau * tau * (1.0 - tau) ** 2
+        vtr = v * tr
+        s_up = vtr * H[0] + v * np.clip(t - tr, 0.0, None)
         s = np.where(t >= total, self.length,
-                     np.where(t > total - tr, self.length - v * tr * H(tau_dn), s_up))
-        sd = np.where(t <= tr, v * h(tau_up), np.where(t >= total - tr, v * h(tau_dn), v))
-        sdd = np.where(t < tr, v / tr * dh(tau_up), np.where(t > total - tr, -v / tr * dh(tau_dn), 0.0))
+                     np.where(t > total - tr, self.length - vtr * H[1], s_up))
+        vh = v * h
+        sd = np.where(t <= tr, vh[0], np.where(t >= total - tr, vh[1], v))
+        sdd = np.where(t < tr, v / tr * dh[0], np.where(t > total - tr, -v / tr * dh[1], 0.0))
         if total < 2 * tr:  # no cruise: ramps meet in the middle
             raise AssertionError("unreachable: speed reduced in __post_init__")
         outside = (t <= 0.0) | (t >= total)

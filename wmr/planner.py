@@ -52,6 +52,17 @@ class Plan:
         """Reference (..., 7) of robot ``robot`` at times ``t``; see :func:`wmr.virtual_structure.robot_reference`."""
         return vs.robot_reference(self.trajectory, self.offsets[robot], self.params, t)
 
+    def references(self, t) -> np.ndarray:
+        """References (N, ..., 7) of every robot at times ``t``, row i equal to
+        :meth:`reference` of robot i, from one evaluation of the time law and the path."""
+        return vs.robot_references(self.trajectory, self.offsets, self.params, t)
+
+    def preview(self, t) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """(virtual-centre pose, as ``trajectory.pose(t)``, and :meth:`references`) at times
+        ``t``, from one evaluation of the time law and the path."""
+        c = self.trajectory.sample(np.asarray(t, float))
+        return vs.centre_pose(c), vs.references(c, self.offsets, self.params)
+
 
 def formation_radius(offsets) -> float:
     """R of eq. 55 [m]."""
@@ -71,8 +82,7 @@ def reference_clearances(traj: vs.CentreTrajectory, offsets, p: RobotParams, cen
     """Per obstacle, the smallest distance between a robot body on its reference and it [m]."""
     centers = np.asarray(centers, float).reshape(-1, 2)
     worst = np.full(len(centers), np.inf)
-    for o in offsets:
-        ref = vs.robot_reference(traj, o, p, t)
+    for ref in vs.robot_references(traj, offsets, p, t):
         d = np.hypot(ref[:, 0, None] - centers[:, 0], ref[:, 1, None] - centers[:, 1])
         worst = np.minimum(worst, np.min(d - np.asarray(radii) - p.body_radius, axis=0))
     return worst
@@ -85,11 +95,9 @@ def _timing(geo: path.GeometricPath, offsets, p: RobotParams, cfg: PlannerConfig
         law = path.TimeLaw(geo.length, speed, cfg.ramp_time)
         traj = vs.CentreTrajectory(geo, law)
         t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
-        w_max = tau_max = 0.0
-        for o in offsets:
-            ref = vs.robot_reference(traj, o, p, t)
-            w_max = max(w_max, float(np.max(np.abs(ref[:, 3:5]))))
-            tau_max = max(tau_max, float(np.max(np.abs(ref[:, 5:7]))))
+        ref = vs.robot_references(traj, offsets, p, t)
+        w_max = float(np.max(np.abs(ref[..., 3:5])))
+        tau_max = float(np.max(np.abs(ref[..., 5:7])))
         scale = min(SPEED_FRACTION * p.max_wheel_speed / max(w_max, 1e-12),
                     np.sqrt(TORQUE_FRACTION * p.max_torque / max(tau_max, 1e-12)))
         if scale >= 1.0:
@@ -112,9 +120,7 @@ def _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering):
     for _ in range(INFLATION_ROUNDS):
         fld = build_field(cfg, centers, radii, p, extra)
 
-        def force(q, phi):
-            return apf.formation_force(q, phi, offsets, fld, cfg.vortex, sense)
-
+        force = apf.formation_force_function(offsets, fld, cfg.vortex, sense)
         geo = path.steer_path(force, cfg.start, cfg.goal, kappa_max, steering, sense)
         law = _timing(geo, offsets, p, cfg)
         traj = vs.CentreTrajectory(geo, law)

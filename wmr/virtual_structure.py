@@ -38,20 +38,34 @@ class CentreTrajectory:
     def arrival_time(self) -> float:
         return self.law.duration
 
+    def sample(self, t) -> dict[str, np.ndarray]:
+        """Arc length ``s`` with ``sd``, ``sdd`` (its first two time derivatives) and the
+        path quantities of :meth:`GeometricPath.sample` at times ``t`` [s]: one
+        evaluation of the time law and one of the path."""
+        s, sd, sdd = self.law(t)
+        return {**self.path.sample(s), "s": s, "sd": sd, "sdd": sdd}
+
     def pose(self, t) -> dict[str, np.ndarray]:
         """Virtual-centre ``x, y, phi, v, omega`` at times ``t`` [s]."""
-        s, sd, _ = self.law(t)
-        g = self.path.sample(s)
-        return {"x": g["x"], "y": g["y"], "phi": g["phi"], "v": sd, "omega": g["kappa"] * sd}
+        return centre_pose(self.sample(t))
+
+
+def centre_pose(c: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Virtual-centre ``x, y, phi, v, omega`` from :meth:`CentreTrajectory.sample`."""
+    sd = c["sd"]
+    return {"x": c["x"], "y": c["y"], "phi": c["phi"], "v": sd, "omega": c["kappa"] * sd}
 
 
 def slot_geometry(g: dict[str, np.ndarray], offset) -> dict[str, np.ndarray]:
-    """Geometry of one slot along the centre path, per unit centre arc length.
+    """Geometry of slots along the centre path, per unit centre arc length.
 
+    ``offset`` is one offset (2,) or several (N, 2); the results have the
+    shape of ``g``'s arrays, with a leading axis of length N for several.
     Returns position ``ax, ay`` of A [m], heading ``theta`` [rad], ``g`` = |p_A,s|,
     ``g_s``, ``theta_s`` [1/m], ``theta_ss`` [1/m^2].
     """
-    o = complex(offset[0], offset[1])
+    off = np.asarray(offset, float)
+    o = (off[..., 0] + 1j * off[..., 1]).reshape(off.shape[:-1] + (1,) * np.ndim(g["phi"]))
     e = np.exp(1j * g["phi"])
     k, dk, ddk = g["kappa"], g["dkappa"], g["ddkappa"]
     w = 1.0 + 1j * k * o
@@ -59,22 +73,23 @@ def slot_geometry(g: dict[str, np.ndarray], offset) -> dict[str, np.ndarray]:
     wss = 1j * ddk * o
     pa = g["x"] + 1j * g["y"] + e * o
     r1 = ws / w
+    aw = np.abs(w)
     return {
         "ax": pa.real, "ay": pa.imag,
-        "theta": g["phi"] + np.angle(w),
-        "g": np.abs(w),
-        "g_s": (ws * np.conj(w)).real / np.abs(w),
+        "theta": g["phi"] + np.arctan2(w.imag, w.real),  # np.angle(w)
+        "g": aw,
+        "g_s": (ws * np.conj(w)).real / aw,
         "theta_s": k + r1.imag,
         "theta_ss": dk + (wss / w - r1 * r1).imag,
     }
 
 
-def robot_reference(traj: CentreTrajectory, offset, p: RobotParams, t) -> np.ndarray:
-    """Reference of one robot at times ``t``: array (..., 7) with columns
+def references(c: dict[str, np.ndarray], offsets, p: RobotParams) -> np.ndarray:
+    """References from a centre sample :meth:`CentreTrajectory.sample`: for one
+    offset (2,) an array (..., 7), for offsets (N, 2) an array (N, ..., 7); columns
     ``x, y, phi, wR, wL, tauR, tauL`` [m, m, rad, rad/s, rad/s, N.m, N.m]."""
-    t = np.asarray(t, float)
-    s, sd, sdd = traj.law(t)
-    sg = slot_geometry(traj.path.sample(s), offset)
+    sd, sdd = c["sd"], c["sdd"]
+    sg = slot_geometry(c, offsets)
     v = sg["g"] * sd
     om = sg["theta_s"] * sd
     vdot = sg["g_s"] * sd * sd + sg["g"] * sdd
@@ -83,5 +98,21 @@ def robot_reference(traj: CentreTrajectory, offset, p: RobotParams, t) -> np.nda
     tr, tl = robot.torques_for(v, om, vdot, omdot, p)
     th = sg["theta"]
     d = p.com_offset
-    return np.stack([sg["ax"] + d * np.cos(th), sg["ay"] + d * np.sin(th), th, wr, wl, tr, tl], axis=-1)
+    out = np.empty(th.shape + (7,))
+    out[..., 0] = sg["ax"] + d * np.cos(th)
+    out[..., 1] = sg["ay"] + d * np.sin(th)
+    out[..., 2] = th
+    out[..., 3], out[..., 4], out[..., 5], out[..., 6] = wr, wl, tr, tl
+    return out
 
+
+def robot_references(traj: CentreTrajectory, offsets, p: RobotParams, t) -> np.ndarray:
+    """References of robots with offsets (N, 2) at times ``t``: array (N, ..., 7), row i
+    equal to :func:`robot_reference` of offset i, from one time-law and one path evaluation."""
+    return references(traj.sample(np.asarray(t, float)), np.asarray(offsets, float).reshape(-1, 2), p)
+
+
+def robot_reference(traj: CentreTrajectory, offset, p: RobotParams, t) -> np.ndarray:
+    """Reference of one robot at times ``t``: array (..., 7) with columns
+    ``x, y, phi, wR, wL, tauR, tauL`` [m, m, rad, rad/s, rad/s, N.m, N.m]."""
+    return references(traj.sample(np.asarray(t, float)), np.asarray(offset, float).reshape(2), p)
