@@ -101,11 +101,12 @@ class Planner(FormationSlave):
         self._write(t + h)
 
     def _write(self, t: float) -> None:
-        """Outputs at time ``t``: centre pose and every robot's reference preview."""
-        pose = self.plan.trajectory.pose(t)
-        self.r[self._vc] = (pose["x"], pose["y"], pose["phi"])
-        self.r[self._vc_v] = pose["v"]
-        self.r[self._vc_omega] = pose["omega"]
+        """Outputs at time ``t``: centre pose and every robot's reference preview
+        (one evaluation of the plan for all robots and preview samples; sample 0 is at ``t``)."""
         times = t + self.r[self._preview_step] * np.arange(PREVIEW)
+        pose, refs = self.plan.preview(times)
+        self.r[self._vc] = (pose["x"][0], pose["y"][0], pose["phi"][0])
+        self.r[self._vc_v] = pose["v"][0]
+        self.r[self._vc_omega] = pose["omega"][0]
         for i in range(self.n_robots):
-            self.r[self._ref[i]] = self.plan.reference(i, times).T
+            self.r[self._ref[i]] = refs[i].T
