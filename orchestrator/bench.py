@@ -28,9 +28,14 @@ Sections (JSON keys):
     The paper's system with trivial controllers (the HoldTorque FMU, zero torque)
     exported as one SSP and stepped by our master and by libcosim (the ``interop``
     extra).  ``us_per_fmu_step`` is the master's own cost per FMU and step: the
-    stepping wall time minus the time spent inside the FMUs' ``fmi2DoStep``, over
-    FMUs x steps.  libcosim's is its stepping wall time minus the same doStep time
-    (the same FMUs do the same work there), over FMUs x steps.
+    stepping wall time minus the time spent inside the FMUs' functions
+    (``fmi2DoStep``, and ``fmi2SetReal`` / ``fmi2GetReal`` of the connected
+    variables, reported as ``do_step_us_per_fmu_step`` and
+    ``transfer_us_per_fmu_step``), over FMUs x steps.  libcosim's is its stepping
+    wall time minus the same time inside the FMUs (the same FMUs do the same work
+    and move the same connections there), over FMUs x steps.  The totals per FMU
+    and step, FMU time included, are ``ours_total_us_per_fmu_step`` and
+    ``libcosim_total_us_per_fmu_step``.
 ``scaling.<robots>``
     ``real_time_factor`` (and ``loop_real_time_factor``) with NMPC for 3, 5 and 8
     robots on a regular polygon of radius 1 m, the paper's start and goal, no
@@ -257,36 +262,47 @@ def master_overhead(s, fmus: dict, stop_time: float | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_") as tmp:
         ssp = write_ssp(Path(tmp) / "hold.ssp", system.components, system.connections,
                         s.simulation.step_size, stop, record=record)
-        # ours: the same components and connections, timing every fmi2DoStep call
-        do_step_time = [0.0]
-        original = master_module._Slave.do_step
-
-        def timed(self, *a, **k):
-            began = time.perf_counter()
-            try:
-                return original(self, *a, **k)
-            finally:
-                do_step_time[0] += time.perf_counter() - began
-
-        master_module._Slave.do_step = timed
+        # ours: the same components and connections, timing every call into the FMUs
+        inside = {"do_step": 0.0, "transfer": 0.0}
+        patched = [(master_module._Slave, "do_step", "do_step"), (master_module._Block, "call", "transfer")]
+        originals = [getattr(cls, name) for cls, name, _ in patched]
+        for (cls, name, key), original in zip(patched, originals):
+            setattr(cls, name, _timed(original, inside, key))
         try:
             m = Master(system.components, system.connections, s.simulation.step_size, stop,
                        stepping="jacobi", record=record)
             res = m.run(MemoryRecorder())
         finally:
-            master_module._Slave.do_step = original
+            for (cls, name, _), original in zip(patched, originals):
+                setattr(cls, name, original)
         steps = res.steps
         ours_loop = float(np.sum(res.step_wall_times))
-        model = do_step_time[0]
         lib_times: list[float] = []
         run_libcosim(ssp, record, s.simulation.step_size, stop, step_times=lib_times)
         lib_loop = float(np.sum(lib_times))
-    ours = (ours_loop - model) / (n_fmus * steps) * 1e6
-    lib = (lib_loop - model) / (n_fmus * steps) * 1e6
+    per = 1e6 / (n_fmus * steps)  # [us per FMU and step]
+    in_fmus = inside["do_step"] + inside["transfer"]
+    ours, lib = (ours_loop - in_fmus) * per, (lib_loop - in_fmus) * per
     return {"us_per_fmu_step": ours, "libcosim_us_per_fmu_step": lib, "speedup_vs_libcosim": lib / ours,
-            "fmus": n_fmus, "steps": steps, "do_step_us_per_fmu_step": model / (n_fmus * steps) * 1e6,
-            "ours_step_us": ours_loop / steps * 1e6, "libcosim_step_us": lib_loop / steps * 1e6,
-            "recorded_variables": len(record)}
+            "do_step_us_per_fmu_step": inside["do_step"] * per,
+            "transfer_us_per_fmu_step": inside["transfer"] * per,
+            "ours_total_us_per_fmu_step": ours_loop * per, "libcosim_total_us_per_fmu_step": lib_loop * per,
+            "total_speedup_vs_libcosim": lib_loop / ours_loop,
+            "fmus": n_fmus, "steps": steps, "recorded_variables": len(record)}
+
+
+def _timed(function, totals: dict, key: str):
+    """``function`` with its wall time added to ``totals[key]`` [s]."""
+    clock = time.perf_counter
+
+    def wrapper(*args, **kwargs):
+        began = clock()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            totals[key] += clock() - began
+
+    return wrapper
 
 
 def scaling_scenario(n: int):
