@@ -308,6 +308,10 @@ def metric_value(row: dict, key: str) -> float | None:
     raise KeyError(key)
 
 
+#: point colours in summary.png by the formation_cost cell, when it is a swept parameter
+_TERM_COLOURS = {"true": "tab:blue", "false": "tab:orange"}
+
+
 def _groups(rows: dict[str, dict]) -> dict[str, list[dict]]:
     """Rows by controller kind, in the order fl, mpc, laguerre, nmpc (then any other)."""
     from wmr.config import CONTROLLER_KINDS
@@ -360,16 +364,20 @@ def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
     import numpy as np
 
     kinds = list(groups)
+    split = "formation_cost" in sweep.parameters  # colour the points by the formation term
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
-    for ax, (key, label, unit, _) in zip(axes.ravel(), SUMMARY_METRICS):
+    for ax, (key, label, unit, read) in zip(axes.ravel(), SUMMARY_METRICS):
         data = [values[key][k] for k in kinds]
         positions = [i + 1 for i, d in enumerate(data) if d]
         if positions:
             ax.boxplot([d for d in data if d], positions=positions, widths=0.5, showfliers=False,
                        medianprops={"color": "tab:red", "linewidth": 1.5})
-            for pos, d in zip(positions, [d for d in data if d]):
-                offsets = (np.arange(len(d)) / max(len(d) - 1, 1) - 0.5) * 0.3 if len(d) > 1 else np.zeros(1)
-                ax.plot(pos + offsets, d, "o", color="tab:blue", alpha=0.5, markersize=3.5)
+            for pos, kind in zip(positions, [k for k, d in zip(kinds, data) if d]):
+                points = [(read(r), r.get("formation_cost")) for r in ok[kind] if read(r) is not None]
+                offsets = np.linspace(-0.15, 0.15, len(points)) if len(points) > 1 else np.zeros(1)
+                for (value, term), dx in zip(points, offsets):
+                    ax.plot(pos + dx, value, "o", color=_TERM_COLOURS.get(term, "tab:blue") if split else "tab:blue",
+                            alpha=0.6, markersize=3.5)
         else:
             ax.text(0.5, 0.5, "no successful runs", transform=ax.transAxes, ha="center", va="center")
         ax.set_xticks(range(1, len(kinds) + 1))
@@ -378,6 +386,12 @@ def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
         ax.set_title(label, fontsize=10)
         ax.set_ylabel(f"[{unit}]")
         ax.grid(True, axis="y", alpha=0.3)
+    if split:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], marker="o", linestyle="", color=_TERM_COLOURS[t], label=f"formation term {name}")
+                   for t, name in (("true", "on"), ("false", "off"))]
+        fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=9)
     n_ok = sum(len(g) for g in ok.values())
     n_all = sum(len(g) for g in groups.values())
     fig.suptitle(f"Sweep {sweep.path.name}: {n_ok} of {n_all} recorded runs ok "
