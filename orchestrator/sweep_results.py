@@ -132,8 +132,9 @@ class ResultsFile:
 
     Entering takes an exclusive lock on ``DIR/.sweep.lock`` (a second ``formation
     sweep`` into the same directory is refused), checks ``DIR/sweep.json`` against the
-    sweep's fingerprint, rewrites the file when its header is not the current one
-    (rows kept, new columns empty) and reads the rows already there.
+    sweep's fingerprint, reads the rows already there and rewrites the file when its
+    header is not the current one (rows kept, new columns empty) or its last line was cut
+    short (dropped).
     """
 
     def __init__(self, out_dir: Path, sweep: Sweep):
@@ -151,7 +152,8 @@ class ResultsFile:
             self._check_fingerprint()
             header, rows = read_results(self.path)
             self.rows = rows
-            if header and header != self.columns:
+            cut = self.path.is_file() and not self.path.read_bytes().endswith(b"\n")
+            if header and (header != self.columns or cut):  # new columns, or a last line cut by a killed client
                 self._rewrite(rows)
             new = not self.path.is_file() or self.path.stat().st_size == 0
             self._file = open(self.path, "a", encoding="utf-8", newline="")

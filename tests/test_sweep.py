@@ -1,8 +1,6 @@
 """formation sweep: sweep files, their expansion, runs on a Dask LocalCluster, failures, resume, determinism."""
 import csv
 import math
-import os
-import time
 from pathlib import Path
 
 import pytest
@@ -10,7 +8,7 @@ import pytest
 from orchestrator import cli
 from orchestrator.scenario import ScenarioError, load_scenario
 from orchestrator.sweep import TEST_HOOKS_ENV, load_sweep, run_sweep
-from orchestrator.sweep_results import WALL_CLOCK_COLUMNS, read_results
+from orchestrator.sweep_results import WALL_CLOCK_COLUMNS, ResultsFile, read_results
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "sweep_16.toml"
@@ -246,6 +244,12 @@ BASE = 'base = "paper"\n'
      "monte_carlo.controller.values[2]", "controller kind"),
     (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nnoise_seed = { distribution = 'integers', low = 5, high = 1 }\n",
      "monte_carlo.noise_seed.high", ">= low"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nnoise_seed = { distribution = 'integers', low = -5, high = 1 }\n",
+     "monte_carlo.noise_seed.low", "an integer from 0"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nobstacle_jitter = { distribution = 'uniform', low = -0.1, "
+            "high = 0.1 }\n", "monte_carlo.obstacle_jitter.low", ">= 0"),
+    (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\n'controller.horizon' = { distribution = 'integers', low = 5, "
+            "high = 40 }\n", 'monte_carlo."controller.horizon".high', "valid scenario"),
     (BASE + "[monte_carlo]\nsamples = 2\nseed = 1\nperturbation_seed = { distribution = 'integers', low = 0, "
             "high = 1 }\n", "monte_carlo.perturbation_seed", "every sample draws"),
     (BASE + "[axes]\ncontroller = ['fl'\n", "end of document", "valid TOML (Unclosed array)"),
@@ -303,7 +307,7 @@ def test_cli_bad_sweep_file_exits_2_with_one_line(tmp_path, capsys):
 
 
 def test_cli_unreachable_scheduler_exits_2(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("orchestrator.sweep.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("orchestrator.sweep_run.CONNECT_TIMEOUT_S", 1.0)
     path = write(tmp_path, QUICK + "[axes]\nnoise_seed = [1]\n")
     code = cli.main(["sweep", str(path), "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path / "o"),
                      "--quiet"])
@@ -312,12 +316,46 @@ def test_cli_unreachable_scheduler_exits_2(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "o").exists()
 
 
+def test_results_file_streams_rows_resumes_and_locks(tmp_path):
+    sweep = load_text(tmp_path, QUICK + "[axes]\nnoise_seed = [1, 2, 3]\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    first, second, third = sweep.runs
+    metrics = {"controller": "fl", "formation_error_rms": 0.125, "goal_reached": False, "limits": {"max_torque": 0.25},
+               "robots": {"robot1": {"tracking_iae": [1.0, 2.0, 0.1], "control_effort": [0.5, 0.25]}}}
+    with ResultsFile(out, sweep) as results:
+        assert results.finished_ids() == set()
+        results.append(first, {"status": "ok", "metrics": metrics, "task_wall_s": 1.5, "worker": "h:1"})
+        header, rows = read_results(out / "results.csv")  # on disk while the file is still open
+        assert len(rows) == 1 and rows[0]["formation_error_rms"] == "0.125" and rows[0]["controller"] == "fl"
+        assert rows[0]["robots.robot1.tracking_iae.y"] == "2.0" and rows[0]["goal_reached"] == "false"
+        assert "limits.max_torque" not in header and "noise_seed" in header and rows[0]["noise_seed"] == "1"
+        results.append(second, {"status": "failed", "error": "boom\nsecond line", "metrics": None})
+        with pytest.raises(cli.UsageError, match="another sweep is writing"):
+            ResultsFile(out, sweep).__enter__()
+    with open(out / "results.csv", "a") as f:
+        f.write(third.run_id + ",ok,,3")  # a row cut short by a killed client
+    with ResultsFile(out, sweep) as results:
+        assert results.finished_ids() == {first.run_id, second.run_id}
+        assert results.finished_ids(retry_failed=True) == {first.run_id}
+        assert results.current_rows()[second.run_id]["error"] == "boom second line"
+        results.append(third, {"status": "ok", "metrics": metrics})
+    _, rows = read_results(out / "results.csv")
+    assert [r["run_id"] for r in rows] == [first.run_id, second.run_id, third.run_id]
+
+
+def test_noise_seed_without_noise_is_noted(tmp_path):
+    sweep = load_text(tmp_path, BASE + "[axes]\nnoise_seed = [1, 2]\n")
+    assert len(sweep.warnings) == 1 and "no measurement noise" in sweep.warnings[0]
+    assert load_text(tmp_path, QUICK + "[axes]\nnoise_seed = [1, 2]\n", "noisy.toml").warnings == ()
+
+
 # =========================================================================== on a cluster
 @pytest.fixture(scope="module")
 def client():
     from distributed import Client
 
-    from orchestrator.sweep import new_local_cluster
+    from orchestrator.sweep_run import new_local_cluster
 
     cluster = new_local_cluster(2)
     c = Client(cluster)
