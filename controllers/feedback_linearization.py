@@ -123,8 +123,7 @@ class FeedbackLinearization:
         m, g = self._model, self.gains
         X, Y, phi, wr, wl = x
         rvx, rvy, rax, ray = m.c_motion(ref[2], ref[3], ref[4], ref[5], ref[6])
-        vx, vy, ax, ay = m.c_motion(phi, wr, wl, 0.0, 0.0)
-        b11, b12, b21, b22 = m.c_input_matrix(phi)
+        vx, vy, ax, ay, b11, b12, b21, b22 = m.c_output_terms(phi, wr, wl)
         kp, kd = g.kp, g.kd
         qx = rax - kd * (vx - rvx) - kp * (X - ref[0]) + cx - ax
         qy = ray - kd * (vy - rvy) - kp * (Y - ref[1]) + cy - ay

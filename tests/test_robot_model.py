@@ -127,7 +127,8 @@ def test_scalar_model_equals_the_batched_model(seed):
     np.testing.assert_allclose(sm.c_velocity(phi, wr, wl), f[:2], **tol)
     # C's acceleration p'' = J_p x' (rows 0, 1 of A) and its torque sensitivity J_p B
     np.testing.assert_allclose(sm.c_motion(phi, wr, wl, *u.tolist()), np.r_[f[:2], a[:2] @ f], **tol)
-    np.testing.assert_allclose(sm.c_input_matrix(phi), (a[:2] @ b).ravel(), **tol)
+    f0 = robot.dynamics(x, np.zeros(2), P)
+    np.testing.assert_allclose(sm.c_output_terms(phi, wr, wl), np.r_[f0[:2], a[:2] @ f0, (a[:2] @ b).ravel()], **tol)
     assert all(type(v) is float for v in sm.c_motion(phi, wr, wl, *u.tolist()))
 
 
@@ -149,5 +150,5 @@ def test_scalar_model_of_other_parameters_and_singular_decoupling():
     x, u = np.array([0.3, -0.2, 1.1, 4.0, -2.0]), np.array([0.1, 0.05])
     np.testing.assert_allclose(sm.rhs(*x[2:].tolist(), *u.tolist()), robot.dynamics(x, u, p), rtol=1e-12, atol=1e-12)
     # d = 0: the C-point output has no relative degree 2 in both torques
-    b = robot.scalar_model(RobotParams(com_offset=0.0)).c_input_matrix(0.7)
+    b = robot.scalar_model(RobotParams(com_offset=0.0)).c_output_terms(0.7, 3.0, 1.0)[4:]
     assert b[0] * b[3] - b[1] * b[2] == 0.0

@@ -252,7 +252,7 @@ class ScalarModel:
 
     The point C (the state's ``X, Y``) is the output a feedback-linearising
     controller tracks: :meth:`c_motion` gives its velocity and acceleration,
-    :meth:`c_input_matrix` how the acceleration depends on the torques.
+    :meth:`c_output_terms` the acceleration's drift and its torque sensitivity.
     """
 
     __slots__ = ("params", "r", "b", "d", "kv", "kw", "mr", "rj", "kappa", "one_m_dkappa", "_step_k")
@@ -362,14 +362,22 @@ class ScalarModel:
         qa = self.one_m_dkappa * v * om + d * (tr - tl) / self.rj
         return v * c - q * s, v * s + q * c, pa * c - qa * s, pa * s + qa * c
 
-    def c_input_matrix(self, phi: float) -> tuple[float, float, float, float]:
-        """``B = d(X'', Y'')/d(tauR, tauL)`` as (B11, B12, B21, B22): rows 0, 1 of
-        :func:`jacobian`'s A, wheel columns, times G's wheel rows.  Its determinant
-        ``-2 d / (m r rj)`` vanishes iff d = 0."""
+    def c_output_terms(self, phi: float, wr: float, wl: float) -> tuple:
+        """Velocity ``p' = (X', Y')`` of C, drift ``a = (aX, aY)`` and torque sensitivity
+        ``B = (B11, B12, B21, B22)`` (row-major) such that ``p'' = a + B (tauR, tauL)``:
+        :meth:`c_motion` at zero torque, and rows 0, 1 of :func:`jacobian`'s A, wheel
+        columns, times G's wheel rows.  ``det B = -2 d / (m r rj)`` vanishes iff d = 0.
+        Returns the 8 floats ``(X', Y', aX, aY, B11, B12, B21, B22)``."""
+        d = self.d
+        v = self.kv * (wr + wl)
+        om = self.kw * (wr - wl)
         c, s = math.cos(phi), math.sin(phi)
-        pa = 1.0 / self.mr
-        qa = self.d / self.rj
-        return pa * c - qa * s, pa * c + qa * s, pa * s + qa * c, pa * s - qa * c
+        q = d * om
+        qa = self.one_m_dkappa * v * om
+        pb = 1.0 / self.mr
+        qb = d / self.rj
+        return (v * c - q * s, v * s + q * c, -qa * s, qa * c,
+                pb * c - qb * s, pb * c + qb * s, pb * s + qb * c, pb * s - qb * c)
 
 
 @functools.lru_cache(maxsize=32)
