@@ -277,24 +277,26 @@ class _CondensedQP:
         self.wheel = wheel
         self.sense = np.zeros(self.nu * (2 if wheel else 1), dtype=np.intc)
         self.no_rows = np.zeros((0, self.nu))
+        self._a = np.zeros((n, NX, NX))
+        self._a[:, 0, 0] = self._a[:, 1, 1] = 1.0
+        self._e = np.zeros((n, NX, self.nu + 1))
+        self._bk = np.repeat(np.arange(n), NU)  # B_k's columns in e: (k, 2k + j)
+        self._bc = NU * self._bk + np.tile(np.arange(NU), n)
 
     def sensitivities(self, s: np.ndarray, dyn: np.ndarray) -> np.ndarray:
         """``[G_k | c_k]`` (N, 5, 2N + 1) from the map's compact sensitivities ``s``
         (N, 5, 5) and the defects ``dyn`` (N, 5): row block k is ``dx_{k+1}``."""
         n, nu = self.n, self.nu
+        a = self._a
+        a[:, :, 2:5] = s[:, :, 0:3]  # A_k = [e_X, e_Y, S_k[:, 0:3]]
+        e = self._e  # the terms without dx_k: [.. B_k (columns 2k, 2k+1) .. | d_k]
+        e[self._bk, :, self._bc] = s[:, :, 3:5].transpose(0, 2, 1).reshape(n * NU, NX)
+        e[:, :, nu] = dyn
         g = np.empty((n, NX, nu + 1))
-        g[0] = 0.0
-        g[0, :, 0:NU] = s[0, :, 3:5]
-        g[0, :, nu] = dyn[0]
+        g[0] = e[0]
         for k in range(1, n):  # dx_{k+1} = A_k dx_k + B_k du_k + d_k
-            prev = g[k - 1]
-            gk = g[k]
-            # A_k = [e_X, e_Y, S_k[:, 0:3]]: X and Y carry over, phi and the wheels go through S_k
-            np.matmul(s[k, :, 0:3], prev[2:5], out=gk)
-            gk[0] += prev[0]
-            gk[1] += prev[1]
-            gk[:, nu] += dyn[k]
-            gk[:, NU * k:NU * k + NU] = s[k, :, 3:5]  # columns >= 2k of prev are zero
+            np.matmul(a[k], g[k - 1], out=g[k])
+            g[k] += e[k]
         return g
 
 
@@ -361,6 +363,8 @@ class NonlinearMPC:
         #: reference rows used for x_0..x_N
         self.rows = np.clip(self.delay + np.arange(n + 1), 0, PREVIEW - 1)
         self._shift = np.minimum(np.arange(1, n + 1), n - 1)
+        #: (delay + k) Ts for k = 1..N: times of x_1..x_N after the measurement [s]
+        self._step_times = (self.delay + np.arange(1, n + 1)) * self.ts
         self._lim_u = np.full(NU * n, params.max_torque)
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
@@ -433,12 +437,14 @@ class NonlinearMPC:
         m, n = len(nb_t0), self.horizon
         if m == 0:
             return np.zeros((0, n, NX))
-        tk = inp.t + (self.delay + np.arange(1, n + 1)) * self.ts
+        tk = inp.t + self._step_times
         r = np.rint((tk[None, :] - nb_t0[:, None]) / self.ts)
-        r = np.clip(np.nan_to_num(r), 0, PREVIEW - 1).astype(np.intp)
+        if not np.isfinite(r).all():
+            r = np.nan_to_num(r)
+        r = np.clip(r, 0, PREVIEW - 1, out=r).astype(np.intp)
         ej = np.asarray(inp.nb_plan, float)[np.arange(m)[:, None], r]
         none = nb_t0 < 0
-        if np.any(none):
+        if none.any():
             now = tracking_error(np.asarray(inp.nb_state, float)[none], np.asarray(inp.nb_ref, float)[none])
             ej[none] = now[:, None, :]
         return ej

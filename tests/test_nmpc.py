@@ -488,3 +488,30 @@ def test_paper_scenario_formation_term_reduces_the_formation_error(paper_runs):
     assert paper_runs["formation"]["formation_cost"] is True
     assert paper_runs["no_formation"]["formation_cost"] is False
     assert paper_runs["formation"]["formation_error_rms"] < paper_runs["no_formation"]["formation_error_rms"]
+
+
+def test_condensed_sensitivities_equal_the_linearised_rollout():
+    """[G | c] of the condensed QP: column j is the predicted state step of a unit step of
+    torque j, the last column the steps with no torque change (the defects propagated)."""
+    from controllers.nmpc import _CondensedQP
+
+    rng = np.random.default_rng(0)
+    n = 10
+    s = rng.normal(size=(n, 5, 5)) * 0.3
+    dyn = rng.normal(size=(n, 5))
+    g = _CondensedQP(n, np.array([2000.0, 2000.0]), True).sensitivities(s, dyn)
+    a = np.zeros((n, 5, 5))
+    a[:, 0, 0] = a[:, 1, 1] = 1.0
+    a[:, :, 2:] = s[:, :, :3]
+
+    def rollout(du):
+        dx, out = np.zeros(5), []
+        for k in range(n):
+            dx = a[k] @ dx + s[k, :, 3:] @ du[2 * k:2 * k + 2] + dyn[k]
+            out.append(dx)
+        return np.array(out)
+
+    free = rollout(np.zeros(2 * n))
+    np.testing.assert_allclose(g[:, :, 2 * n], free, atol=1e-12)
+    for j in range(2 * n):
+        np.testing.assert_allclose(g[:, :, j], rollout(np.eye(2 * n)[j]) - free, atol=1e-12)
