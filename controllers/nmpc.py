@@ -213,6 +213,13 @@ class NMPCTuning:
         return cls(**{f.name: getattr(cfg, f.name) for f in fields(cls)})
 
 
+def _wrap_in_place(a: np.ndarray) -> None:
+    """``a = wrap_angle(a)`` (:func:`wmr.formation.wrap_angle`'s operations, in place)."""
+    np.add(a, np.pi, out=a)
+    np.remainder(a, 2.0 * np.pi, out=a)
+    np.subtract(a, np.pi, out=a)
+
+
 def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
                guess: np.ndarray | None = None) -> np.ndarray:
     """Stabilising solution P of ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q``.
@@ -226,7 +233,7 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     python-control's ``dare`` (the Schur method) solves it from scratch.  Raises
     when neither gives a finite solution.
     """
-    if guess is not None and np.all(np.isfinite(guess)):
+    if guess is not None and np.isfinite(guess).all():
         p = guess
         n = len(a)
         for i in range(DARE_NEWTON_STEPS):
@@ -246,7 +253,7 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
                 return p
     p, _, _ = control.dare(a, b, q, r)
     p = 0.5 * (p + p.T)
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise ValueError("non-finite DARE solution")
     return p
 
@@ -563,7 +570,7 @@ class NonlinearMPC:
         n, qp = self.horizon, self.qp
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref))):
+        if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
             return self._fallback(inp, "non-finite state or reference")
         rr = ref[self.rows]
         xr = rr[1:, :NX]
@@ -592,13 +599,13 @@ class NonlinearMPC:
                 self._fresh_shift = False
             # gradient of the cost in (dx_1..dx_N, du_0..du_{N-1})
             e = xbar - xr
-            e[:, 2] = wrap_angle(e[:, 2])
+            _wrap_in_place(e[:, 2])
             gx = qx * e
             if pf is not None:
                 gx[-1] = 2.0 * (pf @ (e[-1] - e_star))
             if n_nb:
                 dd = e[None] - ej
-                dd[..., 2] = wrap_angle(dd[..., 2])
+                _wrap_in_place(dd[..., 2])
                 gx += qf * dd.sum(axis=0)
             gdu = np.empty((n, NU))
             gdu[0] = ubar[0] - self.u_prev
@@ -629,7 +636,7 @@ class NonlinearMPC:
             dz, iters, status = self._solve_qp(h, lin, rows, hi, lo)
             total_iter += iters
             it += 1
-            if dz is None or not np.all(np.isfinite(dz)):
+            if dz is None or not np.isfinite(dz).all():
                 return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
             dx = g @ dz + c
             xbar += dx
@@ -643,7 +650,7 @@ class NonlinearMPC:
         plan[0] = tracking_error(x0, rr[0])
         plan[1:n + 1] = e_plan
         plan[n + 1:] = e_plan[-1]
-        if not (np.all(np.isfinite(plan)) and np.all(np.isfinite(tau))):
+        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
             return self._fallback(inp, "non-finite solution", x0=x0)
         extra = {"qp_iterations": total_iter, "qp_status": status,
                  "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
@@ -658,7 +665,7 @@ class NonlinearMPC:
     def _guess(self, x0: np.ndarray) -> None:
         """Initial iterate: the shifted previous solution, or a rollout of the held torque."""
         n = self.horizon
-        if self.xbar is None or not (np.all(np.isfinite(self.xbar)) and np.all(np.isfinite(self.ubar))):
+        if self.xbar is None or not (np.isfinite(self.xbar).all() and np.isfinite(self.ubar).all()):
             self.ubar = np.tile(self.u_prev, (n, 1))
             xs = np.empty((n, NX))
             x = x0[None]
@@ -669,7 +676,7 @@ class NonlinearMPC:
             self._fresh_shift = False
             return
         # keep the heading of the iterate on the same branch as the measured one
-        turns = np.rint((self.xbar[0, 2] - x0[2]) / (2.0 * np.pi))
+        turns = round((float(self.xbar[0, 2]) - float(x0[2])) / (2.0 * math.pi))
         if turns:
             self.xbar[:, 2] -= 2.0 * np.pi * turns
 
@@ -710,14 +717,14 @@ class NonlinearMPC:
             if self._backup is not None:  # the failed SQP may have moved the iterate
                 self.xbar, self.ubar = (a.copy() for a in self._backup)
             plan_ok = (self.xbar is not None and self.ubar is not None
-                       and np.all(np.isfinite(self.xbar)) and np.all(np.isfinite(self.ubar)))
+                       and np.isfinite(self.xbar).all() and np.isfinite(self.ubar).all())
             u_next = self.ubar[0] if plan_ok else self.u_prev
             tau = np.clip(np.nan_to_num(np.asarray(u_next, float)), -tmax, tmax)
             ref = np.nan_to_num(np.asarray(inp.ref, float))
             plan = np.zeros((PREVIEW, NX))
             if x0 is None:
                 x0 = self._x0(inp)
-            if np.all(np.isfinite(x0)):
+            if np.isfinite(x0).all():
                 plan[0] = tracking_error(x0, ref[self.rows[0]])
             if plan_ok:
                 plan[1:n + 1] = self.errors(self.xbar, ref[self.rows[1:], :NX])
