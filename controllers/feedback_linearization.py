@@ -162,7 +162,7 @@ class FeedbackLinearization:
         rvx, rvy = m.c_velocity(ref[2], ref[3], ref[4])
         ex, ey = x[0] - ref[0], x[1] - ref[1]
         vx, vy = v_own[0] - rvx, v_own[1] - rvy
-        sx = sy = None
+        sx = sy = None  # summed from the first term, as np.sum (signed zeros included)
         for s, r in zip(nb_state, nb_ref):
             nvx, nvy = m.c_velocity(s[2], s[3], s[4])
             nrx, nry = m.c_velocity(r[2], r[3], r[4])
