@@ -194,43 +194,11 @@ def step(x: np.ndarray, u: np.ndarray, dt: float, p: RobotParams,
     h = dt / n
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    if x.shape == (NX,) and u.shape == (NU,):
-        return np.array(_step_scalar(tuple(x.tolist()), float(u[0]), float(u[1]), h, n, p))
+    if x.shape == (NX,) and u.shape == (NU,):  # one robot: the float path (same RK4 to rounding)
+        return np.array(scalar_model(p).step(tuple(x.tolist()), float(u[0]), float(u[1]), dt, n))
     for _ in range(n):
         x = rk4_step(x, u, h, p)
     return x
-
-
-def _step_scalar(x, tr, tl, h, n, p):
-    """Float-only RK4 for one robot: same formulas as :func:`dynamics`, ~10x faster."""
-    r, b, d, c = p.wheel_radius, p.half_track, p.com_offset, p.c
-    alpha, beta = _alpha_beta(p)
-    k = d / c
-    g4 = p.c1 * tr + p.c2 * tl
-    g5 = p.c2 * tr + p.c1 * tl
-    cos, sin = math.cos, math.sin
-
-    def f(phi, wr, wl):
-        v = r * (wr + wl) * 0.5
-        om = r * (wr - wl) / (2.0 * b)
-        cp, sp = cos(phi), sin(phi)
-        return (v * cp - d * om * sp, v * sp + d * om * cp, om,
-                -k * om * (alpha * wr + beta * wl) + g4,
-                k * om * (beta * wr + alpha * wl) + g5)
-
-    X, Y, phi, wr, wl = x
-    for _ in range(n):
-        a = f(phi, wr, wl)
-        bb = f(phi + 0.5 * h * a[2], wr + 0.5 * h * a[3], wl + 0.5 * h * a[4])
-        cc = f(phi + 0.5 * h * bb[2], wr + 0.5 * h * bb[3], wl + 0.5 * h * bb[4])
-        dd = f(phi + h * cc[2], wr + h * cc[3], wl + h * cc[4])
-        s = h / 6.0
-        X += s * (a[0] + 2 * bb[0] + 2 * cc[0] + dd[0])
-        Y += s * (a[1] + 2 * bb[1] + 2 * cc[1] + dd[1])
-        phi += s * (a[2] + 2 * bb[2] + 2 * cc[2] + dd[2])
-        wr += s * (a[3] + 2 * bb[3] + 2 * cc[3] + dd[3])
-        wl += s * (a[4] + 2 * bb[4] + 2 * cc[4] + dd[4])
-    return X, Y, phi, wr, wl
 
 
 class ScalarModel:
