@@ -641,7 +641,7 @@ class NonlinearMPC:
             dx = g @ dz + c
             xbar += dx
             ubar += dz.reshape(n, NU)
-            step = max(float(np.max(np.abs(dx))), float(np.max(np.abs(dz))))
+            step = max(float(np.abs(dx).max()), float(np.abs(dz).max()))
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
         tau, saturated, guarded = self._limit(x0, ubar[0].copy(), s[0])
