@@ -2,13 +2,17 @@
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
-expected; no traceback).
+expected; no traceback).  Anything else that goes wrong is reported on one line
+as an internal error with status 1 (``FORMATION_DEBUG=1`` shows the traceback).
+See docs/robustness.md.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+import warnings
 from pathlib import Path
 
 from .scenario import ScenarioError, load_scenario
@@ -132,26 +136,66 @@ def _scenario(args):
 
 
 def _plan(s):
-    """Plan once (cached in-process, so the Planner FMU reuses it) for the automatic stop time."""
+    """Plan once (cached in-process, so the Planner FMU reuses it) for the automatic stop time.
+
+    Every failure is bad input (ScenarioError): the plan depends on the scenario
+    only.  A goal the virtual centre cannot reach at its top speed within
+    :data:`~orchestrator.scenario.MAX_STEPS` steps is refused before planning.
+    """
     import numpy as np
 
     from wmr.path import PlanningError
     from wmr.planner import plan_cached
 
+    from .scenario import MAX_STEPS
+
+    h = s.simulation.step_size
+    distance = math.dist(s.planner.start[:2], s.planner.goal)
+    if distance / s.planner.cruise_speed > MAX_STEPS * h:
+        raise ScenarioError(s.source, "planner.goal", f"a goal the virtual centre can reach within {MAX_STEPS} steps "
+                            f"of {h:g} s at its cruise_speed {s.planner.cruise_speed:g} m/s (it is {distance:.4g} m "
+                            "from the start)", s.planner.goal)
     centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
     radii = np.array([o.radius for o in s.obstacles], float)
     offsets = np.array([r.offset for r in s.robots], float)
     try:
-        return plan_cached(s.planner, centers, radii, offsets, s.robot)
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)  # overflow on extreme values: the result says it
+            return plan_cached(s.planner, centers, radii, offsets, s.robot)
     except PlanningError as exc:
         raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 -- extreme [robot] or [planner] values break the planner
+        raise ScenarioError(s.source, "planner", "[robot] and [planner] values the planner can handle (planning "
+                            f"failed with {type(exc).__name__}: {exc})") from None
 
 
 def stop_time_for(s, plan) -> float:
-    """The scenario's stop time, or the arrival time plus the settle time, on the step grid."""
+    """The scenario's stop time, or the arrival time plus the settle time, on the step grid.
+
+    Raises ScenarioError (key ``simulation.stop_time``) when the automatic stop
+    time is more than :data:`~orchestrator.scenario.MAX_STEPS` steps.
+    """
+    from .scenario import MAX_STEPS
+
     h = s.simulation.step_size
     t = s.simulation.stop_time if s.simulation.stop_time is not None else plan.arrival_time + s.simulation.settle_time
-    return math.ceil(t / h - 1e-9) * h
+    steps = math.ceil(t / h - 1e-9)
+    if steps > MAX_STEPS:
+        raise ScenarioError(s.source, "simulation.stop_time", f"a run of at most {MAX_STEPS} steps: the automatic stop "
+                            f"time (arrival {plan.arrival_time:g} s + settle_time {s.simulation.settle_time:g} s) "
+                            f"is {steps} steps of {h:g} s; set stop_time")
+    return steps * h
+
+
+def _writable_dir(path: Path, option: str) -> None:
+    """Create the directory ``path`` (and its parents), or raise UsageError naming ``option``."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"formation: {option} {path}: expected a directory that can be created or written to "
+                         f"({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UsageError(f"formation: {option} {path}: expected a directory that can be written to (permission denied)")
 
 
 _SCENARIO_OPTIONS = (("scenario", "--scenario"), ("controller", "--controller"),
@@ -183,7 +227,10 @@ def cmd_run(args) -> int:
         s = _scenario(args)
         plan = _plan(s)
         stop = stop_time_for(s, plan)
-        fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+        fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
+        _writable_dir(args.out, "--out")  # only now: bad input leaves nothing behind
+        _writable_dir(fmu_dir, "--fmu-dir")
+        fmus = _build(fmu_dir, quiet=args.quiet)
         outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
     for line in outcome.summary:
         print(line)
@@ -247,6 +294,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("formation: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 -- never a traceback on the terminal (docs/robustness.md)
+        if os.environ.get("FORMATION_DEBUG"):
+            raise
+        text = " ".join(f"{type(exc).__name__}: {exc}".split())
+        print(f"formation: internal error: {text} (set FORMATION_DEBUG=1 to see the traceback)", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 A scenario file has these tables (every key is optional with the paper's value
 as default, except the ``[[robots]]`` entries and ``[planner] start / goal``)::
 
-    [simulation]     step_size, stop_time (omit: automatic), settle_time, stepping
+    [simulation]     step_size, stop_time (omit: automatic), settle_time, stepping,
+                     bounding_box_margin, max_fallback_time
     [robot]          every field of wmr.params.RobotParams (shared by all robots)
     [[robots]]       name, offset = [x, y], initial_pose = [x, y, phi]   (1 to 8)
     [planner]        start = [x, y, phi], goal = [x, y], every field of PlannerConfig
@@ -47,6 +48,14 @@ STEPPING_MODES = ("jacobi", "gauss-seidel")
 ROBOT_NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"
 #: largest noise seed (FMI 2 Integer is a signed 32-bit integer)
 MAX_SEED = 2**31 - 1
+#: smallest and largest communication step [s]: below 1 ms a run of the paper's length takes
+#: more than 70 000 steps; above 1 s the controllers, which sample at the step, cannot act on
+#: wheels that reach their speed limit in 0.3 s at the torque limit
+MIN_STEP_SIZE, MAX_STEP_SIZE = 1e-3, 1.0
+#: most communication steps a run may take (the master keeps one row per step in memory)
+MAX_STEPS = 200_000
+#: smallest distance between the virtual centre's start and its goal [m] (the metrics' goal tolerance)
+MIN_GOAL_DISTANCE = 0.05
 #: folder of the built-in scenarios; ``load_scenario("paper")`` reads ``paper.toml`` there
 BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
 
@@ -119,33 +128,58 @@ class SimulationConfig:
     Attributes
     ----------
     step_size : float
-        Communication step Ts [s] (not in the paper; chosen).
+        Communication step Ts [s] (not in the paper; chosen), from
+        :data:`MIN_STEP_SIZE` to :data:`MAX_STEP_SIZE`.
     stop_time : float or None
         End of the simulation [s]; ``None`` lets the orchestrator compute it
-        from the planned path (arrival time + ``settle_time``).
+        from the planned path (arrival time + ``settle_time``).  At least one
+        step and at most :data:`MAX_STEPS` steps.
     settle_time : float
         Time simulated after the virtual centre arrives when ``stop_time`` is automatic [s].
     stepping : str
         ``"jacobi"`` or ``"gauss-seidel"`` (docs/design.md, "Stepping").
+    bounding_box_margin : float
+        Sanity guard [m]: the run stops (not completed) when a robot's centre of
+        mass leaves the box around the obstacles, the robots' initial positions
+        and the virtual centre's start and goal, grown by this margin on every
+        side (:func:`bounding_box`).
+    max_fallback_time : float
+        Sanity guard [s]: the run stops (not completed) when a controller's
+        solver has failed (``status`` 2, fallback) at every sample for longer
+        than this.
     """
 
     step_size: float = 0.05
     stop_time: float | None = None
     settle_time: float = 5.0
     stepping: str = "jacobi"
+    bounding_box_margin: float = 50.0
+    max_fallback_time: float = 1.0
 
     def __post_init__(self) -> None:
         check_positive("step_size", self.step_size)
+        if self.stop_time is not None and (not _is_number(self.stop_time) or not math.isfinite(self.stop_time)
+                                           or self.stop_time < self.step_size):
+            raise ConfigError("stop_time", f"a time >= step_size ({self.step_size:g} s), or no key for automatic",
+                              self.stop_time)
+        if not MIN_STEP_SIZE <= self.step_size <= MAX_STEP_SIZE:
+            raise ConfigError("step_size", f"a step from {MIN_STEP_SIZE:g} s to {MAX_STEP_SIZE:g} s", self.step_size)
+        budget = MAX_STEPS * self.step_size
         if self.stop_time is not None:
-            if not _is_number(self.stop_time) or not math.isfinite(self.stop_time) or self.stop_time < self.step_size:
-                raise ConfigError("stop_time", f"a time >= step_size ({self.step_size:g} s), or no key for automatic",
-                                  self.stop_time)
+            if self.stop_time > budget:
+                raise ConfigError("stop_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
+                                               f"({budget:g} s)", self.stop_time)
             object.__setattr__(self, "stop_time", float(self.stop_time))
         check_positive("settle_time", self.settle_time, allow_zero=True)
+        if self.settle_time > budget:
+            raise ConfigError("settle_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
+                                             f"({budget:g} s)", self.settle_time)
         if self.stepping not in STEPPING_MODES:
             raise ConfigError("stepping", _one_of(STEPPING_MODES), self.stepping)
-        object.__setattr__(self, "step_size", float(self.step_size))
-        object.__setattr__(self, "settle_time", float(self.settle_time))
+        check_positive("bounding_box_margin", self.bounding_box_margin)
+        check_positive("max_fallback_time", self.max_fallback_time)
+        for name in ("step_size", "settle_time", "bounding_box_margin", "max_fallback_time"):
+            object.__setattr__(self, name, float(getattr(self, name)))
 
 
 @dataclass(frozen=True)
@@ -331,6 +365,30 @@ def formation_radius(s: Scenario) -> float:
     return max(math.hypot(*spec.offset) for spec in s.robots)
 
 
+def bounding_box(s: Scenario) -> tuple[float, float, float, float]:
+    """The sanity guard's box: where every robot's centre of mass must stay.
+
+    Parameters
+    ----------
+    s : Scenario
+
+    Returns
+    -------
+    tuple of float
+        ``(x_min, x_max, y_min, y_max)`` [m]: the smallest box holding every
+        obstacle disc, every robot's initial position and the virtual centre's
+        start and goal, grown by the formation radius plus
+        ``s.simulation.bounding_box_margin`` on every side.
+    """
+    xs = [s.planner.start[0], s.planner.goal[0]] + [r.initial_pose[0] for r in s.robots]
+    ys = [s.planner.start[1], s.planner.goal[1]] + [r.initial_pose[1] for r in s.robots]
+    for o in s.obstacles:
+        xs += [o.center[0] - o.radius, o.center[0] + o.radius]
+        ys += [o.center[1] - o.radius, o.center[1] + o.radius]
+    grow = formation_radius(s) + s.simulation.bounding_box_margin
+    return min(xs) - grow, max(xs) + grow, min(ys) - grow, max(ys) + grow
+
+
 def _replace(record, prefix: str, file: str, **changes):
     """``dataclasses.replace`` for the given non-None changes, reporting errors as ScenarioError."""
     changes = {name: value for name, value in changes.items() if value is not None}
@@ -407,7 +465,12 @@ def _check_robot_clearance(s: Scenario) -> None:
 
 
 def _check_planner_points(s: Scenario) -> None:
-    """The virtual centre's start and goal must lie outside every obstacle."""
+    """The virtual centre's start and goal must lie outside every obstacle, and apart."""
+    distance = math.dist(s.planner.start[:2], s.planner.goal)
+    if distance < MIN_GOAL_DISTANCE:
+        raise ScenarioError(s.source, "planner.goal", f"a goal at least {MIN_GOAL_DISTANCE:g} m from the start "
+                                                      f"{_point(s.planner.start)} (it is {distance:.3g} m)",
+                            s.planner.goal)
     for name in ("start", "goal"):
         point = getattr(s.planner, name)
         for k, obstacle in enumerate(s.obstacles, 1):
