@@ -67,8 +67,9 @@ exitInitializationMode whose             fmi2OK, logged with the traceback; the 
                                          reason (until fmi2Reset or a valid fmi2SetFMUstate)
 fmi2DoStep before initialisation ends,   fmi2Discard, logged
 after fmi2Terminate, with a bad step
-size, whose step raises or gives
-non-finite outputs
+size (not finite and > 0, or above
+``max_step_size``), whose step raises
+or gives non-finite outputs
 enterInitializationMode /                fmi2OK, logged; the next fmi2DoStep returns fmi2Discard
 exitInitializationMode out of order
 fmi2SetFMUstate with a malformed or      fmi2OK, logged, nothing restored; the next fmi2DoStep
@@ -237,6 +238,9 @@ class FormationSlave(Fmi2Slave):
     """
 
     default_experiment = DefaultExperiment(start_time=0.0, stop_time=60.0, step_size=0.05)
+
+    #: largest communication step [s] fmi2DoStep takes (larger ones are discarded)
+    max_step_size: float = math.inf
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -663,6 +667,9 @@ class FormationSlave(Fmi2Slave):
         if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
             return self._discard(f"invalid step t={current_time!r} s, h={step_size!r} s "
                                  "(need finite t and finite h > 0)")
+        if step_size > self.max_step_size:
+            return self._discard(f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
+                                 f"takes ({self.max_step_size:g} s)")
         try:
             self.step(current_time, step_size)
         except Exception:

@@ -47,6 +47,10 @@ class Robot(FormationSlave):
 
     description = "Differential-drive wheeled mobile robot, dynamics of eq. 34 (RK4, torques held)"
 
+    #: largest communication step [s]: 24 000 RK4 sub-steps of 2.5 ms, about 0.1 s of computing
+    #: (a huge step would integrate for ever)
+    max_step_size = 60.0
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self._physical = self.add_robot_parameters(PHYSICAL)

@@ -12,6 +12,14 @@ and value buffers built once per instance, and through the FMUs' own
 * an instance's Real inputs are gathered from the global buffer with one
   ``ndarray.take`` into a preallocated array that ``fmi2SetReal`` reads;
 * Integer and Boolean ports use a slower path with an extra copy.
+
+Sanity guards run on that global buffer after every step, before the
+communication point is recorded (docs/robustness.md): by default every
+exported output must be finite (one ``sum`` of the buffer), and optional
+:class:`Bound` and :class:`Streak` guards stop the run when an output leaves an
+interval or keeps one value for too long.  A tripped guard raises
+:class:`GuardError` (a :class:`MasterError`): nothing non-finite or out of
+bounds is ever recorded.
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ from __future__ import annotations
 import ctypes
 import math
 import numbers
+import operator
+import re
 import shutil
 import time as _time
 from dataclasses import dataclass, field
@@ -41,7 +51,8 @@ from fmpy.fmi2 import (
 from orchestrator.fmu_exit import guard_pythonfmu_exit
 from orchestrator.recorder import MemoryRecorder, Recorder
 
-__all__ = ["ComponentSpec", "Connection", "Master", "MasterError", "RunResult"]
+__all__ = ["Bound", "ComponentSpec", "Connection", "GuardError", "Master", "MasterError", "RunResult",
+           "Streak"]
 
 _STATUS_LABELS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 _STEPPINGS = ("jacobi", "gauss-seidel")
@@ -52,6 +63,8 @@ _FATAL_STATUS = 4  # fmi2Fatal: from here on no function of any instance of that
 _MAX_MESSAGES_SHOWN = 5
 _FATAL_NOTE = "[master] not terminated or freed: an instance of this FMU returned fmi2Fatal"
 _GRID_TOLERANCE = 1e-6  # in steps: how far (stop - start) / h may be from a whole number
+_TRACEBACK_HEAD = "Traceback (most recent call last):"
+_EXCEPTION_LINE = re.compile(r"^(?!During handling|The above exception)[A-Za-z_][\w.]*(: |:?$)")
 
 _c_uint_p = ctypes.POINTER(ctypes.c_uint)
 
@@ -83,6 +96,35 @@ class Connection:
     src_var: str
     dst: str
     dst_var: str
+
+
+@dataclass(frozen=True)
+class Bound:
+    """Sanity guard: stop the run when output ``component.variable`` leaves ``[low, high]``.
+
+    Checked after every step, before the communication point is recorded (a
+    NaN is outside every interval).  ``what`` starts the message, e.g.
+    ``"robot 'robot1' left the bounding box"``.
+    """
+
+    component: str
+    variable: str
+    low: float
+    high: float
+    what: str = ""
+
+
+@dataclass(frozen=True)
+class Streak:
+    """Sanity guard: stop the run when output ``component.variable`` equals ``value`` at
+    more than ``max_steps`` consecutive communication points (e.g. a controller whose
+    solver keeps failing).  ``what`` starts the message."""
+
+    component: str
+    variable: str
+    value: float
+    max_steps: int
+    what: str = ""
 
 
 @dataclass(frozen=True)
@@ -141,11 +183,40 @@ class MasterError(RuntimeError):
         return type(self), (self.component, self.time, self.messages, self.reason, self.result)
 
     def _summary(self) -> str:
-        """Return one line naming the component, the time and its log messages."""
-        shown = [" ".join(m.split()) for m in self.messages[-_MAX_MESSAGES_SHOWN:]]
+        """Return one line naming the component, the time and its log messages (a traceback
+        in a message shortened to its last line; ``messages`` keeps it whole)."""
+        shown = [_condense(m) for m in self.messages[-_MAX_MESSAGES_SHOWN:]]
         hidden = len(self.messages) - len(shown)
         log = " | ".join(([f"({hidden} earlier)"] if hidden else []) + shown) or "(no log messages)"
         return f"component {self.component!r} failed at t={self.time!r}: {self.reason}; log: {log}"
+
+
+class GuardError(MasterError):
+    """A sanity guard stopped the run (see :class:`Master`, ``check_finite``, :class:`Bound`,
+    :class:`Streak`).
+
+    ``component`` is the instance whose output tripped the guard, ``time`` the
+    communication point at which the offending value appeared (it was not
+    recorded), ``reason`` says which value, where and why; ``messages`` is
+    that instance's log.  The instances themselves did not fail: they are
+    terminated and freed normally.
+    """
+
+    def _summary(self) -> str:
+        return f"run stopped at t={self.time:.10g} s by a sanity guard: {self.reason}"
+
+
+def _condense(message: str) -> str:
+    """One line of a log message: a Python traceback in it is replaced by its exception line
+    (what followed the traceback, e.g. a note, is kept)."""
+    head, sep, tail = message.partition(_TRACEBACK_HEAD)
+    if sep:
+        lines = tail.splitlines()
+        ends = [i for i, line in enumerate(lines) if _EXCEPTION_LINE.match(line)]
+        if ends:
+            rest = " ".join(lines[ends[-1]:])
+            message = f"{head.rstrip()} {rest} [traceback in the full log]"
+    return " ".join(message.split())
 
 
 class _CallFailed(Exception):
@@ -316,23 +387,23 @@ def _resolve_connections(plans, connections: Sequence[Connection]) -> list[tuple
     return resolved
 
 
-def _layout_outputs(plans, exported: set[tuple[str, str]]) -> list[str]:
-    """Give every exported output a global slot; return the column names (without time).
+def _layout_outputs(plans, exported: set[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Give every exported output a global slot; return ``(component, variable)`` per slot.
 
     Slots follow the component order; within a component Real outputs come
     first (one contiguous slice), then Integer, then Boolean, each in the
     FMU's declaration order.
     """
-    columns: list[str] = []
+    owners: list[tuple[str, str]] = []
     for plan in plans.values():
         for port_type in _PORT_TYPES:
             ports = plan.outputs[port_type]
             for variable in plan.model.modelVariables:
                 if variable.type == port_type and (plan.spec.name, variable.name) in exported:
                     ports.vrs.append(variable.valueReference)
-                    ports.slots.append(len(columns))
-                    columns.append(f"{plan.spec.name}.{variable.name}")
-    return columns
+                    ports.slots.append(len(owners))
+                    owners.append((plan.spec.name, variable.name))
+    return owners
 
 
 def _plan_records(plans, record) -> set[tuple[str, str]]:
@@ -348,18 +419,134 @@ def _plan_records(plans, record) -> set[tuple[str, str]]:
     return exported
 
 
-def _plan_io(plans, connections, record) -> list[str]:
-    """Lay out the global output buffer and every instance's inputs; return the columns."""
+def _plan_guards(plans, guards) -> set[tuple[str, str]]:
+    """Validate the Bound and Streak guards; return their outputs as ``(component, variable)``."""
+    watched = set()
+    for guard in guards:
+        if not isinstance(guard, (Bound, Streak)):
+            raise ValueError(f"guards must be Bound or Streak, got {guard!r}")
+        role = f"guard {guard.component}.{guard.variable}"
+        _variable(_component(plans, guard.component, role), guard.variable, role, "output")
+        if isinstance(guard, Bound):
+            low, high = guard.low, guard.high
+            if not (isinstance(low, numbers.Real) and isinstance(high, numbers.Real) and low <= high):
+                raise ValueError(f"{role}: need numbers low <= high, got [{low!r}, {high!r}]")
+        elif not (isinstance(guard.max_steps, numbers.Integral) and guard.max_steps >= 1
+                  and isinstance(guard.value, numbers.Real) and math.isfinite(guard.value)):
+            raise ValueError(f"{role}: need a finite value and max_steps >= 1, got {guard.value!r}, "
+                             f"{guard.max_steps!r}")
+        watched.add((guard.component, guard.variable))
+    return watched
+
+
+def _plan_io(plans, connections, record, guards=()) -> list[tuple[str, str]]:
+    """Lay out the global output buffer and every instance's inputs; return the owner
+    ``(component, variable)`` of every slot."""
     resolved = _resolve_connections(plans, connections)
     exported = _plan_records(plans, record)
+    exported.update(_plan_guards(plans, guards))
     exported.update((src.spec.name, src_var.name) for src, src_var, _, _ in resolved)
-    columns = _layout_outputs(plans, exported)
-    slot_of = {name: slot for slot, name in enumerate(columns)}
+    owners = _layout_outputs(plans, exported)
+    slot_of = {owner: slot for slot, owner in enumerate(owners)}
     for src, src_var, dst, dst_var in resolved:
         ports = dst.inputs[dst_var.type]
         ports.vrs.append(dst_var.valueReference)
-        ports.slots.append(slot_of[f"{src.spec.name}.{src_var.name}"])
-    return columns
+        ports.slots.append(slot_of[(src.spec.name, src_var.name)])
+    return owners
+
+
+class _Guards:
+    """The sanity guards of one master, on slots of the global output buffer.
+
+    Kept cheap, about 3 us per step whatever the number of guards (small NumPy
+    reductions cost 1-2 us each, so there are none): the finite check is one
+    dot product of the buffer with ones (finite only if every value is); the
+    bounds gather every bounded value twice into ``u``, make it ``low - v`` and
+    ``v - high``, clip it at 0 from below and take one dot product with ones
+    (0 only if every value is within its bounds; a NaN stays NaN); the streaks
+    compare the watched values in Python, and update their counters only
+    while one matches.
+    """
+
+    def __init__(self, owners: Sequence[tuple[str, str]], guards, check_finite: bool) -> None:
+        slot = {owner: k for k, owner in enumerate(owners)}
+        self.owners = list(owners)
+        self.check_finite = bool(check_finite)
+        self.ones = np.ones(len(owners))
+        self.bounds = [g for g in guards if isinstance(g, Bound)]
+        self.streaks = [g for g in guards if isinstance(g, Streak)]
+        bound_slots = [slot[(g.component, g.variable)] for g in self.bounds]
+        self.bound_slots = np.array(bound_slots * 2, dtype=np.intp)
+        self.signs = np.repeat([-1.0, 1.0], len(self.bounds))
+        self.offsets = np.array([g.low for g in self.bounds] + [-g.high for g in self.bounds], dtype=float)
+        self.u = np.zeros(self.bound_slots.size)
+        self.u_ones = np.ones(self.bound_slots.size)
+        self.streak_slots = np.array([slot[(g.component, g.variable)] for g in self.streaks], dtype=np.intp)
+        self.streak_values = [float(g.value) for g in self.streaks]
+        self.streak_max = np.array([g.max_steps for g in self.streaks], dtype=np.int64)
+        self.counts = np.zeros(len(self.streaks), dtype=np.int64)
+        self.since = np.zeros(len(self.streaks))  # time of the first point of the current streak
+        self.counting = False  # some counter is non-zero
+        self.active = self.check_finite or bool(self.bounds) or bool(self.streaks)
+
+    def check(self, t: float, values: np.ndarray) -> None:
+        """Raise `_GuardTripped` if the values of communication point ``t`` trip a guard."""
+        if self.check_finite and not math.isfinite(values.dot(self.ones)):
+            self._check_finite(t, values)  # the sum may also have overflowed: look closer
+        if self.bounds:
+            u = self.u
+            values.take(self.bound_slots, out=u, mode="clip")  # slots were validated when planned
+            u *= self.signs
+            u += self.offsets
+            np.maximum(u, 0.0, out=u)
+            if u.dot(self.u_ones) != 0.0:
+                self._trip_bound(t, values.take(self.bound_slots[: len(self.bounds)]))
+        if self.streaks:
+            watched = values.take(self.streak_slots).tolist()
+            if self.counting or any(map(operator.eq, watched, self.streak_values)):
+                self._count(t, np.equal(watched, self.streak_values))
+
+    def _count(self, t: float, hit: np.ndarray) -> None:
+        counts = self.counts
+        self.since[counts == 0] = t
+        counts += 1
+        counts *= hit
+        self.counting = bool(counts.any())
+        if (counts > self.streak_max).any():
+            self._trip_streak(t)
+
+    def _check_finite(self, t: float, values: np.ndarray) -> None:
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            component, variable = self.owners[bad[0]]
+            others = f" (and {bad.size - 1} other outputs)" if bad.size > 1 else ""
+            raise _GuardTripped(component, t, f"output {component}.{variable} is {float(values[bad[0]])!r}{others}: "
+                                              "not finite, so not recorded")
+
+    def _trip_bound(self, t: float, v: np.ndarray) -> None:
+        low = np.array([g.low for g in self.bounds])
+        high = np.array([g.high for g in self.bounds])
+        k = int(np.flatnonzero(~((v >= low) & (v <= high)))[0])
+        g = self.bounds[k]
+        raise _GuardTripped(g.component, t, f"{g.what or 'output out of bounds'}: {g.component}.{g.variable} = "
+                                            f"{float(v[k]):.6g} is outside [{g.low:g}, {g.high:g}]")
+
+    def _trip_streak(self, t: float) -> None:
+        k = int(np.flatnonzero(self.counts > self.streak_max)[0])
+        g = self.streaks[k]
+        raise _GuardTripped(g.component, t, f"{g.what or 'output stuck'}: {g.component}.{g.variable} = {g.value:g} "
+                                            f"at all of the last {int(self.counts[k])} communication points "
+                                            f"(t={float(self.since[k]):.10g} s to {t:.10g} s; at most {g.max_steps} allowed)")
+
+
+class _GuardTripped(Exception):
+    """Internal: a guard tripped at communication point ``time``."""
+
+    def __init__(self, component: str, time: float, reason: str) -> None:
+        super().__init__(reason)
+        self.component = component
+        self.time = time
+        self.reason = reason
 
 
 # ---------------------------------------------------------------------------
@@ -643,12 +830,18 @@ class Master:
     logging : bool, optional
         ``loggingOn`` of every instance (pythonfmu delivers error text only
         when it is on).
+    guards : sequence of Bound or Streak, optional
+        Sanity guards checked at every communication point before it is
+        recorded; their outputs are recorded too.
+    check_finite : bool, optional
+        Stop the run (:class:`GuardError`) as soon as any recorded output is
+        NaN or infinite, before recording it.
 
     Raises
     ------
     ValueError
-        If a component, variable, connection, parameter, record entry, the
-        time grid, `stepping` or `order` is invalid; the message names the
+        If a component, variable, connection, parameter, record entry, guard,
+        the time grid, `stepping` or `order` is invalid; the message names the
         offending component and variable.
 
     Attributes
@@ -664,11 +857,17 @@ class Master:
     def __init__(self, components: Sequence[ComponentSpec], connections: Sequence[Connection],
                  step_size: float, stop_time: float, *, start_time: float = 0.0,
                  stepping: str = "jacobi", order: Sequence[str] | None = None,
-                 record: Sequence[tuple[str, str]] | None = None, logging: bool = True) -> None:
+                 record: Sequence[tuple[str, str]] | None = None, logging: bool = True,
+                 guards: Sequence[Bound | Streak] = (), check_finite: bool = True) -> None:
         self.n_steps = _validate_grid(step_size, start_time, stop_time)
         self._plans = _plan_components(components)
         self.order = _validate_order(stepping, order, list(self._plans))
-        self.columns = ["time", *_plan_io(self._plans, connections, record)]
+        guards = tuple(guards)
+        owners = _plan_io(self._plans, connections, record, guards)
+        self.columns = ["time", *(f"{c}.{v}" for c, v in owners)]
+        self._owners = owners
+        self.guards = guards
+        self.check_finite = bool(check_finite)
         self.step_size = float(step_size)
         self.start_time = float(start_time)
         self.stop_time = float(stop_time)
@@ -696,9 +895,10 @@ class Master:
         ------
         MasterError
             If an FMI call of an instance returns a status worse than
-            ``fmi2Warning`` (or an instance cannot be loaded or created);
-            raised after every instance is freed and the recorder is closed.
-            Its ``result`` holds the steps completed before the failure.
+            ``fmi2Warning`` (or an instance cannot be loaded or created), or,
+            as its subclass GuardError, if a sanity guard trips; raised after
+            every instance is freed and the recorder is closed.  Its
+            ``result`` holds the steps completed (and recorded) before.
         """
         guard_pythonfmu_exit()
         recorder = MemoryRecorder() if recorder is None else recorder
@@ -721,6 +921,7 @@ class _Run:
         self.time = master.start_time
         self.started = _time.perf_counter()
         self.recorder_open = False
+        self.guards = _Guards(master._owners, master.guards, master.check_finite)
 
     def execute(self) -> RunResult:
         """Run to the stop time, always cleaning up; see `Master.run`."""
@@ -736,6 +937,9 @@ class _Run:
         except _CallFailed as exc:
             raise MasterError(exc.slave.name, self.time, exc.slave.messages, exc.reason,
                               self._result(completed=False)) from None
+        except _GuardTripped as exc:
+            messages = next((slave.messages for slave in self.slaves if slave.name == exc.component), [])
+            raise GuardError(exc.component, exc.time, messages, exc.reason, self._result(completed=False)) from None
         return self._result(completed=True)
 
     def _result(self, completed: bool) -> RunResult:
@@ -772,6 +976,8 @@ class _Run:
         for slave in self.slaves:
             if slave.has_outputs:
                 slave.read_outputs(self.out_buffer)
+        if self.guards.active:
+            self.guards.check(self.time, self.out_buffer)
         self.recorder.append(self.time, self.out_buffer)
 
     def _loop(self) -> None:
@@ -788,12 +994,16 @@ class _Run:
         n_steps = master.n_steps
         wall = self.step_wall_times
         clock = _time.perf_counter
+        check = self.guards.check if self.guards.active else None
         for k in range(n_steps):
             began = clock()
             self.time = t = master.start_time + k * h
             step(step_plan, t, h, out_buffer)
+            t_next = master.start_time + (k + 1) * h
+            if check is not None:
+                check(t_next, out_buffer)
             self.steps = k + 1
-            self.time = t_next = master.start_time + (k + 1) * h
+            self.time = t_next
             append(t_next, out_buffer)
             wall[k] = clock() - began
             if progress is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -499,6 +500,9 @@ def to_json_value(value):
 def write_metrics(metrics: dict, path: str | PathLike) -> Path:
     """Write the metrics as JSON (indent 2), with inf and NaN written as null.
 
+    The file is written under a temporary name and renamed, so that it is
+    always either the old or the new file, whole, even if the process is killed.
+
     Parameters
     ----------
     metrics : dict
@@ -512,7 +516,10 @@ def write_metrics(metrics: dict, path: str | PathLike) -> Path:
         The written file.
     """
     path = Path(path)
-    path.write_text(json.dumps(to_json_value(metrics), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    text = json.dumps(to_json_value(metrics), indent=2, allow_nan=False) + "\n"
+    partial = path.with_name(f".{path.name}.partial")  # then renamed: a kill never leaves half a file
+    partial.write_text(text, encoding="utf-8")
+    os.replace(partial, path)
     return path
 
 

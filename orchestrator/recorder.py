@@ -128,7 +128,9 @@ class CsvRecorder(Recorder):
     has passed since the last flush, and on :meth:`close`. After a crash of the
     process the file therefore holds every row up to at most ``flush_every_s``
     before it; after a failed run (the master closes its recorder) every row.
-    The file reads back with ``numpy.loadtxt(path, delimiter=",", skiprows=1)``.
+    The file reads back with ``numpy.loadtxt(path, delimiter=",", skiprows=1)``,
+    and after a kill with :meth:`orchestrator.metrics.RunTable.from_csv`, which
+    drops a last row cut short.
 
     Parameters
     ----------
@@ -182,9 +184,17 @@ class CsvRecorder(Recorder):
             self._file = None
 
     def _flush(self) -> None:
-        """Write the buffered rows and flush the file."""
+        """Write the buffered rows with one write call and flush the file.
+
+        One call (not one per row) leaves the file at a row boundary between
+        flushes, so a process killed then leaves whole rows only; a kill during
+        the call itself may still cut a row, which
+        :meth:`orchestrator.metrics.RunTable.from_csv` drops.
+        """
         if self._count:
-            np.savetxt(self._file, self._buffer[: self._count], fmt=self._row_format)
+            row_format = self._row_format
+            text = "\n".join([row_format % tuple(row) for row in self._buffer[: self._count].tolist()])
+            self._file.write(text + "\n")
             self._count = 0
         self._file.flush()
 

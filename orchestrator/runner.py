@@ -3,29 +3,44 @@
 Writes into the output directory:
 
 * ``trajectories.csv`` -- streamed while the run goes (flushed at least every
-  simulated second), so a failed or killed run keeps everything so far;
+  simulated second), so a failed or killed run keeps everything so far
+  (:meth:`orchestrator.metrics.RunTable.from_csv` drops a line cut short by a kill);
 * ``metrics.json`` -- the metrics of :func:`orchestrator.metrics.compute_metrics`,
-  with ``completed`` and ``error`` saying whether the run finished;
+  with ``completed`` and ``error`` saying whether the run finished, and
+  ``error_log``, the full log of the failing instance.  It is first written
+  when the run starts, with ``completed: false`` and an ``error`` saying the
+  run is in progress or was killed, and replaced (atomically) at the end;
 * ``trajectory.png`` -- paths, obstacles and virtual centre (paper Fig. 5).
+
+The master runs with sanity guards (:func:`guards_for`, docs/robustness.md):
+a non-finite output, a robot outside the scenario's bounding box or a
+controller whose solver keeps failing stops the run, which then did not
+complete and says why.
 
 :func:`run_ssp` does the same for an SSP archive (``formation run --system``).
 """
 from __future__ import annotations
 
+import math
+import os
 import tempfile
+import time as _time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .master import Master, MasterError
-from .metrics import RunTable, compute_metrics, summary_lines, write_metrics
+from .master import Bound, Master, MasterError, Streak
+from .metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
 from .plots import plot_trajectory
 from .recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
-from .scenario import Scenario, ScenarioError, scenario_label
+from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
 from .ssp import SCENARIO_RESOURCE, SspSystem, mismatch, read_ssp, recorded_outputs, scenario_of
-from .system import build_system
+from .system import build_system, controller_name
+
+#: ``error`` of the ``metrics.json`` written when a run starts (replaced when it ends)
+IN_PROGRESS = "run in progress or killed"
 
 
 class ColumnFilter(Recorder):
@@ -74,32 +89,76 @@ def _progress_bar(n_steps: int, h: float):
     return update, bar
 
 
+def guards_for(s: Scenario, names: Sequence[str] | None = None) -> list:
+    """The sanity guards of a run of ``s``: every robot's ``x`` and ``y`` within
+    :func:`orchestrator.scenario.bounding_box`, and no controller's ``status`` at
+    2 (solver failure, fallback) for longer than ``simulation.max_fallback_time``.
+
+    Parameters
+    ----------
+    s : Scenario
+    names : sequence of str, optional
+        The system's component names; guards on components not among them are
+        left out (default: all).
+    """
+    x_min, x_max, y_min, y_max = bounding_box(s)
+    box = (f"the bounding box x in [{x_min:.4g}, {x_max:.4g}] m, y in [{y_min:.4g}, {y_max:.4g}] m "
+           f"(obstacles, start, goal and initial positions, plus the formation radius and "
+           f"simulation.bounding_box_margin = {s.simulation.bounding_box_margin:g} m)")
+    h = s.simulation.step_size
+    limit = max(1, math.ceil(s.simulation.max_fallback_time / h - 1e-9))
+    guards: list = []
+    for spec in s.robots:
+        what = f"robot {spec.name!r} left {box}"
+        guards += [Bound(spec.name, "x", x_min, x_max, what), Bound(spec.name, "y", y_min, y_max, what)]
+    for spec in s.robots:
+        ctrl = controller_name(spec.name)
+        guards.append(Streak(ctrl, "status", float(FALLBACK_STATUS), limit,
+                             f"the solver of {ctrl!r} kept failing (status {FALLBACK_STATUS}, fallback) for longer "
+                             f"than simulation.max_fallback_time = {s.simulation.max_fallback_time:g} s"))
+    return guards if names is None else [g for g in guards if g.component in set(names)]
+
+
+def _write_started(s: Scenario | None, out_dir: Path, stop_time: float) -> None:
+    """``metrics.json`` saying the run has not completed (yet): what a killed run leaves."""
+    if s is None:
+        return
+    started = _time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    error = (f"{IN_PROGRESS} (started {started} by process {os.getpid()}; trajectories.csv holds what was "
+             "simulated up to the last flush)")
+    metrics = compute_metrics(RunTable(time=[], columns=(), data=[]), s, wall_time_s=math.nan, completed=False,
+                              error=error, stop_time=stop_time)
+    metrics["error_log"] = []
+    write_metrics(metrics, out_dir / "metrics.json")
+
+
 def _simulate(master: Master, record: Sequence[tuple[str, str]], out_dir: Path, progress: bool):
     """Run ``master``, streaming the ``record`` columns to ``trajectories.csv``; return
-    ``(table, error, wall time)``."""
+    ``(table, error, wall time, log of the failing instance)``."""
     keep = [f"{c}.{v}" for c, v in record]
     memory = MemoryRecorder()
     csv = CsvRecorder(out_dir / "trajectories.csv")
     recorder = ColumnFilter(TeeRecorder(csv, memory), keep)
     update, bar = (_progress_bar(master.n_steps, master.step_size) if progress else (None, None))
-    error = None
+    error, log = None, []
     try:
         result = master.run(recorder, progress=update)
         wall = result.wall_time_s
     except MasterError as exc:
-        error = str(exc)
+        error, log = str(exc), list(exc.messages)
         wall = exc.result.wall_time_s if exc.result is not None else float("nan")
     finally:
         if bar is not None:
             bar.close()
-    return RunTable.from_recorder(memory), error, wall
+    return RunTable.from_recorder(memory), error, wall, log
 
 
 def _results(table: RunTable, s: Scenario, out_dir: Path, *, wall: float, error: str | None,
-             stop_time: float, title: str) -> tuple[dict, list[str]]:
+             stop_time: float, title: str, log: Sequence[str] = ()) -> tuple[dict, list[str]]:
     """Write ``metrics.json`` and ``trajectory.png``; return the metrics and the summary lines."""
     metrics = compute_metrics(table, s, wall_time_s=wall, completed=error is None, error=error,
                               stop_time=stop_time)
+    metrics["error_log"] = list(log)
     write_metrics(metrics, out_dir / "metrics.json")
     if len(table.time) > 1:
         plot_trajectory(table, s, out_dir / "trajectory.png", title=title)
@@ -113,10 +172,12 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path, *, stop_time
     out_dir.mkdir(parents=True, exist_ok=True)
     system = build_system(s, fmus)
     master = Master(system.components, system.connections, s.simulation.step_size, stop_time,
-                    stepping=s.simulation.stepping, order=system.order, record=system.record)
-    table, error, wall = _simulate(master, system.record, out_dir, progress)
+                    stepping=s.simulation.stepping, order=system.order, record=system.record,
+                    guards=guards_for(s))
+    _write_started(s, out_dir, stop_time)
+    table, error, wall, log = _simulate(master, system.record, out_dir, progress)
     metrics, lines = _results(table, s, out_dir, wall=wall, error=error, stop_time=stop_time,
-                              title=f"Scenario {scenario_label(s)}")
+                              title=f"Scenario {scenario_label(s)}", log=log)
     lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
     return Outcome(error is None, error, metrics, lines, out_dir)
 
@@ -177,13 +238,15 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
         stale = _stale_note(ssp)
         if stale:
             notes.append(stale)
+        guards = [] if scenario is None else guards_for(scenario, [c.name for c in ssp.components])
         master = Master(ssp.components, ssp.connections, ssp.step_size, ssp.stop_time,
-                        start_time=ssp.start_time, stepping="jacobi", record=record)
+                        start_time=ssp.start_time, stepping="jacobi", record=record, guards=guards)
         out_dir.mkdir(parents=True, exist_ok=True)
-        table, error, wall = _simulate(master, record, out_dir, progress)
+        _write_started(scenario, out_dir, ssp.stop_time)
+        table, error, wall, log = _simulate(master, record, out_dir, progress)
     if scenario is not None:
         metrics, lines = _results(table, scenario, out_dir, wall=wall, error=error, stop_time=ssp.stop_time,
-                                  title=f"Scenario {ssp_path.name}")
+                                  title=f"Scenario {ssp_path.name}", log=log)
         lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
     else:
         metrics = {}
