@@ -921,12 +921,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``formation sweep``."""
     parser.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML, docs/sweep.md)")
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=_workers, help="worker processes of the local Dask cluster "
+    where.add_argument("--workers", type=_workers, metavar="N", help="worker processes of the local Dask cluster "
                                                         "(default: one per core)")
     where.add_argument("--scheduler", type=_address, metavar="tcp://HOST:PORT",
                        help="run on an existing Dask scheduler instead of a local cluster")
-    parser.add_argument("--out", type=Path, help="output directory (default: sweeps/<FILE name without .toml>)")
-    parser.add_argument("--fmu-dir", type=Path, help="where FMUs are built (default: build/fmus)")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: sweeps/<FILE name without .toml>)")
+    parser.add_argument("--fmu-dir", type=Path, metavar="DIR", help="where FMUs are built (default: build/fmus)")
     parser.add_argument("--retry-failed", action="store_true",
                         help="run again the runs recorded as failed in results.csv (default: skip them)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
