@@ -426,6 +426,8 @@ def test_command_line_non_numbers(value):
 
 
 # --------------------------------------------------------------------------- extreme values anywhere
+#: the keys the planner reads (most of the work, and most of the ways to break it, is there)
+PLANNED = [leaf for leaf in LEAVES if leaf[0][0] in ("robot", "planner")]
 _EXTREMES = st.sampled_from([1e300, -1e300, 1e-300, 5e-324, 0.0, -0.0, 10**20, -(10**20), "", [], {}])
 
 
@@ -435,7 +437,7 @@ def test_extreme_values_never_end_in_a_traceback(data):
     """Any extreme value at any key: either bad input (status 2, one line naming the file) or
     accepted (the run would go on to build the FMUs); never an internal error.  Values the
     planner cannot handle (e.g. robot.mass = 1e300) are bad input naming ``planner``."""
-    path, _, _ = data.draw(st.sampled_from(LEAVES))
+    path, _, _ = data.draw(st.sampled_from(PLANNED if data.draw(st.booleans()) else LEAVES))
     code, out, err = run_bad(to_toml(mutated(path, data.draw(_EXTREMES))))
     if code is None:
         return  # accepted
