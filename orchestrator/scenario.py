@@ -56,6 +56,8 @@ MIN_STEP_SIZE, MAX_STEP_SIZE = 1e-3, 1.0
 MAX_STEPS = 200_000
 #: smallest distance between the virtual centre's start and its goal [m] (the metrics' goal tolerance)
 MIN_GOAL_DISTANCE = 0.05
+#: most [[disturbances]] one robot may have (the Robot FMU's scheduled windows, fmus/robot_fmu.py)
+MAX_DISTURBANCES_PER_ROBOT = 4
 #: folder of the built-in scenarios; ``load_scenario("paper")`` reads ``paper.toml`` there
 BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
 
@@ -314,6 +316,7 @@ class Scenario:
         _check_counts(self)
         _check_names(self)
         _check_disturbances(self)
+        _check_controller(self)
         _check_obstacle_clearance(self)
         _check_robot_clearance(self)
         _check_planner_points(self)
@@ -432,10 +435,23 @@ def _check_names(s: Scenario) -> None:
 
 def _check_disturbances(s: Scenario) -> None:
     names = [spec.name for spec in s.robots]
+    count = dict.fromkeys(names, 0)
     for i, disturbance in enumerate(s.disturbances, 1):
         if disturbance.robot not in names:
             raise ScenarioError(s.source, f"disturbances[{i}].robot", "the name of a robot: " + _one_of(names),
                                 disturbance.robot)
+        count[disturbance.robot] += 1
+        if count[disturbance.robot] > MAX_DISTURBANCES_PER_ROBOT:
+            raise ScenarioError(s.source, f"disturbances[{i}].robot", f"a robot with fewer than "
+                                f"{MAX_DISTURBANCES_PER_ROBOT} [[disturbances]] before this one (at most "
+                                f"{MAX_DISTURBANCES_PER_ROBOT} per robot)", disturbance.robot)
+
+
+def _check_controller(s: Scenario) -> None:
+    """What a controller FMU would refuse in its setup, refused here (bad input, not a failed run)."""
+    if s.controller.kind == "nmpc" and min(s.controller.r) <= 0.0:
+        raise ScenarioError(s.source, "controller.r", "a list of 2 numbers > 0 for the nmpc controller (its QP "
+                                                      "must be strictly convex in the torques)", s.controller.r)
 
 
 def _check_obstacle_clearance(s: Scenario) -> None:

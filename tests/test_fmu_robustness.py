@@ -128,6 +128,16 @@ def test_do_step_before_initialisation_and_after_terminate(built_fmus, tmp_path)
     inst.fmu.freeInstance()
 
 
+@pytest.mark.parametrize("h", [61.0, 1e300])
+def test_a_step_too_long_for_the_robot_is_discarded(robot, h):
+    """RK4 sub-steps of 2.5 ms: a huge step would integrate for ever (1e300 s: 4e302 sub-steps)."""
+    before = robot.reals(["x", "y"])
+    assert robot.call("doStep", 0.0, h)[0] == DISCARD
+    assert f"step size h={h!r} s at t=0.0 s is larger than this FMU takes (60 s)" in _last_error(robot)
+    assert robot.reals(["x", "y"]) == before
+    assert robot.call("doStep", 0.0, 60.0)[0] == OK  # the largest it takes
+
+
 def test_initialisation_calls_out_of_order(robot):
     assert robot.call("exitInitializationMode")[0] == OK
     assert "fmi2ExitInitializationMode in step mode: not in initialisation mode" in _last_error(robot)

@@ -407,6 +407,30 @@ def test_unreadable_files(raw):
     assert lines[0].startswith(f"formation: {FILE}: ")
 
 
+@FUZZ
+@given(st.integers(0, len(PAPER["robots"]) - 1), st.integers(1, 4))
+def test_more_disturbances_on_one_robot_than_its_fmu_takes(i, extra):
+    from fmus.robot_fmu import MAX_DISTURBANCES
+
+    assert scenario_module.MAX_DISTURBANCES_PER_ROBOT == MAX_DISTURBANCES
+    name = PAPER["robots"][i]["name"]
+    windows = [{"robot": name, "start": 1.0 + k, "stop": 1.5 + k, "torque": [0.01, 0.0]}
+               for k in range(MAX_DISTURBANCES + extra)]
+    assert_bad_input(to_toml(mutated(("disturbances",), windows)), f"disturbances[{MAX_DISTURBANCES + 1}].robot")
+
+
+@FUZZ
+@given(st.sampled_from([[0.0, 1.0], [2000.0, 0], [0, 0]]), st.booleans())
+def test_an_nmpc_without_a_torque_weight(r, from_the_command_line):
+    """The NMPC's QP needs r > 0 (its FMU refuses r = 0 in its setup, a failed run): bad input."""
+    doc = mutated(("controller", "r"), r)
+    if from_the_command_line:
+        assert_bad_input(to_toml(doc), "controller.r", ("--controller", "nmpc"))
+    else:
+        doc["controller"]["kind"] = "nmpc"
+        assert_bad_input(to_toml(doc), "controller.r")
+
+
 # --------------------------------------------------------------------------- values from the command line
 @FUZZ
 @given(st.data())
