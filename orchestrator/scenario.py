@@ -442,9 +442,9 @@ def _check_disturbances(s: Scenario) -> None:
                                 disturbance.robot)
         count[disturbance.robot] += 1
         if count[disturbance.robot] > MAX_DISTURBANCES_PER_ROBOT:
-            raise ScenarioError(s.source, f"disturbances[{i}].robot", f"a robot with fewer than "
-                                f"{MAX_DISTURBANCES_PER_ROBOT} [[disturbances]] before this one (at most "
-                                f"{MAX_DISTURBANCES_PER_ROBOT} per robot)", disturbance.robot)
+            raise ScenarioError(s.source, f"disturbances[{i}].robot", f"at most {MAX_DISTURBANCES_PER_ROBOT} "
+                                f"[[disturbances]] per robot (this is number {count[disturbance.robot]} for "
+                                f"{disturbance.robot!r})", disturbance.robot)
 
 
 def _check_controller(s: Scenario) -> None:

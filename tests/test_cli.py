@@ -60,3 +60,20 @@ def test_unreachable_goal_is_reported_as_bad_input(tmp_path, capsys):
     f.write_text(GOOD + ring)
     code, err = run(["run", "--scenario", str(f), "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and "planner" in err and len(err.strip().splitlines()) == 1
+
+
+def test_an_unexpected_error_is_one_line_not_a_traceback(monkeypatch, capsys):
+    """Whatever goes wrong outside bad input and failed runs: one line, status 1; the
+    traceback only with FORMATION_DEBUG=1."""
+    def broken(args):
+        raise RuntimeError("disk on fire\nsecond line")
+
+    monkeypatch.setattr(cli, "cmd_build", broken)
+    monkeypatch.delenv("FORMATION_DEBUG", raising=False)
+    code, err = run(["build"], capsys)
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines() == [
+        "formation: internal error: RuntimeError: disk on fire second line (set FORMATION_DEBUG=1 to see the traceback)"]
+    monkeypatch.setenv("FORMATION_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        cli.main(["build"])
