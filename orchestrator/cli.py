@@ -128,7 +128,14 @@ def _scenario(args):
     if args.step_size is not None:
         overrides["step_size"] = args.step_size
     if overrides:
-        s = s.with_overrides(**overrides)
+        try:
+            s = s.with_overrides(**overrides)
+        except ScenarioError as exc:  # name the option when its own value is refused
+            option = {"simulation.step_size": "step_size", "simulation.stop_time": "stop_time"}.get(exc.key)
+            if option is None or getattr(args, option) is None:
+                raise
+            raise UsageError(f"formation {args.command}: --{option.replace('_', '-')} {getattr(args, option)!r}: "
+                             f"expected {exc.expected} (it sets {exc.key} of {exc.file})") from None
     if getattr(args, "stepping", None):
         from dataclasses import replace
         s = replace(s, simulation=replace(s.simulation, stepping=args.stepping))

@@ -435,12 +435,18 @@ def test_an_nmpc_without_a_torque_weight(r, from_the_command_line):
 @FUZZ
 @given(st.data())
 def test_command_line_step_and_stop_time(data):
+    """A --step-size or --stop-time the scenario refuses: one line naming the option and the key."""
     if data.draw(st.booleans()):
-        step = data.draw(st.floats(min_value=MAX_STEP_SIZE, max_value=1e300, exclude_min=True))
-        assert_bad_input(to_toml(PAPER), "simulation.step_size", ("--step-size", repr(step)))
+        value = data.draw(st.floats(min_value=MAX_STEP_SIZE, max_value=1e300, exclude_min=True))
+        option, key = "--step-size", "simulation.step_size"
     else:
-        stop = data.draw(st.floats(min_value=1e-300, max_value=0.05, exclude_max=True))
-        assert_bad_input(to_toml(PAPER), "simulation.stop_time", ("--stop-time", repr(stop)))
+        value = data.draw(st.floats(min_value=1e-300, max_value=0.05, exclude_max=True))
+        option, key = "--stop-time", "simulation.stop_time"
+    code, out, err = run_bad(to_toml(PAPER), (option, repr(value)))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err and out == "", err
+    assert lines[0].startswith(f"formation run: {option} {value!r}: expected ")
+    assert f"(it sets {key} of {FILE})" in lines[0]
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "abc", "1e999"])
