@@ -410,13 +410,53 @@ def limit_wheel_speeds(x0: np.ndarray, tau: np.ndarray, p: RobotParams, ts: floa
 
 
 # --------------------------------------------------------------------------- OSQP
+@dataclass
+class _Info:
+    status_val: int
+    iter: int
+
+
+@dataclass
+class _Result:
+    """The fields of an OSQP result the callers read."""
+
+    x: np.ndarray
+    y: np.ndarray
+    info: _Info
+
+
+def _active_set_solve(p_dense, q, a_dense, l, u, stalled):
+    """The QP solved exactly by DAQP (dual active set) after OSQP reached its iteration
+    limit, as an OSQP-like result (status solved, or OSQP's own result if DAQP fails too).
+
+    ADMM can stall near a degenerate vertex, where several limits bind at once (seen
+    with the wheel-speed rows at their limit: 10000 iterations with the dual residual
+    at 0.6); an active-set method has no such trouble.  DAQP's multipliers have OSQP's
+    sign convention (positive on an active upper bound), so they warm-start OSQP next.
+    """
+    import daqp
+
+    h = np.triu(p_dense)
+    h = h + np.triu(h, 1).T
+    big = 1e30  # DAQP's infinity
+    hi = np.minimum(np.asarray(u, float), big)
+    lo = np.maximum(np.asarray(l, float), -big)
+    x, _, flag, info = daqp.solve(h, np.asarray(q, float), np.ascontiguousarray(a_dense, float), hi, lo,
+                                  np.zeros(len(hi), dtype=np.intc))
+    if flag != 1 or not np.all(np.isfinite(x)):
+        return stalled
+    return _Result(np.asarray(x, float), np.asarray(info["lam"], float),
+                   _Info(int(osqp.SolverStatus.OSQP_SOLVED), int(stalled.info.iter) + int(info["iterations"])))
+
+
 class FixedPatternQP:
     """``min 1/2 x'Px + q'x  s.t.  l <= A x <= u`` with a fixed sparsity pattern.
 
     The OSQP problem is set up once (on the first :meth:`solve`) with the full
     patterns given here, explicit zeros included; later calls replace all the
-    data (:func:`controllers.qp.update`) and warm-start.  Its state between
-    solves is the warm start (:attr:`x`, :attr:`y`) and OSQP's rho
+    data (:func:`controllers.qp.update`) and warm-start.  A solve that reaches
+    OSQP's iteration limit is finished by DAQP (:func:`_active_set_solve`).  Its
+    state between solves is the warm start (:attr:`x`, :attr:`y`) and OSQP's rho
     (:meth:`get_state`).
 
     Parameters
@@ -459,8 +499,9 @@ class FixedPatternQP:
         self.solver.warm_start(x=np.zeros(self.n) if x0 is None else np.ascontiguousarray(x0, float),
                                y=np.zeros(self.m) if y0 is None else np.ascontiguousarray(y0, float))
         res = self.solver.solve(raise_error=False)
+        if res.info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
+            res = _active_set_solve(p_dense, q, a_dense, l, u, res)
         # keep the last finite iterate as the next warm start, even an unconverged one
-        # (max_iter): ADMM restarted near a degenerate vertex converges in few iterations
         if np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.y)):
             self.x, self.y = np.array(res.x), np.array(res.y)
         else:

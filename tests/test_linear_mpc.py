@@ -3,6 +3,7 @@ limits, delay compensation, fallback, FMUs and (integration) the paper scenario 
 import json
 
 import numpy as np
+import osqp
 import pytest
 import scipy.linalg
 
@@ -343,15 +344,19 @@ def test_longest_horizon_with_delay(kind):
     assert err[-1] < err[0]
 
 
-def test_solver_failure_falls_back_on_the_shifted_plan_and_never_raises():
+def test_solver_failure_falls_back_on_the_shifted_plan_and_never_raises(monkeypatch):
+    import controllers.linear_prediction as lp
+
     ref_fn = lambda t: circle_reference(t, 0.3, 2.0)
     ctrl = LinearMPC(P, TS, control_horizon=5)
     x = ref_fn(np.array([0.0]))[0, :5] + np.array([0.3, -0.2, 0.2, 0.0, 0.0])
     first = ctrl.compute(inputs(0.0, x, ref_fn))
     assert first.status != Status.FALLBACK
     planned = ctrl._u_plan.copy()
-    # next sample: the solver gets one iteration and cannot converge
+    # next sample: OSQP gets one iteration and cannot converge, and the active-set
+    # solver that finishes stalled solves fails as well
     ctrl.qp.solver.update_settings(max_iter=1)
+    monkeypatch.setattr(lp, "_active_set_solve", lambda *args: args[-1])
     x = robot.step(x, ctrl.u_prev, TS, P)
     out = ctrl.compute(inputs(TS, x, ref_fn))
     assert out.status == Status.FALLBACK
@@ -455,3 +460,26 @@ def test_paper_scenario_end_to_end(kind, fmu_dir, tmp_path):
         assert m["solver_failures"] == 0
     assert with_f["formation_cost"] and not without["formation_cost"]
     assert with_f["formation_error_rms"] < without["formation_error_rms"]
+
+
+def test_a_stalled_osqp_solve_is_finished_by_the_active_set_solver():
+    """min (x1-2)^2 + (x2+1)^2 + x1 x2 s.t. x1 + x2 <= 0.5, |x| <= 1: with OSQP held to 3
+    iterations it stalls; the result is DAQP's exact KKT point, with OSQP's sign convention
+    for the multipliers (positive on an active upper bound)."""
+    from controllers.linear_prediction import OSQP_SETTINGS, FixedPatternQP
+
+    p = np.array([[2.0, 1.0], [1.0, 2.0]])
+    q = np.array([-4.0, 2.0])
+    a = np.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]])
+    lo, hi = np.array([-np.inf, -1.0, -1.0]), np.array([0.5, 1.0, 1.0])
+    qp = FixedPatternQP(np.ones((2, 2), bool), np.ones((3, 2), bool),
+                        dict(OSQP_SETTINGS, max_iter=3, check_termination=1, adaptive_rho=False))
+    res = qp.solve(p, q, a, lo, hi)
+    assert res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and res.info.iter > 3
+    # KKT by hand: x1 = 1 (upper bound), x1 + x2 <= 0.5 inactive at x2 = -1 (lower bound)
+    x = np.array(res.x)
+    grad = p @ x + q
+    np.testing.assert_allclose(x, [1.0, -1.0], atol=1e-9)
+    y = np.array(res.y)
+    np.testing.assert_allclose(grad + a.T @ y, 0.0, atol=1e-9)  # stationarity
+    assert y[1] > 0 > y[2] and y[0] == pytest.approx(0.0, abs=1e-12)
