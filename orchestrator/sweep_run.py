@@ -129,10 +129,10 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
     from .sweep_results import ResultsFile, write_summary
 
     started = time.perf_counter()
-    out_dir = Path(out_dir).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
     if sum(x is not None for x in (scheduler, client)) > 1 or (workers is not None and (scheduler or client)):
         raise ValueError("give at most one of workers, scheduler and client")
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
     result = SweepResult(out_dir, out_dir / "results.csv", out_dir / "summary.png", out_dir / "summary.md",
                          total=len(sweep.runs))
     with ResultsFile(out_dir, sweep) as results:
@@ -167,7 +167,7 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
 def _summary_lines(sweep: Sweep, r: SweepResult) -> list[str]:
     lines = [f"sweep {sweep.path.name}: {r.total} runs ({sweep.mode.replace('_', ' ')}), {r.skipped} already in "
              f"results.csv, {r.executed} run now"
-             + (f" on {r.workers} workers" if r.executed else "")
+             + (f" on {r.workers} worker{'s' if r.workers != 1 else ''}" if r.executed else "")
              + (f", {r.invalid} with no valid scenario" if r.invalid else "")]
     if r.not_run:
         lines.append(f"{r.not_run} runs did not finish (interrupted or scheduler lost): rerun the command to run them")

@@ -51,7 +51,8 @@ def cache_dir(key: str) -> Path:
 
 
 def install_fmus(blobs: dict[str, bytes], key: str) -> dict[str, Path]:
-    """Write the FMUs ``name -> bytes`` into :func:`cache_dir` ``(key)`` unless already there.
+    """Write the FMUs ``name -> bytes`` into :func:`cache_dir` ``(key)`` unless already there,
+    then prune the cache (:func:`prune_cache`).
 
     Every file is written under a temporary name and renamed, so workers of one host that
     start together never see half a file.
@@ -66,17 +67,44 @@ def install_fmus(blobs: dict[str, bytes], key: str) -> dict[str, Path]:
             partial.write_bytes(data)
             os.replace(partial, path)
         paths[name] = path
+    os.utime(folder)
+    prune_cache(folder.parent, keep=folder.name)
     return paths
 
 
+#: cache entries kept whatever their age, and the idle time after which older ones are removed [s]
+CACHE_KEEP_NEWEST = 8
+CACHE_IDLE_S = 3600.0
+
+
+def prune_cache(root: Path, keep: str) -> None:
+    """Remove FMU cache entries beyond the :data:`CACHE_KEEP_NEWEST` most recently used that
+    no task has used for :data:`CACHE_IDLE_S` (every rebuild of the FMUs makes a new entry of
+    about 7 MB; an entry in use is touched by every task)."""
+    try:
+        entries = sorted((p for p in root.iterdir() if p.is_dir() and p.name != keep),
+                         key=lambda p: p.stat().st_mtime, reverse=True)
+    except OSError:
+        return
+    now = time.time()
+    for entry in entries[CACHE_KEEP_NEWEST - 1:]:
+        try:
+            if now - entry.stat().st_mtime > CACHE_IDLE_S:
+                shutil.rmtree(entry, ignore_errors=True)
+        except OSError:
+            pass
+
+
 def cached_fmus(key: str, names) -> dict[str, Path]:
-    """The cached FMU paths ``name -> path``; RuntimeError when one is missing."""
+    """The cached FMU paths ``name -> path`` (marking the entry as used); RuntimeError when
+    one is missing."""
     folder = cache_dir(key)
     paths = {name: folder / f"{name}.fmu" for name in names}
     missing = [name for name, path in paths.items() if not path.is_file()]
     if missing:
         raise RuntimeError(f"FMUs {', '.join(missing)} are not in this worker's cache {folder} "
                            "(the FMU plugin did not run on this worker)")
+    os.utime(folder)
     return paths
 
 

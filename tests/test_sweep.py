@@ -1,6 +1,8 @@
 """formation sweep: sweep files, their expansion, runs on a Dask LocalCluster, failures, resume, determinism."""
 import csv
 import math
+import os
+import time
 from pathlib import Path
 
 import pytest
@@ -344,6 +346,29 @@ def test_results_file_streams_rows_resumes_and_locks(tmp_path):
     assert [r["run_id"] for r in rows] == [first.run_id, second.run_id, third.run_id]
 
 
+def test_fmu_cache_is_keyed_by_content_and_pruned(tmp_path, monkeypatch):
+    from orchestrator import sweep_worker as sw
+
+    monkeypatch.setenv(sw.CACHE_ENV, str(tmp_path / "cache"))
+    plugin = sw.FmuCachePlugin({"Robot": b"robot bytes", "Planner": b"planner"})
+    assert sw.FmuCachePlugin({"Planner": b"planner", "Robot": b"robot bytes"}).key == plugin.key
+    assert sw.FmuCachePlugin({"Robot": b"robot bytes!", "Planner": b"planner"}).key != plugin.key
+    old = []
+    for k in range(12):  # entries of earlier builds, unused for two hours
+        entry = tmp_path / "cache" / f"old{k:02d}"
+        entry.mkdir(parents=True)
+        os.utime(entry, (time.time() - 7200 - k, time.time() - 7200 - k))
+        old.append(entry)
+    plugin.setup()
+    paths = sw.cached_fmus(plugin.key, ["Robot", "Planner"])
+    assert paths["Robot"].read_bytes() == b"robot bytes" and paths["Robot"].parent.name == plugin.key
+    left = sorted(p.name for p in (tmp_path / "cache").iterdir())
+    assert plugin.key in left and len(left) == sw.CACHE_KEEP_NEWEST  # the newest 7 old ones are kept
+    assert [e.name for e in old[:7]] == [n for n in left if n != plugin.key]
+    with pytest.raises(RuntimeError, match="not in this worker's cache"):
+        sw.cached_fmus(plugin.key, ["NonlinearMPC"])
+
+
 def test_noise_seed_without_noise_is_noted(tmp_path):
     sweep = load_text(tmp_path, BASE + "[axes]\nnoise_seed = [1, 2]\n")
     assert len(sweep.warnings) == 1 and "no measurement noise" in sweep.warnings[0]
@@ -452,6 +477,7 @@ def test_same_seed_same_results_on_one_worker(tmp_path, client, built_fmus):
 def test_a_failing_and_a_crashing_run_are_recorded_and_the_others_finish(tmp_path, client, built_fmus,
                                                                           monkeypatch):
     monkeypatch.setenv(TEST_HOOKS_ENV, "1")
+    assert client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.allowed_failures) == 0
     text = QUICK.replace("stop_time = 2.0", "stop_time = 1.0") + """
 [axes]
 test_fault = ["none", "raise", "crash"]
