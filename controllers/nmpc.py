@@ -57,7 +57,7 @@ last linearisation).
 
 Terminal cost (``terminal_cost``): ``P_f`` solves the discrete algebraic Riccati
 equation (:func:`solve_dare`: Newton's method warm-started from the previous
-P_f, python-control's ``control.dare`` when there is none or Newton does not
+P_f, SciPy's ``solve_discrete_are`` when there is none or Newton does not
 converge) of the RK4 map linearised at the
 reference's last preview sample used by the horizon, with the weights Q and R
 (the quasi-infinite-horizon cost of the paper's stability section: an LQR
@@ -140,9 +140,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import control
 import daqp
 import numpy as np
+import scipy.linalg
 
 from wmr import robot
 from wmr.config import ControllerConfig
@@ -230,7 +230,8 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     quadratically, in 2-4 steps here; it stops when P changes by less than
     :data:`DARE_TOL` relative.  Without a guess, or if the guess's gain does not
     stabilise A or Newton does not converge in :data:`DARE_NEWTON_STEPS` steps,
-    python-control's ``dare`` (the Schur method) solves it from scratch.  Raises
+    SciPy's ``solve_discrete_are`` (the generalised Schur method; what python-control's
+    ``dare`` calls without slycot, without its 1.3 s import) solves it from scratch.  Raises
     when neither gives a finite solution.
     """
     if guess is not None and np.isfinite(guess).all():
@@ -251,7 +252,7 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
             p = p_new
             if done:
                 return p
-    p, _, _ = control.dare(a, b, q, r)
+    p = scipy.linalg.solve_discrete_are(a, b, q, r)
     p = 0.5 * (p + p.T)
     if not np.isfinite(p).all():
         raise ValueError("non-finite DARE solution")
