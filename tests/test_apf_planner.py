@@ -220,3 +220,24 @@ def test_unreachable_goal_raises():
     ring = np.array([[5 + 1.3 * np.cos(a), 1.3 * np.sin(a)] for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
     with pytest.raises(path.PlanningError):
         planner.plan(cfg, ring, np.full(12, 0.5), [(0.0, 0.0)], P)
+
+
+@pytest.mark.parametrize("change", [{"robot": {"mass": 1e6}}, {"robot": {"max_torque": 1e-6}},
+                                    {"robot": {"wheel_radius": 1e-6}}, {"planner": {"ramp_time": 1e6}},
+                                    {"robot": {"inertia": 1e6}}])
+def test_a_plan_slower_than_the_longest_run_is_refused_quickly(change):
+    """Limits that force a crawl: a PlanningError naming the arrival time, before the timing
+    law samples the whole arrival time (which used to take minutes or all the memory)."""
+    import dataclasses
+
+    from orchestrator.scenario import load_scenario
+    from wmr.planner import MAX_ARRIVAL_TIME
+
+    s = load_scenario("paper")
+    robot = dataclasses.replace(s.robot, **change.get("robot", {}))
+    cfg = dataclasses.replace(s.planner, **change.get("planner", {}))
+    centers = np.array([o.center for o in s.obstacles])
+    radii = np.array([o.radius for o in s.obstacles])
+    offsets = np.array([r.offset for r in s.robots])
+    with pytest.raises(path.PlanningError, match=f"more than {MAX_ARRIVAL_TIME:g} s"):
+        planner.plan(cfg, centers, radii, offsets, robot)

@@ -23,6 +23,8 @@ SPEED_FRACTION = 0.8  #: reference wheel speeds stay below this fraction of the 
 TORQUE_FRACTION = 0.6  #: feedforward torques stay below this fraction of the limit
 KAPPA_FRACTION = 0.8  #: turning radius >= formation radius / KAPPA_FRACTION
 CHECK_DT = 0.02  #: time grid [s] for the clearance and limit checks
+#: longest arrival time a plan may have [s] (a run is at most 200 000 steps; 10 000 s at Ts = 0.05 s)
+MAX_ARRIVAL_TIME = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -89,10 +91,19 @@ def reference_clearances(traj: vs.CentreTrajectory, offsets, p: RobotParams, cen
 
 
 def _timing(geo: path.GeometricPath, offsets, p: RobotParams, cfg: PlannerConfig) -> path.TimeLaw:
-    """Cruise speed such that every reference wheel speed and torque is within its fraction."""
+    """Cruise speed such that every reference wheel speed and torque is within its fraction.
+
+    Raises path.PlanningError when the arrival time would exceed :data:`MAX_ARRIVAL_TIME`
+    (before sampling the references on a grid that long)."""
     speed = cfg.cruise_speed
     for _ in range(20):
         law = path.TimeLaw(geo.length, speed, cfg.ramp_time)
+        if not law.duration <= MAX_ARRIVAL_TIME:
+            raise path.PlanningError(
+                f"the virtual centre would need {law.duration:.3g} s (more than {MAX_ARRIVAL_TIME:g} s) for "
+                f"its {geo.length:.3g} m path at a cruise speed of {law.speed:.3g} m/s, the fastest that keeps "
+                f"every reference within {SPEED_FRACTION:g} of the wheel-speed and {TORQUE_FRACTION:g} of the "
+                "torque limits")
         traj = vs.CentreTrajectory(geo, law)
         t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
         ref = vs.robot_references(traj, offsets, p, t)
