@@ -54,7 +54,8 @@ def test_cartesian_product_ids_and_values():
         assert s.controller.kind == r.params["controller"]
         assert s.controller.formation_cost is r.params["formation_cost"]
         assert s.noise.seed == r.params["noise_seed"] and s.noise.position_std == 0.01
-        assert s.simulation.stop_time == 30.0 and s.obstacles == PAPER.obstacles
+        # the example runs the whole paper run: the base's automatic stop time, its obstacles
+        assert s.simulation == PAPER.simulation and s.obstacles == PAPER.obstacles
     again = load_sweep(EXAMPLE)  # stable ids and scenarios
     assert [r.run_id for r in again.runs] == ids and [r.scenario for r in again.runs] == [r.scenario for r in sweep.runs]
     assert again.fingerprint == sweep.fingerprint
