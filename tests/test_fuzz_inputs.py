@@ -476,11 +476,13 @@ def test_extreme_values_never_end_in_a_traceback(data):
     assert lines[0].startswith(f"formation: {FILE}: ")
 
 
-@pytest.mark.parametrize("path, value", [(("robot", "mass"), 1e300), (("planner", "influence"), 1e300),
-                                         (("robot", "wheel_radius"), 1e-300)])
-def test_values_the_planner_cannot_handle_are_bad_input(path, value):
+@pytest.mark.parametrize("path, value, reason", [
+    (("robot", "mass"), 1e300, "more than 10000 s"),  # the limits force a crawl: refused before timing it
+    (("planner", "influence"), 1e300, "planning failed with"),
+    (("robot", "wheel_radius"), 1e-300, "more than 10000 s")])
+def test_values_the_planner_cannot_handle_are_bad_input(path, value, reason):
     line = assert_bad_input(to_toml(mutated(path, value)), "planner")
-    assert "planning failed with" in line
+    assert reason in line
 
 
 # --------------------------------------------------------------------------- other commands and options
