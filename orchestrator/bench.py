@@ -26,8 +26,8 @@ Sections (JSON keys):
     ``bench`` extra).
 ``master``
     The paper's system with trivial controllers (the HoldTorque FMU, zero torque)
-    exported as one SSP and stepped by our master and by libcosim (the ``interop``
-    extra).  ``us_per_fmu_step`` is the master's own cost per FMU and step: the
+    exported as one SSP and stepped by our master and by libcosim (libcosimpy, in the
+    ``bench`` extra).  ``us_per_fmu_step`` is the master's own cost per FMU and step: the
     stepping wall time minus the time spent inside the FMUs' functions
     (``fmi2DoStep``, and ``fmi2SetReal`` / ``fmi2GetReal`` of the connected
     variables, reported as ``do_step_us_per_fmu_step`` and
@@ -100,7 +100,7 @@ def command(args) -> int:
         try:
             import libcosimpy  # noqa: F401
         except ImportError:
-            raise UsageError("formation bench: libcosimpy is not installed: pip install '.[interop]' "
+            raise UsageError("formation bench: libcosimpy is not installed: pip install '.[bench]' "
                              "(or --skip master)") from None
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
