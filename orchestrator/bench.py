@@ -362,6 +362,7 @@ def table_lines(r: dict) -> list[str]:
         rows.append(f"| {n} robots, nmpc: real-time factor, whole run / stepping | {sc['real_time_factor']:.1f} / "
                     f"{sc['loop_real_time_factor']:.1f} | {'>= ' + str(t['eight_robots_nmpc_real_time_factor']) if n == '8' else ''} |")
     m = r.get("machine", {})
-    rows.append(f"\nmachine: {m.get('cpu_count')} cores, load average {m.get('load_average_before')} before, "
-                f"{m.get('load_average_after')} after; bench {r.get('bench_wall_s', float('nan')):.0f} s")
+    load = lambda v: "?" if v is None else f"{v:.2f}"  # noqa: E731
+    rows.append(f"\nmachine: {m.get('cpu_count')} cores, load average {load(m.get('load_average_before'))} before, "
+                f"{load(m.get('load_average_after'))} after; bench {r.get('bench_wall_s', float('nan')):.0f} s")
     return rows
