@@ -338,8 +338,7 @@ def table_lines(r: dict) -> list[str]:
     t = r.get("targets", TARGETS)
     row("plan of the paper scenario [s]", r.get("planner", {}).get("plan_s"), ".2f")
     for kind, c in r.get("controllers", {}).items():
-        row(f"{kind}: solve time median / p95 [ms]", None, "")
-        rows[-1] = (f"| {kind}: solve time median / p95 [ms] | {c['median_ms']:.3f} / {c['p95_ms']:.3f} | "
+        rows.append(f"| {kind}: solve time median / p95 [ms] | {c['median_ms']:.3f} / {c['p95_ms']:.3f} | "
                     f"{'<= ' + str(t['nmpc_median_ms']) if kind == 'nmpc' else ''} |")
         row(f"{kind}: closed-loop cost", c["closed_loop_cost"], ".1f")
     for kind, e in r.get("end_to_end", {}).items():
