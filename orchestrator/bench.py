@@ -169,15 +169,11 @@ def _load() -> float | None:
 
 def _time_plan(s) -> float:
     """Wall time of one plan of ``s`` [s] (:func:`wmr.planner.plan`, bypassing the cache)."""
-    import numpy as np
-
     from wmr.planner import plan
 
-    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
-    radii = np.array([o.radius for o in s.obstacles], float)
-    offsets = np.array([r.offset for r in s.robots], float)
+    arguments = s.planner_arguments()
     start = time.perf_counter()
-    plan(s.planner, centers, radii, offsets, s.robot)
+    plan(*arguments)
     return time.perf_counter() - start
 
 
@@ -185,14 +181,12 @@ def _cosimulate(s, fmus: dict, stop_time: float | None) -> dict:
     """One co-simulation of ``s`` through the master (nothing written to disk)."""
     import numpy as np
 
-    from .cli import _plan, stop_time_for
     from .master import Master
     from .metrics import RunTable, compute_metrics
     from .recorder import MemoryRecorder
     from .system import build_system
 
-    plan = _plan(s)
-    stop = stop_time_for(s, plan) if stop_time is None else stop_time_for(s.with_overrides(stop_time=stop_time), plan)
+    stop = _stop(s, stop_time)
     system = build_system(s, fmus)
     master = Master(system.components, system.connections, s.simulation.step_size, stop,
                     stepping=s.simulation.stepping, order=system.order, record=system.record)
@@ -206,6 +200,15 @@ def _cosimulate(s, fmus: dict, stop_time: float | None) -> dict:
             "closed_loop_cost": closed_loop_cost(table, s), "solver_failures": metrics["solver_failures"],
             "goal_reached": metrics["goal_reached"], "simulated_s": simulated, "wall_s": res.wall_time_s,
             "real_time_factor": simulated / res.wall_time_s, "loop_real_time_factor": simulated / loop}
+
+
+def _stop(s, stop_time: float | None) -> float:
+    """``stop_time`` (None: the scenario's, automatic: arrival + settle time) on the step grid [s]."""
+    from .cli import _plan, stop_time_for
+
+    if stop_time is not None:
+        s = s.with_overrides(stop_time=stop_time)
+    return stop_time_for(s, _plan(s))
 
 
 def closed_loop_cost(table, s) -> float:
@@ -248,14 +251,12 @@ def master_overhead(s, fmus: dict, stop_time: float | None = None) -> dict:
     import numpy as np
 
     from . import master as master_module
-    from .cli import _plan, stop_time_for
     from .interop import run_libcosim
     from .master import Master
     from .recorder import MemoryRecorder
     from .ssp import write_ssp
 
-    plan = _plan(s)
-    stop = stop_time_for(s, plan) if stop_time is None else stop_time_for(s.with_overrides(stop_time=stop_time), plan)
+    stop = _stop(s, stop_time)
     system = hold_system(s, fmus)
     record = [(r.name, v) for r in s.robots for v in ("x", "y", "phi")]
     n_fmus = len(system.components)

@@ -633,10 +633,7 @@ def paper_case(robot_name: str = "robot1", disturbance: bool = True) -> Case:
     s = load_scenario("paper").with_overrides(controller_kind="nmpc", formation_cost=False)
     names = [r.name for r in s.robots]
     index = names.index(robot_name)
-    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
-    radii = np.array([o.radius for o in s.obstacles], float)
-    offsets = np.array([r.offset for r in s.robots], float)
-    plan = plan_cached(s.planner, centers, radii, offsets, s.robot)
+    plan = plan_cached(*s.planner_arguments())
     h = s.simulation.step_size
     stop = s.simulation.stop_time
     if stop is None:  # automatic, as the command line: arrival of the virtual centre + settle time

@@ -162,13 +162,10 @@ def _plan(s):
         raise ScenarioError(s.source, "planner.goal", f"a goal the virtual centre can reach within {MAX_STEPS} steps "
                             f"of {h:g} s at its cruise_speed {s.planner.cruise_speed:g} m/s (it is {distance:.4g} m "
                             "from the start)", s.planner.goal)
-    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
-    radii = np.array([o.radius for o in s.obstacles], float)
-    offsets = np.array([r.offset for r in s.robots], float)
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # overflow on extreme values: the result says it
-            return plan_cached(s.planner, centers, radii, offsets, s.robot)
+            return plan_cached(*s.planner_arguments())
     except PlanningError as exc:
         raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
     except Exception as exc:  # noqa: BLE001 -- extreme [robot] or [planner] values break the planner

@@ -1146,21 +1146,9 @@ def _stop_time(scenario: Scenario, stop_time: float | None) -> float:
     h = scenario.simulation.step_size
     t = stop_time if stop_time is not None else scenario.simulation.stop_time
     if t is None:
-        import numpy as np
+        from .cli import _plan  # the plan `formation run` makes, bad input reported alike
 
-        from wmr.path import PlanningError
-        from wmr.planner import plan_cached
-
-        from .scenario import ScenarioError
-
-        centers = np.array([o.center for o in scenario.obstacles], float).reshape(-1, 2)
-        radii = np.array([o.radius for o in scenario.obstacles], float)
-        offsets = np.array([r.offset for r in scenario.robots], float)
-        try:
-            plan = plan_cached(scenario.planner, centers, radii, offsets, scenario.robot)
-        except PlanningError as exc:
-            raise ScenarioError(scenario.source, "planner", f"a reachable goal ({exc})") from None
-        t = plan.arrival_time + scenario.simulation.settle_time
+        t = _plan(scenario).arrival_time + scenario.simulation.settle_time
     return math.ceil(t / h - 1e-9) * h
 
 

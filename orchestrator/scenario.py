@@ -321,6 +321,16 @@ class Scenario:
         _check_robot_clearance(self)
         _check_planner_points(self)
 
+    def planner_arguments(self) -> tuple:
+        """``(cfg, centers (K, 2), radii (K,), offsets (N, 2), robot)``: the arguments of
+        :func:`wmr.planner.plan` and ``plan_cached`` for this scenario."""
+        import numpy as np
+
+        centers = np.array([o.center for o in self.obstacles], float).reshape(-1, 2)
+        radii = np.array([o.radius for o in self.obstacles], float)
+        offsets = np.array([r.offset for r in self.robots], float)
+        return self.planner, centers, radii, offsets, self.robot
+
     def with_overrides(self, *, controller_kind: str | None = None, formation_cost: bool | None = None,
                        stop_time: float | None = None, step_size: float | None = None) -> Scenario:
         """Return a copy with some settings replaced (``None`` keeps the scenario's value).

@@ -160,13 +160,8 @@ def _stop_time(s) -> float:
 
     if s.simulation.stop_time is not None:
         return stop_time_for(s, None)
-    import numpy as np
-
-    centers = np.array([o.center for o in s.obstacles], float).reshape(-1, 2)
-    radii = np.array([o.radius for o in s.obstacles], float)
-    offsets = np.array([r.offset for r in s.robots], float)
     try:
-        plan = plan_cached(s.planner, centers, radii, offsets, s.robot)
+        plan = plan_cached(*s.planner_arguments())
     except PlanningError as exc:
         raise RuntimeError(f"planner: no reachable goal ({exc})") from None
     return stop_time_for(s, plan)
