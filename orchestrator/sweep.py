@@ -898,16 +898,6 @@ def _set_disturbance(data: dict, name: str, value) -> None:
 
 
 # =========================================================================== command line
-def _workers(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
 _ADDRESS = re.compile(r"^(?:(?:tcp|tls|ws|wss|ucx)://)?(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}$|^inproc://\S+$")
 
 
@@ -919,9 +909,11 @@ def _address(text: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``formation sweep``."""
+    from .report import parse_workers  # the same --workers as `formation report`
+
     parser.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML, docs/sweep.md)")
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=_workers, metavar="N", help="worker processes of the local Dask cluster "
+    where.add_argument("--workers", type=parse_workers, metavar="N", help="worker processes of the local Dask cluster "
                                                         "(default: one per core)")
     where.add_argument("--scheduler", type=_address, metavar="tcp://HOST:PORT",
                        help="run on an existing Dask scheduler instead of a local cluster")
