@@ -237,6 +237,7 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     if guess is not None and np.isfinite(guess).all():
         p = guess
         n = len(a)
+        eye = np.eye(n * n)
         for i in range(DARE_NEWTON_STEPS):
             bp = b.T @ p
             k = np.linalg.solve(r + bp @ b, bp @ a)
@@ -246,7 +247,7 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
                 break
             # Lyapunov equation P = Acl' P Acl + Q + K'RK, row-major vec: (I - Acl' (x) Acl') vec P
             kron = (acl.T[:, None, :, None] * acl.T[None, :, None, :]).reshape(n * n, n * n)
-            p_new = np.linalg.solve(np.eye(n * n) - kron, (q + k.T @ r @ k).ravel()).reshape(n, n)
+            p_new = np.linalg.solve(eye - kron, (q + k.T @ r @ k).ravel()).reshape(n, n)
             p_new = 0.5 * (p_new + p_new.T)
             done = np.max(np.abs(p_new - p)) <= DARE_TOL * np.max(np.abs(p_new))
             p = p_new
