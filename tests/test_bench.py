@@ -103,13 +103,12 @@ def test_scaling_scenarios_put_every_robot_on_its_slot():
                                                             y0 + np.sin(phi0) * ox + np.cos(phi0) * oy], atol=1e-6)
 
 
-def test_bench_command_writes_every_key(built_fmus, tmp_path, capsys):
+def test_bench_command_writes_every_key(fmu_dir, tmp_path, capsys):
     """A short bench (1 s simulated, 20 IPOPT samples): every key the issue asks for, and
     the numbers consistent with each other."""
     pytest.importorskip("casadi")
     pytest.importorskip("libcosimpy")
     out = tmp_path / "bench.json"
-    fmu_dir = next(iter(built_fmus.values())).parent
     assert cli.main(["bench", "--quiet", "--fmu-dir", str(fmu_dir), "--stop-time", "1",
                      "--ipopt-steps", "20", "--out", str(out)]) == 0
     r = json.loads(out.read_text())

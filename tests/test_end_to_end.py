@@ -27,11 +27,6 @@ def run_cli(args, fmu_dir):
 
 
 @pytest.fixture(scope="module")
-def fmu_dir(built_fmus):
-    return next(iter(built_fmus.values())).parent
-
-
-@pytest.fixture(scope="module")
 def paper_run(fmu_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("paper_fl")
     assert run_cli(["--out", str(out)], fmu_dir) == 0

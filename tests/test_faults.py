@@ -112,8 +112,7 @@ def _complete_rows(path: Path) -> int:
 
 
 @pytest.mark.integration
-def test_a_run_killed_with_sigkill_leaves_readable_results(built_fmus, tmp_path):
-    fmu_dir = next(iter(built_fmus.values())).parent
+def test_a_run_killed_with_sigkill_leaves_readable_results(fmu_dir, tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", "--quiet", "--out", str(out),
                              "--fmu-dir", str(fmu_dir), "--stop-time", "60"], cwd=tmp_path,

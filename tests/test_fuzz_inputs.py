@@ -156,7 +156,12 @@ def assert_bad_input(text: str | bytes, key: str, extra: tuple[str, ...] = ()) -
 
 def mutated(path: tuple, value=None, delete: bool = False) -> dict:
     """A copy of the paper document with ``path`` (table, [index,] key) set or deleted."""
-    doc = copy.deepcopy(PAPER)
+    return changed(PAPER, path, value, delete)
+
+
+def changed(doc: dict, path: tuple, value=None, delete: bool = False) -> dict:
+    """A copy of ``doc`` with ``path`` (table, [index,] key) set or deleted."""
+    doc = copy.deepcopy(doc)
     node = doc
     for part in path[:-1]:
         node = node.setdefault(part, {}) if isinstance(part, str) else node[part]

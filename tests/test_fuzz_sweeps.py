@@ -24,7 +24,7 @@ from orchestrator import cli
 from orchestrator import sweep as sweep_module
 from orchestrator.scenario import MAX_SEED, MAX_STEP_SIZE
 from orchestrator.sweep import MAX_RUNS
-from test_fuzz_inputs import PAPER, _files, _inside, _text, to_toml
+from test_fuzz_inputs import PAPER, _files, _inside, _text, changed, to_toml
 
 FILE = "fuzzed-sweep.toml"
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=20,
@@ -75,18 +75,6 @@ def assert_bad_sweep(doc_or_text, key: str) -> str:
     assert lines[0].startswith(f"formation: {FILE}: "), lines[0]
     assert f": {key}: expected " in lines[0], (key, lines[0])
     return lines[0]
-
-
-def changed(doc: dict, path: tuple, value=None, delete: bool = False) -> dict:
-    doc = copy.deepcopy(doc)
-    node = doc
-    for part in path[:-1]:
-        node = node.setdefault(part, {}) if isinstance(part, str) else node[part]
-    if delete:
-        del node[path[-1]]
-    else:
-        node[path[-1]] = value
-    return doc
 
 
 def quoted(name: str) -> str:

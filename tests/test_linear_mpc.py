@@ -432,11 +432,6 @@ def test_fmu_parameters_and_one_step(kind):
 
 
 # --------------------------------------------------------------------------- paper scenario
-@pytest.fixture(scope="module")
-def fmu_dir(built_fmus):
-    return next(iter(built_fmus.values())).parent
-
-
 def _run_paper(fmu_dir, out, kind, formation):
     from orchestrator import cli
     args = ["run", "--quiet", "--fmu-dir", str(fmu_dir), "--controller", kind, "--out", str(out)]

@@ -26,11 +26,6 @@ FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constrain
 
 
 @pytest.fixture(scope="module")
-def fmu_dir(built_fmus):
-    return next(iter(built_fmus.values())).parent
-
-
-@pytest.fixture(scope="module")
 def study(fmu_dir, tmp_path_factory):
     """Run the shortened study once through the CLI: (out dir, exit status, stdout)."""
     out = tmp_path_factory.mktemp("report")

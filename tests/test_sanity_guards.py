@@ -166,9 +166,8 @@ def _check_results(out: Path, line: str) -> RunTable:
 
 
 @pytest.mark.integration
-def test_a_robot_leaving_the_bounding_box_stops_the_run(built_fmus, tmp_path, capsys):
+def test_a_robot_leaving_the_bounding_box_stops_the_run(fmu_dir, tmp_path, capsys):
     """A huge disturbance torque on robot 1 drives it out of the (default, 50 m) box."""
-    fmu_dir = next(iter(built_fmus.values())).parent
     extra = '[[disturbances]]\nrobot = "robot1"\nstart = 1.0\nstop = 60.0\ntorque = [20.0, 20.0]\n'
     f = _scenario(tmp_path, "stop_time = 20.0", extra)
     out = tmp_path / "out"

@@ -36,11 +36,6 @@ def q(tag: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def fmu_dir(built_fmus):
-    return next(iter(built_fmus.values())).parent
-
-
-@pytest.fixture(scope="module")
 def paper_ssp(fmu_dir, tmp_path_factory):
     """The paper scenario (fl) as written by ``formation system --stop-time 1``."""
     path = tmp_path_factory.mktemp("ssp") / "paper.ssp"

@@ -512,10 +512,9 @@ noise_seed = [1, 2]
     assert len(rows) == 6  # the crash rows stay in results.csv; the summary covers the current runs
 
 
-def test_formation_sweep_command_on_a_local_cluster(tmp_path, capsys, built_fmus):
+def test_formation_sweep_command_on_a_local_cluster(tmp_path, capsys, fmu_dir):
     path = write(tmp_path, QUICK.replace("stop_time = 2.0", "stop_time = 0.5") + "[axes]\nformation_cost = [true]\n")
     out = tmp_path / "out"
-    fmu_dir = next(iter(built_fmus.values())).parent
     code = cli.main(["sweep", str(path), "--workers", "1", "--out", str(out), "--fmu-dir", str(fmu_dir), "--quiet"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
