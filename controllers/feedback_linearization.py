@@ -34,6 +34,7 @@ from wmr.params import RobotParams
 
 from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .settings import gain, setting
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
 PREDICTION_SUBSTEPS = 4
@@ -44,12 +45,18 @@ WHEEL_SPEED_GUARD = 0.99
 
 @dataclass(frozen=True)
 class FLGains:
-    """Gains of the feedback-linearisation law (see module docstring)."""
+    """Gains of the feedback-linearisation law (see module docstring): the ``fl`` kind's settings."""
 
-    kp: float = 4.0  #: [1/s^2]
-    kd: float = 4.0  #: [1/s]
-    kf: float = 2.0  #: [1/s^2]
-    kfd: float = 2.0  #: [1/s]
+    kp: float = setting(4.0, "1/s2", "Proportional gain on the position error of C")
+    kd: float = setting(4.0, "1/s", "Derivative gain on the velocity error of C")
+    kf: float = setting(2.0, "1/s2", "Formation coupling gain on neighbour position errors")
+    kfd: float = setting(2.0, "1/s", "Formation coupling gain on neighbour velocity errors")
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd"):
+            gain(self, name)
+        for name in ("kf", "kfd"):
+            gain(self, name, allow_zero=True)
 
 
 def output_terms(x: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -244,3 +251,9 @@ class FeedbackLinearization:
         return ControllerOutputs(tau=tau, plan_t0=inp.t + k0 * self.ts, plan=plan,
                                  status=Status.SATURATED if saturated else Status.OK,
                                  iterations=0, saturated=saturated)
+
+
+def feedback_linearization(params: RobotParams, step_size: float, settings: FLGains, *, horizon: int,
+                           formation_cost: bool, delay_steps: int) -> FeedbackLinearization:
+    """The ``fl`` kind's factory (:mod:`controllers.registry`)."""
+    return FeedbackLinearization(params, step_size, settings, formation_cost, delay_steps, horizon)

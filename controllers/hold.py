@@ -8,6 +8,8 @@ preview, as its plan.  Its hidden state is empty.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from wmr.formation import tracking_error
@@ -15,6 +17,15 @@ from wmr.params import RobotParams
 
 from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .settings import setting
+
+
+@dataclass(frozen=True)
+class HoldSettings:
+    """The torques the hold controller applies."""
+
+    hold_tauR: float = setting(0.0, "N.m", "Right wheel torque to apply")
+    hold_tauL: float = setting(0.0, "N.m", "Left wheel torque to apply")
 
 
 class HoldTorque:
@@ -48,3 +59,9 @@ class HoldTorque:
         return ControllerOutputs(tau=self.tau.copy(), plan_t0=inp.t, plan=plan,
                                  status=Status.SATURATED if self.saturated else Status.OK,
                                  saturated=self.saturated)
+
+
+def hold_torque(params: RobotParams, step_size: float, settings: HoldSettings, *, horizon: int,
+                formation_cost: bool, delay_steps: int) -> HoldTorque:
+    """Factory of the HoldTorque FMU (the formation term does not apply)."""
+    return HoldTorque(params, step_size, (settings.hold_tauR, settings.hold_tauL), delay_steps, horizon)

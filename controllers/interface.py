@@ -73,33 +73,71 @@ def check_common_arguments(step_size: float, horizon: int, delay_steps: int) -> 
         raise ValueError(f"step_size must be > 0, got {step_size!r}")
 
 
-def ref_port(signal: str, k: int) -> str:
-    return f"ref_{signal}[{k + 1}]"
+#: the torque outputs, [N.m]
+TORQUES = ("tauR", "tauL")
+#: output: time of the published plan's first sample [s]
+PLAN_T0 = "plan_t0"
+#: diagnostic outputs: solve_time [s], status (Status), iterations, saturated (Boolean)
+DIAGNOSTICS = ("solve_time", "status", "iterations", "saturated")
+
+
+def element(array: str, k: int) -> str:
+    """FMI scalar of sample ``k`` (0-based) of the array port ``array``: ``array[k+1]``."""
+    return f"{array}[{k + 1}]"
+
+
+def ref_array(signal: str) -> str:
+    """Input array: own reference preview of ``signal``."""
+    return f"ref_{signal}"
+
+
+def plan_array(signal: str) -> str:
+    """Output array: own predicted tracking error in ``signal``."""
+    return f"plan_e{signal}"
+
+
+def nb_prefix(j: int) -> str:
+    """Prefix of the ports of neighbour slot ``j`` (0-based): ``nb<j+1>_``."""
+    return f"nb{j + 1}_"
 
 
 def nb_state_port(j: int, signal: str) -> str:
-    return f"nb{j + 1}_{signal}"
+    return f"{nb_prefix(j)}{signal}"
 
 
 def nb_ref_port(j: int, signal: str) -> str:
-    return f"nb{j + 1}_ref_{signal}"
+    return f"{nb_prefix(j)}{ref_array(signal)}"
 
 
-def nb_plan_port(j: int, signal: str, k: int) -> str:
-    return f"nb{j + 1}_plan_e{signal}[{k + 1}]"
+def nb_plan_array(j: int, signal: str) -> str:
+    """Input array: neighbour ``j``'s published plan of ``signal``."""
+    return f"{nb_prefix(j)}{plan_array(signal)}"
 
 
 def nb_plan_t0_port(j: int) -> str:
-    return f"nb{j + 1}_plan_t0"
+    return f"{nb_prefix(j)}{PLAN_T0}"
+
+
+def ref_port(signal: str, k: int) -> str:
+    return element(ref_array(signal), k)
+
+
+def nb_plan_port(j: int, signal: str, k: int) -> str:
+    return element(nb_plan_array(j, signal), k)
 
 
 def plan_port(signal: str, k: int) -> str:
-    return f"plan_e{signal}[{k + 1}]"
+    return element(plan_array(signal), k)
+
+
+def planner_ref_array(robot: int, signal: str) -> str:
+    """Planner output array carrying robot ``robot``'s (0-based) reference preview of ``signal``."""
+    return f"r{robot + 1}_ref_{signal}"
 
 
 def planner_ref_port(robot: int, signal: str, k: int) -> str:
     """Planner output carrying robot ``robot`` (0-based) reference sample ``k``."""
-    return f"r{robot + 1}_ref_{signal}[{k + 1}]"
+    return element(planner_ref_array(robot, signal), k)
 
 
 @dataclass

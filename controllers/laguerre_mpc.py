@@ -28,11 +28,31 @@ warm start shifts the solution exactly: ``Du(k+1) = L(k)^T A_l^T eta``.  The res
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from wmr.config import ConfigError
 from wmr.params import RobotParams
 
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, laguerre_network, laguerre_parameterisation
+from .settings import MPCSettings, check_integer, finite, setting
+
+
+@dataclass(frozen=True)
+class LaguerreSettings(MPCSettings):
+    """The ``laguerre`` kind's settings: the MPC weights and the Laguerre network."""
+
+    laguerre_pole: float = setting(0.5, "1", "Pole a of the discrete Laguerre functions, 0 <= a < 1 "
+                                             "(a = 0: standard MPC)")
+    laguerre_terms: int = setting(3, None, "Number N of Laguerre functions per input (>= 1)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_integer("laguerre_terms", self.laguerre_terms, 1, 20)
+        if not (finite(self.laguerre_pole) and 0.0 <= self.laguerre_pole < 1.0):
+            raise ConfigError("laguerre_pole", "a number in [0, 1)", self.laguerre_pole)
+        object.__setattr__(self, "laguerre_pole", float(self.laguerre_pole))
 
 
 class LaguerreMPC(IncrementalMPC):
@@ -62,3 +82,11 @@ class LaguerreMPC(IncrementalMPC):
         """``eta -> A_l^T eta`` per input: the increments one sample on."""
         eta = theta.reshape(NU, self.terms)
         return (eta @ self.a_l).reshape(-1)
+
+
+def laguerre_mpc(params: RobotParams, step_size: float, settings: LaguerreSettings, *, horizon: int,
+                 formation_cost: bool, delay_steps: int) -> LaguerreMPC:
+    """The ``laguerre`` kind's factory (:mod:`controllers.registry`)."""
+    return LaguerreMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
+                       pole=settings.laguerre_pole, terms=settings.laguerre_terms, formation_cost=formation_cost,
+                       delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)

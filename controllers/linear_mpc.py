@@ -19,11 +19,28 @@ failure: the previous plan's next input, saturated (``status = 2``).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from wmr.config import ConfigError
 from wmr.params import RobotParams
 
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, mpc_parameterisation
+from .settings import MPCSettings, setting
+
+
+@dataclass(frozen=True)
+class LinearMPCSettings(MPCSettings):
+    """The ``mpc`` kind's settings: the MPC weights and the control horizon."""
+
+    control_horizon: int = setting(5, None, "Control horizon Nc (1..horizon): free torque increments, later ones zero")
+
+    def check_horizon(self, horizon: int) -> None:
+        """Nc must lie in 1..Np."""
+        value = self.control_horizon
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= horizon:
+            raise ConfigError("control_horizon", f"an integer from 1 to {horizon}", value)
 
 
 class LinearMPC(IncrementalMPC):
@@ -52,3 +69,11 @@ class LinearMPC(IncrementalMPC):
         out = np.zeros_like(theta)
         out[:-NU] = theta[NU:]
         return out
+
+
+def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSettings, *, horizon: int,
+               formation_cost: bool, delay_steps: int) -> LinearMPC:
+    """The ``mpc`` kind's factory (:mod:`controllers.registry`)."""
+    return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
+                     control_horizon=settings.control_horizon, formation_cost=formation_cost,
+                     delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)

@@ -138,20 +138,21 @@ Deviations from the paper (documented choices)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import daqp
 import numpy as np
 import scipy.linalg
 
 from wmr import robot
-from wmr.config import ControllerConfig
+from wmr.config import ConfigError
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .settings import MPCSettings, check_bool, check_integer, setting
 
 #: run-to-convergence: stop when max |dz| is below this, or after CONVERGE_MAX_ITER iterations
 CONVERGE_TOL = 1e-8
@@ -182,35 +183,30 @@ DARE_TOL = 1e-12
 #: DAQP exit flags (https://darnstrom.github.io/daqp/parameters); only 1 is accepted
 _DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                 -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
-_CFG = ControllerConfig()
 
 
 @dataclass(frozen=True)
-class NMPCTuning:
-    """Weights and options of the NMPC (defaults: :class:`wmr.config.ControllerConfig`)."""
+class NMPCTuning(MPCSettings):
+    """Weights and options of the NMPC: the ``nmpc`` kind's settings."""
 
-    q: tuple = _CFG.q  #: tracking weight Q = diag(q) on [x, y, phi, wR, wL]
-    p: tuple = _CFG.p  #: formation weight P = diag(p) (the paper's L)
-    r: tuple = _CFG.r  #: weight R = diag(r) on torque increments
-    sqp_iterations: int = _CFG.sqp_iterations  #: SQP iterations per sample (1 = RTI)
-    sqp_converge: bool = _CFG.sqp_converge  #: iterate to convergence instead
-    terminal_cost: bool = _CFG.terminal_cost  #: DARE terminal cost
-    wheel_speed_constraint: bool = _CFG.wheel_speed_constraint  #: |wR|, |wL| <= limit on predictions
+    sqp_iterations: int = setting(1, None, f"SQP iterations per sample (1 = real-time iteration; "
+                                           f"1..{CONVERGE_MAX_ITER})")
+    sqp_converge: bool = setting(False, None, f"Iterate the SQP to convergence (step < 1e-8, at most "
+                                              f"{CONVERGE_MAX_ITER} iterations) instead of sqp_iterations")
+    terminal_cost: bool = setting(True, None, "Quasi-infinite-horizon terminal cost from the discrete Riccati "
+                                              "equation")
 
     def __post_init__(self) -> None:
-        for name, n in (("q", 5), ("p", 5), ("r", 2)):
-            v = tuple(float(a) for a in getattr(self, name))
-            if len(v) != n or not all(math.isfinite(a) and a >= 0 for a in v):
-                raise ValueError(f"{name} must be {n} finite numbers >= 0, got {v!r}")
-            object.__setattr__(self, name, v)
-        if not all(a > 0 for a in self.r):
-            raise ValueError(f"r must be > 0 (strictly convex QP in the torques), got {self.r!r}")
-        if not 1 <= int(self.sqp_iterations) <= CONVERGE_MAX_ITER:
-            raise ValueError(f"sqp_iterations must be 1..{CONVERGE_MAX_ITER}, got {self.sqp_iterations!r}")
+        super().__post_init__()
+        check_integer("sqp_iterations", self.sqp_iterations, 1, CONVERGE_MAX_ITER)
+        for name in ("sqp_converge", "terminal_cost"):
+            check_bool(name, getattr(self, name))
 
-    @classmethod
-    def from_config(cls, cfg: ControllerConfig) -> "NMPCTuning":
-        return cls(**{f.name: getattr(cfg, f.name) for f in fields(cls)})
+    def check_selected(self) -> None:
+        """The QP must be strictly convex in the torques: every r > 0."""
+        if not all(a > 0 for a in self.r):
+            raise ConfigError("r", "a list of 2 numbers > 0 for the nmpc controller (its QP must be strictly "
+                                   "convex in the torques)", self.r)
 
 
 def _wrap_in_place(a: np.ndarray) -> None:
@@ -358,6 +354,7 @@ class NonlinearMPC:
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
                  substeps: int = SQP_SUBSTEPS):
         check_common_arguments(step_size, horizon, delay_steps)
+        tuning.check_selected()
         self.p = params
         self.ts = float(step_size)
         self.tuning = tuning
@@ -746,3 +743,9 @@ class NonlinearMPC:
         return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
                                  status=Status.FALLBACK, iterations=iterations, saturated=saturated,
                                  extra={"reason": reason, "qp_iterations": qp_iterations})
+
+
+def nonlinear_mpc(params: RobotParams, step_size: float, settings: NMPCTuning, *, horizon: int,
+                  formation_cost: bool, delay_steps: int) -> NonlinearMPC:
+    """The ``nmpc`` kind's factory (:mod:`controllers.registry`)."""
+    return NonlinearMPC(params, step_size, settings, formation_cost, delay_steps, horizon)

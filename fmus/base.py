@@ -68,8 +68,10 @@ exitInitializationMode whose             fmi2OK, logged with the traceback; the 
 fmi2DoStep before initialisation ends,   fmi2Discard, logged
 after fmi2Terminate, with a bad step
 size (not finite and > 0, or above
-``max_step_size``), whose step raises
-or gives non-finite outputs
+``max_step_size``, or one the FMU
+refuses: a controller's step that is
+not its sampling time), whose step
+raises or gives non-finite outputs
 enterInitializationMode /                fmi2OK, logged; the next fmi2DoStep returns fmi2Discard
 exitInitializationMode out of order
 fmi2SetFMUstate with a malformed or      fmi2OK, logged, nothing restored; the next fmi2DoStep
@@ -95,6 +97,7 @@ import json
 import math
 import traceback
 from abc import abstractmethod
+from dataclasses import fields
 from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
@@ -209,17 +212,8 @@ class StateError(ValueError):
     """An FMU state that cannot be restored into this instance."""
 
 
-#: robot parameters shared by the FMUs: (name, unit, description); defaults from RobotParams
-ROBOT_PARAMETERS = (
-    ("mass", "kg", "Robot mass m"),
-    ("inertia", "kg.m2", "Robot yaw moment of inertia I about the centre of mass"),
-    ("half_track", "m", "Half track b: distance from the longitudinal axis to each wheel"),
-    ("wheel_radius", "m", "Radius r of each driven wheel"),
-    ("com_offset", "m", "Distance d from the wheel-axle midpoint to the centre of mass"),
-    ("max_torque", "N.m", "Wheel torque limit |tau| <= max_torque"),
-    ("max_wheel_speed", "rad/s", "Wheel speed limit |w| <= max_wheel_speed"),
-    ("body_radius", "m", "Radius of the disc around the centre of mass that the robot occupies"),
-)
+#: robot parameters shared by the FMUs: (name, unit, description), from the fields of RobotParams
+ROBOT_PARAMETERS = tuple((f.name, f.metadata["unit"], f.metadata["description"]) for f in fields(RobotParams))
 
 
 class FormationSlave(Fmi2Slave):
@@ -583,6 +577,11 @@ class FormationSlave(Fmi2Slave):
     def step(self, t: float, h: float) -> None:
         """Advance from ``t`` [s] to ``t + h`` [s] and write the outputs."""
 
+    def refuse_step(self, t: float, h: float) -> str | None:
+        """Why this FMU does not take a step of ``h`` [s] at ``t`` [s] (fmi2Discard, logged), or
+        None.  Called by ``fmi2DoStep`` after the general checks; the default takes every step."""
+        return None
+
     def get_hidden_state(self) -> dict:
         """Everything besides the variables that decides the next outputs, as a new
         JSON-serialisable dict (lists, floats, ints, bools, str, None).  Called only once
@@ -670,6 +669,9 @@ class FormationSlave(Fmi2Slave):
         if step_size > self.max_step_size:
             return self._discard(f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
                                  f"takes ({self.max_step_size:g} s)")
+        refused = self.refuse_step(current_time, step_size)
+        if refused is not None:
+            return self._discard(refused)
         try:
             self.step(current_time, step_size)
         except Exception:

@@ -10,6 +10,10 @@ The FMU bundles copies of the packages :data:`PACKAGES` (only their ``*.py``
 files) and ``resources/source_hash.txt``, the :func:`source_hash` of exactly
 those copies, also written as the modelDescription ``version``.  An FMU whose
 stored hash differs from the current sources' is stale.
+
+A controller kind registered with an FMU script outside ``fmus/``
+(:attr:`controllers.registry.ControllerKind.fmu_script`) is built too, with its
+``bundle`` files copied beside the packages (and covered by its hash).
 """
 from __future__ import annotations
 
@@ -21,11 +25,12 @@ import sys
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 from pythonfmu.builder import FmuBuilder
 
 import fmus
+from controllers import registry
 from fmus.base import SOURCE_HASH_FILE
 
 #: root of the repository (holds the packages below)
@@ -98,6 +103,34 @@ def discover_scripts(directory: Path = FMUS_DIR) -> dict[str, Path]:
 FMU_SCRIPTS: dict[str, Path] = discover_scripts()
 
 
+def fmu_scripts() -> dict[str, Path]:
+    """FMU name -> script: :data:`FMU_SCRIPTS` and the FMU scripts of controller kinds registered
+    from outside ``fmus/``."""
+    scripts = dict(FMU_SCRIPTS)
+    for kind in registry.kinds():
+        if kind.fmu_script is not None:
+            scripts[kind.model] = Path(kind.fmu_script)
+    return scripts
+
+
+def _bundle(name: str) -> tuple[Path, ...]:
+    """Extra files of FMU ``name`` (a registered kind's ``bundle``)."""
+    kind = registry.by_model(name)
+    return tuple(Path(p) for p in kind.bundle) if kind is not None and kind.fmu_script is not None else ()
+
+
+def _extra_hash(digest: str, extra: Sequence[Path]) -> str:
+    """The source hash of an FMU with extra bundled files: ``digest`` and every file's name and content."""
+    if not extra:
+        return digest
+    h = hashlib.sha256(digest.encode())
+    for path in extra:
+        data = Path(path).read_bytes()
+        h.update(f"{Path(path).name}\0{len(data)}\0".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
 def fmu_source_hash(fmu_path: Path) -> str | None:
     """The source hash stored in an FMU, or None (no file, not a zip, no hash)."""
     try:
@@ -114,14 +147,14 @@ def is_stale(fmu_path: Path) -> bool:
 
 def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = False,
                progress: Callable[[str], None] | None = None) -> dict[str, Path]:
-    """Build the FMUs ``names`` (default: all of :data:`FMU_SCRIPTS`) into ``out_dir``.
+    """Build the FMUs ``names`` (default: all of :func:`fmu_scripts`) into ``out_dir``.
 
     Parameters
     ----------
     out_dir : Path
         Destination directory (created if needed); FMU ``N`` goes to ``out_dir/N.fmu``.
     names : iterable of str, optional
-        FMU names, keys of :data:`FMU_SCRIPTS`.
+        FMU names, keys of :func:`fmu_scripts`.
     force : bool
         Rebuild even the FMUs that are up to date.
     progress : callable, optional
@@ -132,10 +165,11 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
     dict[str, Path]
         FMU name -> path of the (rebuilt or up-to-date) FMU.
     """
-    names = list(FMU_SCRIPTS) if names is None else list(names)
-    unknown = sorted(set(names) - FMU_SCRIPTS.keys())
+    scripts = fmu_scripts()
+    names = list(scripts) if names is None else list(names)
+    unknown = sorted(set(names) - scripts.keys())
     if unknown:
-        raise ValueError(f"unknown FMU(s) {unknown}; known: {sorted(FMU_SCRIPTS)}")
+        raise ValueError(f"unknown FMU(s) {unknown}; known: {sorted(scripts)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = progress or (lambda msg: None)
@@ -145,9 +179,13 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
         digest = _stage_sources(stage)
         for name in names:
             target = out_dir / f"{name}.fmu"
-            if force or fmu_source_hash(target) != digest:
+            extra = _bundle(name)
+            wanted = _extra_hash(digest, extra)
+            if force or fmu_source_hash(target) != wanted:
                 report(f"building {target.name}")
-                _build_one(stage / PACKAGES[-1] / FMU_SCRIPTS[name].name, stage, target)
+                script = scripts[name]
+                staged = stage / PACKAGES[-1] / script.name if script.parent == FMUS_DIR else script
+                _build_one(staged, stage, target, extra, wanted)
             else:
                 report(f"{target.name} is up to date")
             built[name] = target
@@ -170,8 +208,10 @@ def _stage_sources(stage: Path) -> str:
     return digest
 
 
-def _build_one(script: Path, stage: Path, target: Path) -> None:
-    """Build ``script`` from the staged sources into ``target``, replaced atomically.
+def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = (),
+               digest: str | None = None) -> None:
+    """Build ``script`` from the staged sources (and ``extra`` files) into ``target``, replaced
+    atomically; ``digest`` is the hash written into it (default: the staged sources').
 
     pythonfmu's builder imports the script as a top-level module with its
     directory on ``sys.path`` and leaves both behind; they are undone here so
@@ -180,7 +220,13 @@ def _build_one(script: Path, stage: Path, target: Path) -> None:
     partial = target.with_name(f".{target.stem}.partial.fmu")
     saved_path = list(sys.path)
     had_module = script.stem in sys.modules
-    project_files = [stage / p for p in PACKAGES] + [stage / SOURCE_HASH_FILE]
+    hash_file = stage / SOURCE_HASH_FILE
+    if extra:  # a hash of its own, in a folder of its own
+        own = stage / f".{target.stem}"
+        own.mkdir(exist_ok=True)
+        hash_file = own / SOURCE_HASH_FILE
+        hash_file.write_text(digest + "\n", encoding="ascii")
+    project_files = [stage / p for p in PACKAGES] + [hash_file] + [Path(p) for p in extra]
     try:
         FmuBuilder.build_FMU(script, dest=partial, project_files=project_files, **MODEL_OPTIONS)
         os.replace(partial, target)

@@ -1,26 +1,41 @@
 """The one controller interface as an FMU base class (see controllers/interface.py).
 
 Every controller FMU derives from :class:`ControllerSlave`, which registers the
-shared ports and parameters; a concrete FMU only adds its own tuning
-parameters and returns its algorithm from :meth:`ControllerSlave.make_controller`.
-The algorithm is any object with ``compute(ControllerInputs) -> ControllerOutputs``
-and, for FMU get/set state, ``get_state() -> dict`` / ``set_state(dict)`` covering
-all its hidden state (the adapter itself holds none beyond its variables).
+shared ports and parameters (names from the helpers of :mod:`controllers.interface`)
+and the kind's tuning parameters from the fields of its settings dataclass (unit and
+description in their metadata, :mod:`controllers.settings`).  A concrete FMU names its
+registered kind (``kind = "fl"``, :mod:`controllers.registry`), whose factory builds the
+algorithm: any object with ``compute(ControllerInputs) -> ControllerOutputs`` and, for FMU
+get/set state, ``get_state() -> dict`` / ``set_state(dict)`` covering all its hidden state
+(the adapter itself holds none beyond its variables).  An FMU of no registered kind gives
+``settings`` and ``factory`` itself.
+
+A controller samples once per communication step: ``fmi2DoStep`` with a step size other
+than its ``step_size`` parameter (up to :data:`STEP_RTOL`) is refused (fmi2Discard, logged).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
-from abc import abstractmethod
+import typing
 
 import numpy as np
 
-from controllers.interface import (MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PREVIEW, REF_SIGNALS,
-                                   REF_UNITS, STATE_SIGNALS, STATE_UNITS, ControllerInputs)
+from controllers import registry
+from controllers.interface import (DIAGNOSTICS, MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PLAN_T0, PREVIEW,
+                                   REF_SIGNALS, REF_UNITS, STATE_SIGNALS, STATE_UNITS, TORQUES, ControllerInputs,
+                                   nb_plan_array, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_array,
+                                   ref_array)
+from controllers.settings import DESCRIPTION, UNIT
 from fmus.base import FormationSlave
 from wmr.params import RobotParams
 
+#: a step size within this relative distance of ``step_size`` is the sampling time (rounding)
+STEP_RTOL = 1e-9
+
 _STATE_DESC = ("x position of the centre of mass", "y position of the centre of mass", "heading",
                "right wheel speed", "left wheel speed")
+_SIDES = ("right", "left")
 
 
 def _block(slave, names, n, causality, units, desc):
@@ -33,7 +48,13 @@ def _block(slave, names, n, causality, units, desc):
 
 
 class ControllerSlave(FormationSlave):
-    """Shared ports and parameters of every controller FMU."""
+    """Shared ports and parameters of every controller FMU, and its kind's tuning parameters."""
+
+    #: the registered controller kind this FMU runs (controllers.registry)
+    kind: str | None = None
+    #: settings dataclass and factory of an FMU of no registered kind
+    settings: type | None = None
+    factory = None
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -47,77 +68,100 @@ class ControllerSlave(FormationSlave):
                          "Jacobi stepping, 0 under Gauss-Seidel", start=1)
         self.add_boolean("formation_cost", "parameter",
                          "Include the formation term (eqs. 56, 70) / formation coupling", start=True)
+        entry = registry.get(self.kind) if self.kind is not None else None
+        self._settings_cls = entry.settings if entry is not None else type(self).settings
+        self._factory = entry.factory if entry is not None else type(self).factory
+        self._tuning = self.add_settings(self._settings_cls)
         # inputs: own state, own reference preview, neighbours
         self._state = np.array([self.add_real(s, "input", u, f"Measured {d} [{u}]")
                                 for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)])
-        self._ref = _block(self, [f"ref_{s}" for s in REF_SIGNALS], PREVIEW, "input", REF_UNITS,
+        self._ref = _block(self, [ref_array(s) for s in REF_SIGNALS], PREVIEW, "input", REF_UNITS,
                            [f"Reference {s}, sample k+1 at t + k*step_size" for s in REF_SIGNALS])
         self._nb_state, self._nb_ref, self._nb_t0, self._nb_plan = [], [], [], []
         for j in range(MAX_NEIGHBOURS):
             self._nb_state.append(np.array([
-                self.add_real(f"nb{j + 1}_{s}", "input", u, f"Neighbour {j + 1} measured {d} [{u}]")
+                self.add_real(nb_state_port(j, s), "input", u, f"Neighbour {j + 1} measured {d} [{u}]")
                 for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)]))
             self._nb_ref.append(np.array([
-                self.add_real(f"nb{j + 1}_ref_{s}", "input", u, f"Neighbour {j + 1} current reference {d} [{u}]")
+                self.add_real(nb_ref_port(j, s), "input", u, f"Neighbour {j + 1} current reference {d} [{u}]")
                 for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)]))
-            self._nb_t0.append(self.add_real(f"nb{j + 1}_plan_t0", "input", "s",
+            self._nb_t0.append(self.add_real(nb_plan_t0_port(j), "input", "s",
                                              f"Time of neighbour {j + 1}'s plan sample [1]; negative: no plan [s]",
                                              start=NO_PLAN))
             self._nb_plan.append(_block(
-                self, [f"nb{j + 1}_plan_e{s}" for s in STATE_SIGNALS], PREVIEW, "input", STATE_UNITS,
+                self, [nb_plan_array(j, s) for s in STATE_SIGNALS], PREVIEW, "input", STATE_UNITS,
                 [f"Neighbour {j + 1} predicted tracking error in {s}" for s in STATE_SIGNALS]))
         self._nb_state, self._nb_ref = np.array(self._nb_state), np.array(self._nb_ref)
         self._nb_t0, self._nb_plan = np.array(self._nb_t0), np.array(self._nb_plan)
         # outputs
-        self._tau = np.array([self.add_real(f"tau{s}", "output", "N.m", f"Commanded {d} wheel torque [N.m]",
+        self._tau = np.array([self.add_real(name, "output", "N.m", f"Commanded {d} wheel torque [N.m]",
                                             initial="exact")
-                              for s, d in (("R", "right"), ("L", "left"))])
-        self._plan_t0 = self.add_real("plan_t0", "output", "s", "Time of plan sample [1] [s]",
+                              for name, d in zip(TORQUES, _SIDES)])
+        self._plan_t0 = self.add_real(PLAN_T0, "output", "s", "Time of plan sample [1] [s]",
                                       start=NO_PLAN, initial="exact")
-        self._plan = _block(self, [f"plan_e{s}" for s in STATE_SIGNALS], PREVIEW, "output", STATE_UNITS,
+        self._plan = _block(self, [plan_array(s) for s in STATE_SIGNALS], PREVIEW, "output", STATE_UNITS,
                             [f"Own predicted tracking error in {s}, sample k+1 at plan_t0 + k*step_size"
                              for s in STATE_SIGNALS])
-        self._solve_time = self.add_real("solve_time", "output", "s",
+        solve_time, status, iterations, saturated = DIAGNOSTICS
+        self._solve_time = self.add_real(solve_time, "output", "s",
                                          "Wall-clock time of the last control computation [s]",
                                          initial="exact")
-        self.add_integer("status", "output",
+        self.add_integer(status, "output",
                          "0 ok, 1 saturated, 2 solver failed (fallback), -1 not started", start=-1,
                          initial="exact")
-        self.add_integer("iterations", "output", "Solver iterations of the last step", start=0,
+        self.add_integer(iterations, "output", "Solver iterations of the last step", start=0,
                          initial="exact")
-        self.add_boolean("saturated", "output", "The last command was clipped to a limit",
+        self.add_boolean(saturated, "output", "The last command was clipped to a limit",
                          start=False, initial="exact")
         self.ctrl = None
         self.params: RobotParams | None = None
         self.n_nb = 0
 
-    def add_mpc_weights(self, defaults) -> None:
-        """Register the MPCs' shared tuning: ``q[1..5]``, ``p[1..5]``, ``r[1..2]`` and
-        ``wheel_speed_constraint``, with defaults from ``defaults`` (any object with those fields)."""
-        self._q = self.add_real_array("q", 5, "parameter", "1",
-                                      "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70) [1]",
-                                      defaults.q)
-        self._p = self.add_real_array("p", 5, "parameter", "1",
-                                      "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L) [1]",
-                                      defaults.p)
-        self._r = self.add_real_array("r", 2, "parameter", "1",
-                                      "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70) [1]",
-                                      defaults.r)
-        self.add_boolean("wheel_speed_constraint", "parameter",
-                         "Constrain the predicted wheel speeds to |w| <= max_wheel_speed (eqs. 74, 76)",
-                         start=defaults.wheel_speed_constraint)
+    def add_settings(self, cls) -> dict[str, tuple[str, object]]:
+        """Register one parameter per field of the settings dataclass ``cls`` (a tuple of n
+        numbers as ``name[1..n]``), with the field's default, unit and description; returns
+        name -> (type, buffer index, slice or None for Integer and Boolean)."""
+        registered = {}
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            unit, text = f.metadata[UNIT], f.metadata[DESCRIPTION]
+            hint = hints[f.name]
+            if hint is bool:
+                self.add_boolean(f.name, "parameter", text, start=f.default)
+                registered[f.name] = ("bool", None)
+            elif hint is int:
+                self.add_integer(f.name, "parameter", text, start=f.default)
+                registered[f.name] = ("int", None)
+            elif isinstance(f.default, tuple):
+                registered[f.name] = ("tuple", self.add_real_array(f.name, len(f.default), "parameter", unit,
+                                                                   f"{text} [{unit}]", f.default))
+            else:
+                registered[f.name] = ("float", self.add_real(f.name, "parameter", unit, f"{text} [{unit}]",
+                                                             f.default))
+        return registered
 
-    def mpc_weights(self) -> dict:
-        """Values of the parameters registered by :meth:`add_mpc_weights`: q, p, r as tuples of
-        floats and wheel_speed_constraint as a bool."""
-        return {"q": tuple(float(v) for v in self.r[self._q]), "p": tuple(float(v) for v in self.r[self._p]),
-                "r": tuple(float(v) for v in self.r[self._r]),
-                "wheel_speed_constraint": bool(self.iv["wheel_speed_constraint"])}
+    def settings_values(self):
+        """The settings dataclass built from the current values of its parameters."""
+        values = {}
+        for name, (kind, where) in self._tuning.items():
+            if kind == "bool":
+                values[name] = bool(self.iv[name])
+            elif kind == "int":
+                values[name] = int(self.iv[name])
+            elif kind == "tuple":
+                values[name] = tuple(float(v) for v in self.r[where])
+            else:
+                values[name] = float(self.r[where])
+        return self._settings_cls(**values)
 
-    @abstractmethod
     def make_controller(self, params: RobotParams, step_size: float, horizon: int,
                         formation_cost: bool, delay_steps: int):
-        """Return the controller algorithm built from this FMU's parameters."""
+        """Return the controller algorithm built from this FMU's parameters (the kind's factory)."""
+        settings = self.settings_values()
+        if hasattr(settings, "check_horizon"):
+            settings.check_horizon(horizon)
+        return self._factory(params, step_size, settings, horizon=horizon, formation_cost=formation_cost,
+                             delay_steps=delay_steps)
 
     def setup(self) -> None:
         self.params = self.robot_params(self._robot)
@@ -132,6 +176,14 @@ class ControllerSlave(FormationSlave):
             raise ValueError(f"n_neighbours must be 0..{MAX_NEIGHBOURS}, got {self.n_nb}")
         delay = int(self.iv["delay_steps"])
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
+
+    def refuse_step(self, t: float, h: float) -> str | None:
+        """A step other than the sampling time ``step_size`` (up to :data:`STEP_RTOL`) is refused."""
+        ts = float(self.r[self._ts])
+        if abs(h - ts) > STEP_RTOL * ts:
+            return (f"step size h={h!r} s at t={t!r} s is not this controller's sampling time step_size = "
+                    f"{ts!r} s (it samples once per communication step)")
+        return None
 
     def get_hidden_state(self) -> dict:
         return {"controller": self.ctrl.get_state()}
@@ -159,6 +211,7 @@ class ControllerSlave(FormationSlave):
         self.r[self._tau] = out.tau
         self.r[self._plan_t0] = out.plan_t0
         self.r[self._plan] = out.plan.T
-        self.iv["status"] = int(out.status)
-        self.iv["iterations"] = int(out.iterations)
-        self.iv["saturated"] = bool(out.saturated)
+        _, status, iterations, saturated = DIAGNOSTICS
+        self.iv[status] = int(out.status)
+        self.iv[iterations] = int(out.iterations)
+        self.iv[saturated] = bool(out.saturated)

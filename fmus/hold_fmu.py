@@ -1,23 +1,20 @@
 """HoldTorque FMU: a constant torque behind the shared controller interface
 (controllers/hold.py): open-loop tests of the robot plant, and the trivial controller
-with which ``formation bench`` measures the masters' own overhead."""
+with which ``formation bench`` measures the masters' own overhead.  Not a scenario's
+controller kind: it gives its settings (:class:`controllers.hold.HoldSettings`) and factory itself."""
 from __future__ import annotations
 
-from controllers.hold import HoldTorque as HoldAlgorithm
+from controllers.hold import HoldSettings, hold_torque
 from fmus.controller_base import ControllerSlave
 
 
 class HoldTorque(ControllerSlave):
     """Applies the torques hold_tauR, hold_tauL (clipped to max_torque); no feedback."""
 
+    settings = HoldSettings
+    factory = staticmethod(hold_torque)
     description = ("Hold controller: constant wheel torques (no feedback), on the shared "
                    "controller interface; publishes its current tracking error as its plan")
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs):  # pythonfmu 0.7.0 segfaults on the 2nd instance of a class without one
         super().__init__(**kwargs)
-        self._hold = (self.add_real("hold_tauR", "parameter", "N.m", "Right wheel torque to apply [N.m]", 0.0),
-                      self.add_real("hold_tauL", "parameter", "N.m", "Left wheel torque to apply [N.m]", 0.0))
-
-    def make_controller(self, params, step_size, horizon, formation_cost, delay_steps):
-        return HoldAlgorithm(params, step_size, tuple(float(self.r[i]) for i in self._hold),
-                             delay_steps, horizon)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS
+from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS, planner_ref_array
 from fmus.base import FormationSlave
 from wmr.config import PlannerConfig
 from wmr.planner import plan_cached
@@ -67,7 +67,7 @@ class Planner(FormationSlave):
         for i in range(MAX_ROBOTS):
             rows = []
             for s, u in zip(REF_SIGNALS, REF_UNITS):
-                sl = self.add_real_array(f"r{i + 1}_ref_{s}", PREVIEW, "output", u,
+                sl = self.add_real_array(planner_ref_array(i, s), PREVIEW, "output", u,
                                          f"Robot {i + 1} reference {s} [{u}], sample k+1 at t + k*preview_step")
                 rows.append(np.arange(sl.start, sl.stop))
             self._ref.append(np.array(rows))

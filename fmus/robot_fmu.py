@@ -17,10 +17,10 @@ import numpy as np
 
 from fmus.base import FormationSlave
 from wmr import robot
-from wmr.params import RobotParams
+from wmr.params import RobotParams, parameter_names
 
 #: the robot parameters the plant needs (the limits belong to the controllers)
-PHYSICAL = ("mass", "inertia", "half_track", "wheel_radius", "com_offset", "body_radius")
+PHYSICAL = parameter_names(limits=False)
 
 #: scheduled disturbance windows per robot (parameters); more can come through the dist_* inputs
 MAX_DISTURBANCES = 4

@@ -9,21 +9,28 @@ See docs/robustness.md.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import re
 import sys
-import warnings
+import time
+from dataclasses import replace
 from pathlib import Path
 
+from controllers.registry import kind_names as controller_kinds
+
+from .bench import bench
+from .cosim.build import DEFAULT_FMU_DIR, build
+from .cosim.ssp import check_exportable, write_scenario_ssp
+from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, UsageError, one_line
+from .pipeline import run_scenario, run_ssp
+from .planning import plan_scenario, stop_time_for
 from .scenario import ScenarioError, load_scenario
-
-DEFAULT_FMU_DIR = Path("build") / "fmus"
-EXIT_FAILED = 1
-EXIT_BAD_INPUT = 2
-
-
-class UsageError(Exception):
-    """Bad command-line input; reported on one line with exit status 2."""
+from .studies.report.report import make_report
+from .studies.report.study import STUDY_KINDS
+from .studies.sweep.run import connect, run_sweep
+from .studies.sweep.spec import load_sweep
 
 
 def _positive(text: str) -> float:
@@ -36,6 +43,35 @@ def _positive(text: str) -> float:
     return value
 
 
+def parse_workers(text: str) -> int:
+    """argparse type of ``--workers``: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def parse_controllers(text: str) -> tuple[str, ...]:
+    """argparse type of ``--controllers``: ``"fl,mpc"`` -> ``("fl", "mpc")`` (kinds checked, order of the study)."""
+    kinds = [k.strip() for k in str(text).split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in STUDY_KINDS]
+    if not kinds or unknown:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(STUDY_KINDS)}, got {text!r}")
+    return tuple(k for k in STUDY_KINDS if k in kinds)
+
+
+_ADDRESS = re.compile(r"^(?:(?:tcp|tls|ws|wss|ucx)://)?(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}$|^inproc://\S+$")
+
+
+def _address(text: str) -> str:
+    if not _ADDRESS.match(text):
+        raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://HOST:PORT, got {text!r}")
+    return text
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with bad arguments reported on one line (exit status 2), like bad scenario files."""
 
@@ -46,12 +82,48 @@ class _Parser(argparse.ArgumentParser):
 def _scenario_arguments(p: argparse.ArgumentParser) -> None:
     """The options that choose and adjust the scenario (``run`` and ``system``)."""
     p.add_argument("--scenario", help="'paper' (built-in, the default) or a scenario TOML file")
-    p.add_argument("--controller", choices=("fl", "mpc", "laguerre", "nmpc"),
-                   help="controller kind (default: the scenario's)")
+    p.add_argument("--controller", choices=controller_kinds(), help="controller kind (default: the scenario's)")
     p.add_argument("--no-formation-cost", action="store_true", help="switch the formation term off")
     p.add_argument("--stop-time", type=_positive, help="simulated time [s] (default: arrival + settle time)")
     p.add_argument("--step-size", type=_positive, help="communication step Ts [s] (default 0.05)")
     p.add_argument("--fmu-dir", type=Path, help=f"where FMUs are built (default: {DEFAULT_FMU_DIR})")
+
+
+def _report_arguments(report: argparse.ArgumentParser) -> None:
+    report.add_argument("--out", type=Path, default=Path("report"), help="output directory (default: report)")
+    report.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
+    report.add_argument("--workers", type=parse_workers, help="worker processes (default: the number of cores)")
+    report.add_argument("--stop-time", type=_positive, help="simulated time of every run [s] "
+                                                            "(default: arrival + settle time)")
+    report.add_argument("--controllers", type=parse_controllers, default=STUDY_KINDS,
+                        help=f"comma-separated controller kinds (default: {','.join(STUDY_KINDS)})")
+    report.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
+    report.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML, docs/sweep.md)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=parse_workers, metavar="N", help="worker processes of the local Dask cluster "
+                                                        "(default: one per core)")
+    where.add_argument("--scheduler", type=_address, metavar="tcp://HOST:PORT",
+                       help="run on an existing Dask scheduler instead of a local cluster")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: sweeps/<FILE name without .toml>)")
+    parser.add_argument("--fmu-dir", type=Path, metavar="DIR", help="where FMUs are built (default: build/fmus)")
+    parser.add_argument("--retry-failed", action="store_true",
+                        help="run again the runs recorded as failed in results.csv (default: skip them)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=bench.DEFAULT_OUT, help=f"JSON file to write (default {bench.DEFAULT_OUT})")
+    p.add_argument("--fmu-dir", type=Path, help="where FMUs are built (default build/fmus)")
+    p.add_argument("--stop-time", type=float, help="simulated time of the paper runs [s] "
+                                                   "(default: the whole run, arrival + settle time)")
+    p.add_argument("--ipopt-steps", type=int, help="samples of the IPOPT comparison (default: the whole run)")
+    p.add_argument("--skip", default="", help="comma-separated sections to leave out: "
+                                              "controllers, ipopt, master, scaling")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -70,47 +142,20 @@ def _parser() -> argparse.ArgumentParser:
     _scenario_arguments(system)
     system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
     system.add_argument("--quiet", action="store_true", help="no build messages")
-    build = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
-    build.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
-    build.add_argument("--force", action="store_true", help="rebuild every FMU")
-    from .report import STUDY_KINDS, parse_controllers, parse_workers
-    report = sub.add_parser("report", help="run the paper's study in parallel; write figures, report.md and .html")
-    report.add_argument("--out", type=Path, default=Path("report"), help="output directory (default: report)")
-    report.add_argument("--scenario", default="paper", help="'paper' (built-in) or a scenario TOML file")
-    report.add_argument("--workers", type=parse_workers, help="worker processes (default: the number of cores)")
-    report.add_argument("--stop-time", type=_positive, help="simulated time of every run [s] "
-                                                            "(default: arrival + settle time)")
-    report.add_argument("--controllers", type=parse_controllers, default=STUDY_KINDS,
-                        help=f"comma-separated controller kinds (default: {','.join(STUDY_KINDS)})")
-    report.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are built")
-    report.add_argument("--quiet", action="store_true", help="no progress bar")
-    for name, (module, help_text) in _PLUGIN_COMMANDS.items():
-        _plugin(module).add_arguments(sub.add_parser(name, help=help_text))
+    build_cmd = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
+    build_cmd.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
+    build_cmd.add_argument("--force", action="store_true", help="rebuild every FMU")
+    _report_arguments(sub.add_parser("report", help="run the paper's study in parallel; write figures, "
+                                                    "report.md and .html"))
+    _bench_arguments(sub.add_parser("bench", help="measure solve times, master overhead and real-time factors; "
+                                                  "print a table, write JSON"))
+    _sweep_arguments(sub.add_parser("sweep", help="run a batch study (Cartesian axes or Monte Carlo) on a Dask "
+                                                  "cluster"))
     return ap
 
 
-# Commands that live in their own module: each has ``add_arguments(parser)`` and
-# ``command(args) -> int`` (raising UsageError or ScenarioError for bad input).
-_PLUGIN_COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("bench", "measure solve times, master overhead and real-time factors; print a table, write JSON"),
-    "sweep": ("sweep", "run a batch study (Cartesian axes or Monte Carlo) on a Dask cluster"),
-}
-
-
-def _plugin(module: str):
-    import importlib
-
-    return importlib.import_module(f".{module}", __package__)
-
-
-def _build(out: Path, force: bool = False, quiet: bool = False) -> dict:
-    from fmus.build import build_fmus
-
-    return build_fmus(out, force=force, progress=None if quiet else (lambda msg: print(msg, flush=True)))
-
-
 def cmd_build(args) -> int:
-    paths = _build(args.out, args.force)
+    paths = build(args.out, args.force)
     for name, path in sorted(paths.items()):
         print(f"{name}: {path}")
     return 0
@@ -119,76 +164,26 @@ def cmd_build(args) -> int:
 def _scenario(args):
     s = load_scenario(args.scenario or "paper")
     overrides = {}
-    if args.controller:
+    if getattr(args, "controller", None):
         overrides["controller_kind"] = args.controller
-    if args.no_formation_cost:
+    if getattr(args, "no_formation_cost", False):
         overrides["formation_cost"] = False
     if args.stop_time is not None:
         overrides["stop_time"] = args.stop_time
-    if args.step_size is not None:
+    if getattr(args, "step_size", None) is not None:
         overrides["step_size"] = args.step_size
     if overrides:
         try:
             s = s.with_overrides(**overrides)
         except ScenarioError as exc:  # name the option when its own value is refused
             option = {"simulation.step_size": "step_size", "simulation.stop_time": "stop_time"}.get(exc.key)
-            if option is None or getattr(args, option) is None:
+            if option is None or getattr(args, option, None) is None:
                 raise
             raise UsageError(f"formation {args.command}: --{option.replace('_', '-')} {getattr(args, option)!r}: "
                              f"expected {exc.expected} (it sets {exc.key} of {exc.file})") from None
     if getattr(args, "stepping", None):
-        from dataclasses import replace
         s = replace(s, simulation=replace(s.simulation, stepping=args.stepping))
     return s
-
-
-def _plan(s):
-    """Plan once (cached in-process, so the Planner FMU reuses it) for the automatic stop time.
-
-    Every failure is bad input (ScenarioError): the plan depends on the scenario
-    only.  A goal the virtual centre cannot reach at its top speed within
-    :data:`~orchestrator.scenario.MAX_STEPS` steps is refused before planning.
-    """
-    import numpy as np
-
-    from wmr.path import PlanningError
-    from wmr.planner import plan_cached
-
-    from .scenario import MAX_STEPS
-
-    h = s.simulation.step_size
-    distance = math.dist(s.planner.start[:2], s.planner.goal)
-    if distance / s.planner.cruise_speed > MAX_STEPS * h:
-        raise ScenarioError(s.source, "planner.goal", f"a goal the virtual centre can reach within {MAX_STEPS} steps "
-                            f"of {h:g} s at its cruise_speed {s.planner.cruise_speed:g} m/s (it is {distance:.4g} m "
-                            "from the start)", s.planner.goal)
-    try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
-            warnings.simplefilter("ignore", RuntimeWarning)  # overflow on extreme values: the result says it
-            return plan_cached(*s.planner_arguments())
-    except PlanningError as exc:
-        raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
-    except Exception as exc:  # noqa: BLE001 -- extreme [robot] or [planner] values break the planner
-        raise ScenarioError(s.source, "planner", "[robot] and [planner] values the planner can handle (planning "
-                            f"failed with {type(exc).__name__}: {exc})") from None
-
-
-def stop_time_for(s, plan) -> float:
-    """The scenario's stop time, or the arrival time plus the settle time, on the step grid.
-
-    Raises ScenarioError (key ``simulation.stop_time``) when the automatic stop
-    time is more than :data:`~orchestrator.scenario.MAX_STEPS` steps.
-    """
-    from .scenario import MAX_STEPS
-
-    h = s.simulation.step_size
-    t = s.simulation.stop_time if s.simulation.stop_time is not None else plan.arrival_time + s.simulation.settle_time
-    steps = math.ceil(t / h - 1e-9)
-    if steps > MAX_STEPS:
-        raise ScenarioError(s.source, "simulation.stop_time", f"a run of at most {MAX_STEPS} steps: the automatic stop "
-                            f"time (arrival {plan.arrival_time:g} s + settle_time {s.simulation.settle_time:g} s) "
-                            f"is {steps} steps of {h:g} s; set stop_time")
-    return steps * h
 
 
 def _writable_dir(path: Path, option: str) -> None:
@@ -208,8 +203,6 @@ _SCENARIO_OPTIONS = (("scenario", "--scenario"), ("controller", "--controller"),
 
 
 def _run_system(args):
-    from .runner import run_ssp
-
     given = [flag for name, flag in _SCENARIO_OPTIONS if getattr(args, name, None)]
     if given:
         raise UsageError(f"formation run: {', '.join(given)} cannot be combined with --system "
@@ -219,22 +212,19 @@ def _run_system(args):
     try:
         return run_ssp(args.system, args.out, progress=not args.quiet)
     except ValueError as exc:  # a bad archive or SSD: nothing was run
-        raise UsageError(f"formation: {' '.join(str(exc).split())}") from None
+        raise UsageError(f"formation: {one_line(exc)}") from None
 
 
 def cmd_run(args) -> int:
-    from .runner import run_scenario
-
     if args.system is not None:
         outcome = _run_system(args)
     else:
         s = _scenario(args)
-        plan = _plan(s)
-        stop = stop_time_for(s, plan)
+        stop = stop_time_for(s, plan_scenario(s))  # bad input found before anything is created
         fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
-        _writable_dir(args.out, "--out")  # only now: bad input leaves nothing behind
+        _writable_dir(args.out, "--out")
         _writable_dir(fmu_dir, "--fmu-dir")
-        fmus = _build(fmu_dir, quiet=args.quiet)
+        fmus = build(fmu_dir, quiet=args.quiet)
         outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
     for line in outcome.summary:
         print(line)
@@ -245,12 +235,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_system(args) -> int:
-    from .ssp import check_exportable, write_scenario_ssp
-
     s = _scenario(args)
     check_exportable(s)
-    stop = stop_time_for(s, _plan(s))
-    fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+    stop = stop_time_for(s, plan_scenario(s))
+    fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
     path = write_scenario_ssp(args.out, s, fmus, stop)
     print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
           f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
@@ -258,15 +246,12 @@ def cmd_system(args) -> int:
 
 
 def cmd_report(args) -> int:
-    import time
-
-    from .report import make_report
-
     start = time.perf_counter()
-    s = load_scenario(args.scenario)
-    fmus = _build(args.fmu_dir, quiet=args.quiet)
+    s = _scenario(args)
+    stop = stop_time_for(s)  # bad input found before any run starts
+    fmus = build(args.fmu_dir, quiet=args.quiet)
     result = make_report(s, args.out, fmus=fmus, controllers=args.controllers, workers=args.workers,
-                         stop_time=args.stop_time, progress=not args.quiet)
+                         stop_time=stop, progress=not args.quiet)
     for line in result.summary:
         print(line)
     print(f"total wall time: {time.perf_counter() - start:.1f} s")
@@ -277,18 +262,54 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    """``formation sweep``: 0 every run ok, 1 some run failed, 2 bad input (raised)."""
+    sweep = load_sweep(args.file)
+    out = args.out if args.out is not None else Path("sweeps") / args.file.stem
+    for note in sweep.warnings:
+        print(f"formation sweep: note: {note}", file=sys.stderr)
+    client = connect(args.scheduler) if args.scheduler else None  # a bad address fails before anything is written
+    try:
+        result = run_sweep(sweep, out, workers=args.workers, client=client, fmu_dir=args.fmu_dir,
+                           retry_failed=args.retry_failed, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"formation sweep: interrupted; the finished runs are in {out}/results.csv and a rerun goes on "
+              "from there", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        if client is not None:
+            client.close()
+    for line in result.summary:
+        print(line)
+    if result.failed or result.not_run:
+        print(f"formation: {result.failed} of {result.total} runs failed"
+              + (f", {result.not_run} did not finish" if result.not_run else "")
+              + f" (see {result.results_csv})", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def cmd_bench(args) -> int:
+    skip = bench.check_sections(args.skip, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps)
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
+    result = bench.run_bench(fmus, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps, skip=skip, say=say)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    for line in bench.table_lines(result):
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
+            "sweep": cmd_sweep, "bench": cmd_bench}
+
+
 def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
-        if args.command == "build":
-            return cmd_build(args)
-        if args.command == "report":
-            return cmd_report(args)
-        if args.command == "system":
-            return cmd_system(args)
-        if args.command in _PLUGIN_COMMANDS:
-            return _plugin(_PLUGIN_COMMANDS[args.command][0]).command(args)
-        return cmd_run(args)
+        return COMMANDS[args.command](args)
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -297,11 +318,11 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("formation: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except Exception as exc:  # noqa: BLE001 -- never a traceback on the terminal (docs/robustness.md)
         if os.environ.get("FORMATION_DEBUG"):
             raise
-        text = " ".join(f"{type(exc).__name__}: {exc}".split())
+        text = one_line(f"{type(exc).__name__}: {exc}")
         print(f"formation: internal error: {text} (set FORMATION_DEBUG=1 to see the traceback)", file=sys.stderr)
         return EXIT_FAILED
 

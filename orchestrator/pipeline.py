@@ -1,11 +1,18 @@
-"""One run of a scenario: build the system, step it, write the results.
+"""The one run pipeline: plan -> system -> simulate -> metrics -> files.
+
+:func:`run_scenario` runs one scenario (``formation run``, every run of
+``formation report`` and ``formation sweep``, and ``formation bench``'s runs,
+which keep everything in memory); :func:`run_ssp` runs an SSP archive
+(``formation run --system``).  Both go only down through the layers: planning
+(:mod:`orchestrator.planning`), the block diagram and the master
+(:mod:`orchestrator.cosim`), metrics and figures (:mod:`orchestrator.results`).
 
 Writes into the output directory:
 
 * ``trajectories.csv`` -- streamed while the run goes (flushed at least every
   simulated second), so a failed or killed run keeps everything so far
-  (:meth:`orchestrator.metrics.RunTable.from_csv` drops a line cut short by a kill);
-* ``metrics.json`` -- the metrics of :func:`orchestrator.metrics.compute_metrics`,
+  (:meth:`orchestrator.results.metrics.RunTable.from_csv` drops a line cut short by a kill);
+* ``metrics.json`` -- the metrics of :func:`orchestrator.results.metrics.compute_metrics`,
   with ``completed`` and ``error`` saying whether the run finished, and
   ``error_log``, the full log of the failing instance.  It is first written
   when the run starts, with ``completed: false`` and an ``error`` saying the
@@ -16,8 +23,6 @@ The master runs with sanity guards (:func:`guards_for`, docs/robustness.md):
 a non-finite output, a robot outside the scenario's bounding box or a
 controller whose solver keeps failing stops the run, which then did not
 complete and says why.
-
-:func:`run_ssp` does the same for an SSP archive (``formation run --system``).
 """
 from __future__ import annotations
 
@@ -30,14 +35,17 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
-from .master import Bound, Master, MasterError, Streak
-from .metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
-from .plots import plot_trajectory
-from .recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
+from fmus.build import fmu_source_hash, source_hash
+
+from .cosim.master import Bound, Master, MasterError, RunResult, Streak
+from .cosim.recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
+from .cosim.ssp import SCENARIO_RESOURCE, SspSystem, mismatch, read_ssp, recorded_outputs, scenario_of
+from .cosim.system import build_system, controller_name
+from .planning import plan_scenario, stop_time_for
+from .results.metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
 from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
-from .ssp import SCENARIO_RESOURCE, SspSystem, mismatch, read_ssp, recorded_outputs, scenario_of
-from .system import build_system, controller_name
 
 #: ``error`` of the ``metrics.json`` written when a run starts (replaced when it ends)
 IN_PROGRESS = "run in progress or killed"
@@ -66,16 +74,37 @@ class ColumnFilter(Recorder):
 
 @dataclass
 class Outcome:
+    """What one run of the pipeline did.
+
+    Attributes
+    ----------
+    completed : bool
+        The run reached its stop time.
+    error : str or None
+        Why it did not.
+    metrics : dict
+        :func:`~orchestrator.results.metrics.compute_metrics` of the run (empty for an
+        SSP run without its scenario).
+    summary : list of str
+        Lines for the terminal.
+    out_dir : Path or None
+        Where the files are (None: kept in memory only).
+    table : RunTable or None
+        The recorded trajectories.
+    result : RunResult or None
+        The master's result (step count, wall times); None when a failure left none.
+    """
+
     completed: bool
     error: str | None
     metrics: dict
     summary: list[str]
-    out_dir: Path
+    out_dir: Path | None
+    table: RunTable | None = None
+    result: RunResult | None = None
 
 
 def _progress_bar(n_steps: int, h: float):
-    from tqdm import tqdm
-
     bar = tqdm(total=n_steps, unit="step", desc="simulating", dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} steps [{elapsed}<{remaining}] {postfix}")
 
@@ -132,60 +161,87 @@ def _write_started(s: Scenario | None, out_dir: Path, stop_time: float) -> None:
     write_metrics(metrics, out_dir / "metrics.json")
 
 
-def _simulate(master: Master, record: Sequence[tuple[str, str]], out_dir: Path, progress: bool):
-    """Run ``master``, streaming the ``record`` columns to ``trajectories.csv``; return
-    ``(table, error, wall time, log of the failing instance)``."""
+def _simulate(master: Master, record: Sequence[tuple[str, str]], out_dir: Path | None, progress: bool):
+    """Run ``master``, streaming the ``record`` columns to ``trajectories.csv`` (in memory only
+    when ``out_dir`` is None); return ``(table, error, wall time, log of the failing instance,
+    master result or None)``."""
     keep = [f"{c}.{v}" for c, v in record]
     memory = MemoryRecorder()
-    csv = CsvRecorder(out_dir / "trajectories.csv")
-    recorder = ColumnFilter(TeeRecorder(csv, memory), keep)
+    sink = memory if out_dir is None else TeeRecorder(CsvRecorder(out_dir / "trajectories.csv"), memory)
+    recorder = ColumnFilter(sink, keep)
     update, bar = (_progress_bar(master.n_steps, master.step_size) if progress else (None, None))
-    error, log = None, []
+    error, log, result = None, [], None
     try:
         result = master.run(recorder, progress=update)
         wall = result.wall_time_s
     except MasterError as exc:
-        error, log = str(exc), list(exc.messages)
+        error, log, result = str(exc), list(exc.messages), exc.result
         wall = exc.result.wall_time_s if exc.result is not None else float("nan")
     finally:
         if bar is not None:
             bar.close()
-    return RunTable.from_recorder(memory), error, wall, log
+    return RunTable.from_recorder(memory), error, wall, log, result
 
 
-def _results(table: RunTable, s: Scenario, out_dir: Path, *, wall: float, error: str | None,
+def _results(table: RunTable, s: Scenario, out_dir: Path | None, *, wall: float, error: str | None,
              stop_time: float, title: str, log: Sequence[str] = ()) -> tuple[dict, list[str]]:
-    """Write ``metrics.json`` and ``trajectory.png``; return the metrics and the summary lines."""
+    """The metrics and the summary lines; with ``out_dir``, also ``metrics.json`` and ``trajectory.png``."""
     metrics = compute_metrics(table, s, wall_time_s=wall, completed=error is None, error=error,
                               stop_time=stop_time)
     metrics["error_log"] = list(log)
-    write_metrics(metrics, out_dir / "metrics.json")
-    if len(table.time) > 1:
-        plot_trajectory(table, s, out_dir / "trajectory.png", title=title)
+    if out_dir is not None:
+        write_metrics(metrics, out_dir / "metrics.json")
+        if len(table.time) > 1:
+            from .results.plots import plot_trajectory  # matplotlib takes ~0.4 s to import: only when drawing
+
+            plot_trajectory(table, s, out_dir / "trajectory.png", title=title)
     return metrics, summary_lines(metrics)
 
 
-def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path, *, stop_time: float,
-                 progress: bool = True) -> Outcome:
-    """Simulate scenario ``s`` with the built FMUs and write the three result files."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, stop_time: float | None = None,
+                 progress: bool = True, guards: bool = True) -> Outcome:
+    """Simulate scenario ``s`` with the built FMUs: plan -> system -> simulate -> metrics -> files.
+
+    Parameters
+    ----------
+    s : Scenario
+    fmus : dict
+        FMU model name -> built FMU file (:func:`fmus.build.build_fmus`).
+    out_dir : Path or None
+        Where the three result files go (created); None keeps the run in memory
+        (:attr:`Outcome.table`), as the benchmark does.
+    stop_time : float, optional
+        End of the run on the step grid [s]; default :func:`orchestrator.planning.stop_time_for`
+        (the scenario's, or the planned arrival plus the settle time; planned in this process).
+    progress : bool
+        A progress bar.
+    guards : bool
+        The sanity guards of :func:`guards_for` (the benchmark measures the master without them).
+
+    Raises
+    ------
+    ScenarioError
+        When the automatic stop time cannot be planned (nothing was created).
+    """
+    stop = stop_time_for(s) if stop_time is None else stop_time
     system = build_system(s, fmus)
-    master = Master(system.components, system.connections, s.simulation.step_size, stop_time,
+    master = Master(system.components, system.connections, s.simulation.step_size, stop,
                     stepping=s.simulation.stepping, order=system.order, record=system.record,
-                    guards=guards_for(s))
-    _write_started(s, out_dir, stop_time)
-    table, error, wall, log = _simulate(master, system.record, out_dir, progress)
-    metrics, lines = _results(table, s, out_dir, wall=wall, error=error, stop_time=stop_time,
+                    guards=guards_for(s) if guards else ())
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _write_started(s, out_dir, stop)
+    table, error, wall, log, result = _simulate(master, system.record, out_dir, progress)
+    metrics, lines = _results(table, s, out_dir, wall=wall, error=error, stop_time=stop,
                               title=f"Scenario {scenario_label(s)}", log=log)
-    lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
-    return Outcome(error is None, error, metrics, lines, out_dir)
+    if out_dir is not None:
+        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
+    return Outcome(error is None, error, metrics, lines, out_dir, table, result)
 
 
 def _stale_note(ssp: SspSystem) -> str | None:
     """A warning when the SSP's FMUs were built from other sources than this checkout's."""
-    from fmus.build import fmu_source_hash, source_hash
-
     current = source_hash()
     stale = sorted({Path(c.fmu).name for c in ssp.components if fmu_source_hash(Path(c.fmu)) != current})
     if not stale:
@@ -199,7 +255,7 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
     """Simulate an SSP archive with our master (Jacobi, the SSD's step size and stop time).
 
     Writes ``trajectories.csv`` with the SSD's recorded outputs
-    (:func:`orchestrator.ssp.recorded_outputs`), and, when the archive carries
+    (:func:`orchestrator.cosim.ssp.recorded_outputs`), and, when the archive carries
     its scenario (``resources/scenario.toml``) and the SSD is that scenario's
     system, ``metrics.json`` and ``trajectory.png`` as :func:`run_scenario` does.
 
@@ -229,9 +285,7 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
                 notes.append(f"the SSD is not the system of its {SCENARIO_RESOURCE} ({why}): {skipped}")
                 scenario = None
             else:
-                from .cli import _plan
-
-                _plan(scenario)  # plan once in-process (the Planner FMU reuses it), as `formation run` does
+                plan_scenario(scenario)  # plan once in-process (the Planner FMU reuses it), as `formation run` does
         except ScenarioError as exc:
             notes.append(f"invalid embedded scenario ({exc}): {skipped}")
             scenario = None
@@ -243,7 +297,7 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
                         start_time=ssp.start_time, stepping="jacobi", record=record, guards=guards)
         out_dir.mkdir(parents=True, exist_ok=True)
         _write_started(scenario, out_dir, ssp.stop_time)
-        table, error, wall, log = _simulate(master, record, out_dir, progress)
+        table, error, wall, log, result = _simulate(master, record, out_dir, progress)
     if scenario is not None:
         metrics, lines = _results(table, scenario, out_dir, wall=wall, error=error, stop_time=ssp.stop_time,
                                   title=f"Scenario {ssp_path.name}", log=log)
@@ -254,4 +308,4 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
         lines = [f"{'completed' if error is None else 'stopped after'} {steps} steps "
                  f"({steps * ssp.step_size:g} s simulated) in {wall:.1f} s wall time",
                  f"results in {out_dir}/: trajectories.csv"]
-    return Outcome(error is None, error, metrics, notes + lines, out_dir)
+    return Outcome(error is None, error, metrics, notes + lines, out_dir, table, result)

@@ -11,7 +11,8 @@ as default, except the ``[[robots]]`` entries and ``[planner] start / goal``)::
     [[obstacles]]    center = [x, y], radius                             (0 to 32)
     [[disturbances]] robot, start, stop, torque = [tauR, tauL]
     [noise]          position_std, heading_std, wheel_speed_std, seed
-    [controller]     every field of wmr.config.ControllerConfig
+    [controller]     kind, horizon, formation_cost and every controller kind's settings
+                     (controllers.registry.ControllerConfig)
 
 The ``[robot]``, ``[planner]`` and ``[controller]`` tables are read from the
 fields of their dataclasses, so fields added to those records later are
@@ -35,7 +36,8 @@ from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 
-from wmr.config import ConfigError, ControllerConfig, PlannerConfig, check_positive, check_vector
+from controllers.registry import ControllerConfig
+from wmr.config import ConfigError, PlannerConfig, check_positive, check_vector
 from wmr.params import RobotParams
 
 #: most robots a scenario may hold (size of the planner FMU's offset arrays)
@@ -316,7 +318,6 @@ class Scenario:
         _check_counts(self)
         _check_names(self)
         _check_disturbances(self)
-        _check_controller(self)
         _check_obstacle_clearance(self)
         _check_robot_clearance(self)
         _check_planner_points(self)
@@ -457,13 +458,6 @@ def _check_disturbances(s: Scenario) -> None:
                                 f"{disturbance.robot!r})", disturbance.robot)
 
 
-def _check_controller(s: Scenario) -> None:
-    """What a controller FMU would refuse in its setup, refused here (bad input, not a failed run)."""
-    if s.controller.kind == "nmpc" and min(s.controller.r) <= 0.0:
-        raise ScenarioError(s.source, "controller.r", "a list of 2 numbers > 0 for the nmpc controller (its QP "
-                                                      "must be strictly convex in the torques)", s.controller.r)
-
-
 def _check_obstacle_clearance(s: Scenario) -> None:
     """No robot's initial disc (radius body_radius) may intersect an obstacle."""
     for i, spec in enumerate(s.robots, 1):
@@ -561,11 +555,24 @@ def _kind_of(cls, f: dataclasses.Field) -> _Kind:
     raise TypeError(f"{cls.__name__}.{f.name}: field type {hint!r} cannot be read from a scenario file")
 
 
-@functools.cache
+def table_fields(cls) -> tuple[dataclasses.Field, ...]:
+    """The keys of the table read into the record class ``cls``: its init fields, or for
+    :class:`~controllers.registry.ControllerConfig` its ``table_fields()`` (kind, the common
+    keys and every controller kind's settings)."""
+    if hasattr(cls, "table_fields"):
+        return cls.table_fields()
+    return tuple(f for f in dataclasses.fields(cls) if f.init)
+
+
 def _field_kinds(cls) -> dict[str, tuple[_Kind, bool]]:
-    """Map every init field of ``cls`` to (its kind, whether the key is required)."""
+    """Map every key of ``cls``'s table to (its kind, whether the key is required)."""
+    return _cached_field_kinds(cls, table_fields(cls))
+
+
+@functools.cache
+def _cached_field_kinds(cls, fields_: tuple) -> dict[str, tuple[_Kind, bool]]:
     kinds = {}
-    for f in dataclasses.fields(cls):
+    for f in fields_:
         if f.init:
             required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
             kinds[f.name] = (_kind_of(cls, f), required)
@@ -639,7 +646,7 @@ def _parse_table(table, cls, prefix: str, file: str, required: tuple[str, ...] =
         elif needed or name in required:
             raise ScenarioError(file, f"{prefix}.{name}", f"{kind.describe()} (required key missing)")
     try:
-        return cls(**values)
+        return cls.from_values(**values) if hasattr(cls, "from_values") else cls(**values)
     except ConfigError as error:
         raise _reraise(error, file, prefix) from error
 

@@ -27,13 +27,6 @@ def tracking_error(state, ref) -> np.ndarray:
     return e
 
 
-def formation_error(e_i, e_j) -> np.ndarray:
-    """``E_f,ij = e_i - e_j`` (heading component wrapped)."""
-    d = np.asarray(e_i, float) - np.asarray(e_j, float)
-    d[..., 2] = wrap_angle(d[..., 2])
-    return d
-
-
 def pair_position_errors(pos, ref_pos) -> dict[tuple[int, int], np.ndarray]:
     """Norm of the relative-position error for every robot pair.
 

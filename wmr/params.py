@@ -1,44 +1,33 @@
 """Physical parameters of one differential-drive robot (paper, Tables 1 and 4)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 from .config import check_positive
+
+
+def _param(default: float, unit: str, description: str):
+    """A parameter field: its default, its unit (an FMU unit such as ``kg.m2``) and its meaning."""
+    return field(default=default, metadata={"unit": unit, "description": description})
 
 
 @dataclass(frozen=True)
 class RobotParams:
     """Parameters of one robot.  Defaults are the paper's Tables 1 and 4.
 
-    Attributes
-    ----------
-    mass : float
-        Total mass m [kg].
-    inertia : float
-        Yaw moment of inertia I about the centre of mass [kg.m^2].
-    half_track : float
-        Distance b from the longitudinal axis to each wheel [m].
-    wheel_radius : float
-        Radius r of each driven wheel [m].
-    com_offset : float
-        Distance d from the wheel-axle midpoint A to the centre of mass C [m].
-    max_torque : float
-        Bound on each wheel torque, |tau| <= max_torque [N.m].
-    max_wheel_speed : float
-        Bound on each wheel speed, |w| <= max_wheel_speed [rad/s].
-    body_radius : float
-        Radius of the disc, centred on C, that the robot occupies [m]
-        (not in the paper; used for collision metrics).
+    Each field's unit and description are in its metadata (``unit``, ``description``): the
+    FMUs register their robot parameters from them (:meth:`fmus.base.FormationSlave.add_robot_parameters`).
+    ``body_radius`` is not in the paper (used for collision metrics).
     """
 
-    mass: float = 4.5
-    inertia: float = 0.0572
-    half_track: float = 0.125
-    wheel_radius: float = 0.05
-    com_offset: float = 0.11
-    max_torque: float = 0.25
-    max_wheel_speed: float = 12.0
-    body_radius: float = 0.15
+    mass: float = _param(4.5, "kg", "Robot mass m")
+    inertia: float = _param(0.0572, "kg.m2", "Robot yaw moment of inertia I about the centre of mass")
+    half_track: float = _param(0.125, "m", "Half track b: distance from the longitudinal axis to each wheel")
+    wheel_radius: float = _param(0.05, "m", "Radius r of each driven wheel")
+    com_offset: float = _param(0.11, "m", "Distance d from the wheel-axle midpoint to the centre of mass")
+    max_torque: float = _param(0.25, "N.m", "Wheel torque limit |tau| <= max_torque")
+    max_wheel_speed: float = _param(12.0, "rad/s", "Wheel speed limit |w| <= max_wheel_speed")
+    body_radius: float = _param(0.15, "m", "Radius of the disc around the centre of mass that the robot occupies")
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -62,10 +51,12 @@ class RobotParams:
         m, b, d, r, inertia = self.mass, self.half_track, self.com_offset, self.wheel_radius, self.inertia
         return (-m * b**2 + m * d**2 + inertia) / (m * r**2 * (m * d**2 + inertia))
 
-    @property
-    def max_speed(self) -> float:
-        """Top linear speed r * max_wheel_speed [m/s]."""
-        return self.wheel_radius * self.max_wheel_speed
 
-    def as_dict(self) -> dict[str, float]:
-        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+#: the fields of :class:`RobotParams` that limit the controllers rather than describe the plant
+LIMIT_FIELDS = ("max_torque", "max_wheel_speed")
+
+
+def parameter_names(*, limits: bool = True) -> tuple[str, ...]:
+    """The names of the :class:`RobotParams` fields, in order; without :data:`LIMIT_FIELDS`
+    unless ``limits`` (the plant needs its physics only)."""
+    return tuple(f.name for f in fields(RobotParams) if limits or f.name not in LIMIT_FIELDS)

@@ -13,7 +13,7 @@ Sections (JSON keys):
     output, after each controller's first sample), and ``closed_loop_cost``: the
     NMPC's stage cost summed over the run and the robots, ``sum e'Qe + du'R du``
     with the scenario's Q and R, e the true state minus the reference, du the change
-    of the commanded torque (:func:`orchestrator.bench_ipopt.closed_loop_cost`).
+    of the commanded torque (:func:`orchestrator.bench.ipopt.closed_loop_cost`).
 ``end_to_end.<kind>``
     ``real_time_factor``: simulated time over the master's wall time (FMU loading,
     instantiation, initialisation and stepping; the plan is computed once per
@@ -22,7 +22,7 @@ Sections (JSON keys):
 ``nmpc_vs_ipopt``
     Our NMPC against an independent CasADi + IPOPT implementation of the same
     optimal control problem, robot 1 of the paper scenario in closed loop
-    (:func:`orchestrator.bench_ipopt.compare_nmpc_ipopt`; needs ``casadi``, the
+    (:func:`orchestrator.bench.ipopt.compare_nmpc_ipopt`; needs ``casadi``, the
     ``bench`` extra).
 ``master``
     The paper's system with trivial controllers (the HoldTorque FMU, zero torque)
@@ -43,19 +43,38 @@ Sections (JSON keys):
 """
 from __future__ import annotations
 
-import argparse
-import json
+import importlib.util
 import math
 import os
 import platform
-import sys
 import tempfile
 import time
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
+from controllers import registry
+from wmr.planner import plan
+
+from ..cosim import master as master_module
+from ..cosim.interop import run_libcosim
+from ..cosim.master import Master
+from ..cosim.recorder import MemoryRecorder
+from ..cosim.ssp import write_ssp
+from ..cosim.system import build_system, controller_parameters
+from ..errors import UsageError
+from ..pipeline import run_scenario
+from ..planning import stop_time_for
+from ..scenario import BUILTIN_DIR, load_scenario, scenario_from_dict
+from .ipopt import closed_loop_cost as cost
+
 DEFAULT_OUT = Path("bench.json")
-KINDS = ("fl", "mpc", "laguerre", "nmpc")
+#: the controller kinds measured (controllers.registry)
+KINDS = registry.kind_names()
+#: the sections of the bench
+SECTIONS = ("controllers", "ipopt", "master", "scaling")
 SCALING_ROBOTS = (3, 5, 8)
 #: simulated time of each scaling run [s] (a rate does not need the whole path)
 SCALING_STOP_TIME = 20.0
@@ -67,58 +86,30 @@ TARGETS = {"nmpc_median_ms": 0.25, "nmpc_speedup_vs_ipopt": 7.0, "nmpc_cost_rel_
            "paper_nmpc_real_time_factor": 30.0, "eight_robots_nmpc_real_time_factor": 5.0}
 
 
-# --------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"JSON file to write (default {DEFAULT_OUT})")
-    p.add_argument("--fmu-dir", type=Path, help="where FMUs are built (default build/fmus)")
-    p.add_argument("--stop-time", type=float, help="simulated time of the paper runs [s] "
-                                                   "(default: the whole run, arrival + settle time)")
-    p.add_argument("--ipopt-steps", type=int, help="samples of the IPOPT comparison (default: the whole run)")
-    p.add_argument("--skip", default="", help="comma-separated sections to leave out: "
-                                              "controllers, ipopt, master, scaling")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-
-
-def command(args) -> int:
-    from .cli import DEFAULT_FMU_DIR, UsageError, _build
-
-    skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"controllers", "ipopt", "master", "scaling"}
+# --------------------------------------------------------------------------- options
+def check_sections(skip: str, *, stop_time: float | None = None, ipopt_steps: int | None = None) -> set[str]:
+    """The sections to leave out, from ``--skip`` (comma-separated); UsageError for an unknown
+    section, a non-positive ``stop_time`` or ``ipopt_steps``, or a section whose optional package
+    (casadi for ``ipopt``, libcosimpy for ``master``, the ``bench`` extra) is missing."""
+    sections = {s.strip() for s in skip.split(",") if s.strip()}
+    unknown = sections - set(SECTIONS)
     if unknown:
         raise UsageError(f"formation bench: --skip: unknown section(s) {sorted(unknown)} "
-                         "(expected controllers, ipopt, master, scaling)")
-    for name, value in (("--stop-time", args.stop_time), ("--ipopt-steps", args.ipopt_steps)):
+                         f"(expected {', '.join(SECTIONS)})")
+    for name, value in (("--stop-time", stop_time), ("--ipopt-steps", ipopt_steps)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"formation bench: {name}: expected a number > 0, got {value!r}")
-    if "ipopt" not in skip:
-        try:
-            import casadi  # noqa: F401
-        except ImportError:
-            raise UsageError("formation bench: casadi is not installed: pip install '.[bench]' "
-                             "(or --skip ipopt)") from None
-    if "master" not in skip:
-        try:
-            import libcosimpy  # noqa: F401
-        except ImportError:
-            raise UsageError("formation bench: libcosimpy is not installed: pip install '.[bench]' "
-                             "(or --skip master)") from None
-    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
-    fmus = _build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
-    result = run_bench(fmus, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps, skip=skip, say=say)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    for line in table_lines(result):
-        print(line)
-    print(f"wrote {args.out}")
-    return 0
+    for section, package in (("ipopt", "casadi"), ("master", "libcosimpy")):
+        if section not in sections and importlib.util.find_spec(package) is None:
+            raise UsageError(f"formation bench: {package} is not installed: pip install '.[bench]' "
+                             f"(or --skip {section})")
+    return sections
 
 
 # --------------------------------------------------------------------------- measurements
 def run_bench(fmus: dict, *, stop_time: float | None = None, ipopt_steps: int | None = None,
               skip=(), say=print) -> dict:
     """Every section of the module docstring; returns the JSON document."""
-    from .scenario import load_scenario
-
     paper = load_scenario("paper")
     result = {"machine": _machine(), "targets": TARGETS}
     started = time.perf_counter()
@@ -135,7 +126,7 @@ def run_bench(fmus: dict, *, stop_time: float | None = None, ipopt_steps: int | 
                                                               "simulated_s", "wall_s")}
     if "ipopt" not in skip:
         say("NMPC against CasADi + IPOPT ...")
-        from .bench_ipopt import compare_nmpc_ipopt
+        from .ipopt import compare_nmpc_ipopt  # casadi (optional, ~1 s to import): only for this section
 
         cmp = compare_nmpc_ipopt(ipopt_steps, converged=False)
         result["nmpc_vs_ipopt"] = {k: v for k, v in cmp.items() if k != "runs"}
@@ -169,8 +160,6 @@ def _load() -> float | None:
 
 def _time_plan(s) -> float:
     """Wall time of one plan of ``s`` [s] (:func:`wmr.planner.plan`, bypassing the cache)."""
-    from wmr.planner import plan
-
     arguments = s.planner_arguments()
     start = time.perf_counter()
     plan(*arguments)
@@ -178,22 +167,11 @@ def _time_plan(s) -> float:
 
 
 def _cosimulate(s, fmus: dict, stop_time: float | None) -> dict:
-    """One co-simulation of ``s`` through the master (nothing written to disk)."""
-    import numpy as np
-
-    from .master import Master
-    from .metrics import RunTable, compute_metrics
-    from .recorder import MemoryRecorder
-    from .system import build_system
-
-    stop = _stop(s, stop_time)
-    system = build_system(s, fmus)
-    master = Master(system.components, system.connections, s.simulation.step_size, stop,
-                    stepping=s.simulation.stepping, order=system.order, record=system.record)
-    rec = MemoryRecorder()
-    res = master.run(rec)
-    table = RunTable.from_recorder(rec)
-    metrics = compute_metrics(table, s, wall_time_s=res.wall_time_s, stop_time=stop)
+    """One co-simulation of ``s`` through the run pipeline, in memory (no guards, nothing written)."""
+    outcome = run_scenario(s, fmus, None, stop_time=_stop(s, stop_time), progress=False, guards=False)
+    if not outcome.completed:
+        raise RuntimeError(f"bench run of {s.controller.kind} failed: {outcome.error}")
+    table, res, metrics = outcome.table, outcome.result, outcome.metrics
     simulated = float(table.time[-1] - table.time[0])
     loop = float(np.sum(res.step_wall_times))
     return {"median_ms": metrics["controller_step_ms"]["median"], "p95_ms": metrics["controller_step_ms"]["p95"],
@@ -204,19 +182,13 @@ def _cosimulate(s, fmus: dict, stop_time: float | None) -> dict:
 
 def _stop(s, stop_time: float | None) -> float:
     """``stop_time`` (None: the scenario's, automatic: arrival + settle time) on the step grid [s]."""
-    from .cli import _plan, stop_time_for
-
     if stop_time is not None:
         s = s.with_overrides(stop_time=stop_time)
-    return stop_time_for(s, _plan(s))
+    return stop_time_for(s)
 
 
 def closed_loop_cost(table, s) -> float:
     """``sum e'Qe + du'R du`` over the robots and the run (see the module docstring)."""
-    import numpy as np
-
-    from .bench_ipopt import closed_loop_cost as cost
-
     total = 0.0
     for i, r in enumerate(s.robots, start=1):
         states = np.stack([table.column(f"{r.name}.{v}") for v in ("x", "y", "phi", "wR", "wL")], axis=1)
@@ -233,12 +205,8 @@ def closed_loop_cost(table, s) -> float:
 def hold_system(s, fmus: dict):
     """The block diagram of ``s`` with every controller replaced by the HoldTorque FMU
     (same ports and connections; the other controller's tuning parameters dropped)."""
-    from dataclasses import replace
-
-    from .system import CONTROLLER_PARAMETERS, build_system
-
     system = build_system(s, fmus)
-    tuning = set(CONTROLLER_PARAMETERS[s.controller.kind])
+    tuning = set(controller_parameters(s.controller.kind))
     controllers = {c.name for c in system.components if c.name.endswith("_controller")}
     comps = tuple(replace(c, fmu=fmus["HoldTorque"],
                           parameters={k: v for k, v in c.parameters.items() if k not in tuning})
@@ -248,14 +216,6 @@ def hold_system(s, fmus: dict):
 
 def master_overhead(s, fmus: dict, stop_time: float | None = None) -> dict:
     """Our master's and libcosim's own cost per FMU and step on one SSP (module docstring)."""
-    import numpy as np
-
-    from . import master as master_module
-    from .interop import run_libcosim
-    from .master import Master
-    from .recorder import MemoryRecorder
-    from .ssp import write_ssp
-
     stop = _stop(s, stop_time)
     system = hold_system(s, fmus)
     record = [(r.name, v) for r in s.robots for v in ("x", "y", "phi")]
@@ -309,8 +269,6 @@ def _timed(function, totals: dict, key: str):
 def scaling_scenario(n: int):
     """``n`` robots on a regular polygon (radius :data:`SCALING_RADIUS`) around the paper's
     virtual centre, each starting on its slot, no obstacles, NMPC."""
-    from .scenario import BUILTIN_DIR, scenario_from_dict
-
     doc = tomllib.loads((BUILTIN_DIR / "paper.toml").read_text())
     x0, y0, phi0 = doc["planner"]["start"]
     robots = []

@@ -6,7 +6,7 @@ optimal control problem (OCP), written here with CasADi and solved to
 convergence by IPOPT at every sample, both closing the loop on the same robot
 from the same start along the same reference.  :func:`compare_nmpc_ipopt`
 returns the time ratio and the closed-loop cost difference
-(``nmpc_vs_ipopt.*`` of the benchmark's JSON); ``python -m orchestrator.bench_ipopt``
+(``nmpc_vs_ipopt.*`` of the benchmark's JSON); ``python -m orchestrator.bench.ipopt``
 prints them for the whole paper run.
 
 The optimal control problem (as :mod:`controllers.nmpc` states and implements it)
@@ -66,17 +66,24 @@ builds them; IPOPT through :class:`IpoptNMPC`, the same interface.
 """
 from __future__ import annotations
 
+import argparse
+import ctypes
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from controllers.interface import PREVIEW, ControllerInputs, ControllerOutputs, Status
+from controllers.nmpc import NonlinearMPC
 from wmr import robot
 from wmr.formation import wrap_angle
 from wmr.params import RobotParams
+
+from ..planning import plan_scenario, steps_for, stop_time_for
+from ..scenario import load_scenario
 
 NX, NU = robot.NX, robot.NU
 
@@ -118,8 +125,6 @@ _OPENBLAS_GET = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_th
 def _openblas_handles() -> list:
     """(set, get) functions of every OpenBLAS loaded in this process (NumPy's, SciPy's,
     CasADi's), found through /proc/self/maps (Linux; elsewhere none)."""
-    import ctypes
-
     try:
         with open("/proc/self/maps") as fh:
             paths = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and "/" in line})
@@ -625,24 +630,17 @@ class Case:
 
 
 def paper_case(robot_name: str = "robot1", disturbance: bool = True) -> Case:
-    """The :class:`Case` of one robot of the paper scenario (NMPC tuning from its ControllerConfig)."""
-    from controllers.nmpc import NMPCTuning
-    from orchestrator.scenario import load_scenario
-    from wmr.planner import plan_cached
-
+    """The :class:`Case` of one robot of the paper scenario (NMPC tuning from its ``[controller]`` table)."""
     s = load_scenario("paper").with_overrides(controller_kind="nmpc", formation_cost=False)
     names = [r.name for r in s.robots]
     index = names.index(robot_name)
-    plan = plan_cached(*s.planner_arguments())
+    plan = plan_scenario(s)
     h = s.simulation.step_size
-    stop = s.simulation.stop_time
-    if stop is None:  # automatic, as the command line: arrival of the virtual centre + settle time
-        stop = plan.arrival_time + s.simulation.settle_time
-    steps = int(math.ceil(stop / h - 1e-9))
+    steps = steps_for(stop_time_for(s, plan), h)  # the stop time of the command line, on its grid
     dist = tuple((d.start, d.stop, np.array(d.torque, float)) for d in s.disturbances
                  if d.robot == robot_name) if disturbance else ()
     x_init = np.array(list(s.robots[index].initial_pose) + [0.0, 0.0])
-    return Case(params=s.robot, ts=h, horizon=s.controller.horizon, tuning=NMPCTuning.from_config(s.controller),
+    return Case(params=s.robot, ts=h, horizon=s.controller.horizon, tuning=s.controller.settings_for("nmpc"),
                 delay_steps=1 if s.simulation.stepping == "jacobi" else 0, x_init=x_init, plan=plan,
                 robot=index, disturbances=dist, steps=steps)
 
@@ -785,10 +783,6 @@ def compare_nmpc_ipopt(steps: int | None = None, *, robot_name: str = "robot1", 
     The controllers are stepped in turn at every sample (:func:`closed_loop`), so that a
     varying load from other processes affects them alike; compare ratios from one run.
     """
-    import os
-
-    from controllers.nmpc import NonlinearMPC
-
     case = paper_case(robot_name, disturbance)
     steps = case.steps if steps is None else int(steps)
     if steps < 1:
@@ -833,11 +827,9 @@ def compare_nmpc_ipopt(steps: int | None = None, *, robot_name: str = "robot1", 
 
 
 def main(argv=None) -> int:
-    """``python -m orchestrator.bench_ipopt [--steps N] [--robot NAME] [--blas-threads N]
+    """``python -m orchestrator.bench.ipopt [--steps N] [--robot NAME] [--blas-threads N]
     [--no-disturbance] [--exact-terminal] [--no-converged] [--json]``: print the comparison."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m orchestrator.bench_ipopt", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.bench.ipopt", description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, help="samples (default: the whole paper run)")
     ap.add_argument("--robot", default="robot1", help="robot of the paper scenario (default robot1)")
     ap.add_argument("--blas-threads", type=int, default=1,

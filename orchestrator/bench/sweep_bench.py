@@ -1,6 +1,6 @@
 """Speed-up of ``formation sweep`` with the number of workers.
 
-``python -m orchestrator.sweep_bench [FILE] [--workers 1,2] [--repeat N] [--wait-idle S] [--out DIR]``
+``python -m orchestrator.bench.sweep_bench [FILE] [--workers 1,2] [--repeat N] [--wait-idle S] [--out DIR]``
 runs the same sweep (default ``examples/sweep_16.toml``) from scratch on a new LocalCluster for
 every worker count, back to back (``--repeat`` alternates them N times), and prints for each: the
 wall time of the whole call (cluster start to cluster closed, what a user waits), the sum of the
@@ -16,14 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import time
 from pathlib import Path
 
-from .sweep import load_sweep, run_sweep
-from .sweep_results import WALL_CLOCK_COLUMNS, read_results
+from ..cosim.build import DEFAULT_FMU_DIR, build
+from ..studies.sweep.results import WALL_CLOCK_COLUMNS, read_results
+from ..studies.sweep.run import run_sweep
+from ..studies.sweep.spec import load_sweep
 
-DEFAULT_FILE = Path(__file__).resolve().parent.parent / "examples" / "sweep_16.toml"
+DEFAULT_FILE = Path(__file__).resolve().parents[2] / "examples" / "sweep_16.toml"
 
 
 def _cpu_sample() -> tuple[int, int]:
@@ -61,26 +64,22 @@ def _busy_core_seconds() -> float:
 
 def _own_cpu_seconds() -> float:
     """CPU time of this process and its reaped children (the cluster's workers) [s]."""
-    import resource
-
     me, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return me.ru_utime + me.ru_stime + children.ru_utime + children.ru_stime
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m orchestrator.sweep_bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.bench.sweep_bench", description=__doc__.splitlines()[0])
     ap.add_argument("file", nargs="?", type=Path, default=DEFAULT_FILE)
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
     ap.add_argument("--repeat", type=int, default=1, help="alternate the worker counts this many times")
     ap.add_argument("--out", type=Path, default=Path("sweeps") / "bench")
-    ap.add_argument("--fmu-dir", type=Path, default=Path("build") / "fmus")
+    ap.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR)
     ap.add_argument("--wait-idle", type=float, default=0.0, metavar="S",
                     help="before each measurement wait (at most S seconds) until the cores are idle")
     args = ap.parse_args(argv)
     counts = [int(w) for w in args.workers.split(",")]
-    from fmus.build import build_fmus
-
-    fmus = build_fmus(args.fmu_dir)
+    fmus = build(args.fmu_dir, quiet=True)
     sweep = load_sweep(args.file)
     records = []
     reference = None

@@ -2,7 +2,7 @@
 
 Used by every process that loads our FMUs through our code: the master calls
 :func:`guard_pythonfmu_exit` before it loads FMUs, and the other-master runs of
-:mod:`orchestrator.interop` do the same.
+:mod:`orchestrator.cosim.interop` do the same.
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ Both are installed with the test extra (``pip install '.[test]'``, also
 :func:`run_ecos` load the same pythonfmu FMUs in this process;
 :func:`run_ecos_cli` runs the ``ecos`` command-line tool that ships in ecospy
 (a C++ host: libpython preloaded, our interpreter first on ``PATH``).  Results
-come back as a :class:`orchestrator.metrics.RunTable` whose columns are named
+come back as a :class:`orchestrator.results.metrics.RunTable` whose columns are named
 ``<component>.<variable>`` exactly as in the SSD, so that they compare by name
 with ``trajectories.csv`` from our master.  Row k is the communication point
 ``t_k = k * step_size``; libcosim exposes no values before its first step, so
@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from .fmu_exit import EXIT_WORKAROUND_ENV, guard_pythonfmu_exit
-from .metrics import RunTable
+from ..results.metrics import RunTable
 from .ssp import PARAMETER_SET
 
 #: the TBB runtime ecos is linked against: the PyPI package ``tbb`` (in the test extra)

@@ -48,8 +48,8 @@ from fmpy.fmi2 import (
     fmi2Warning,
 )
 
-from orchestrator.fmu_exit import guard_pythonfmu_exit
-from orchestrator.recorder import MemoryRecorder, Recorder
+from .fmu_exit import guard_pythonfmu_exit
+from .recorder import MemoryRecorder, Recorder
 
 __all__ = ["Bound", "ComponentSpec", "Connection", "GuardError", "Master", "MasterError", "RunResult",
            "Streak"]

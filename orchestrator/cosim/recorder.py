@@ -129,7 +129,7 @@ class CsvRecorder(Recorder):
     process the file therefore holds every row up to at most ``flush_every_s``
     before it; after a failed run (the master closes its recorder) every row.
     The file reads back with ``numpy.loadtxt(path, delimiter=",", skiprows=1)``,
-    and after a kill with :meth:`orchestrator.metrics.RunTable.from_csv`, which
+    and after a kill with :meth:`orchestrator.results.metrics.RunTable.from_csv`, which
     drops a last row cut short.
 
     Parameters
@@ -189,7 +189,7 @@ class CsvRecorder(Recorder):
         One call (not one per row) leaves the file at a row boundary between
         flushes, so a process killed then leaves whole rows only; a kill during
         the call itself may still cut a row, which
-        :meth:`orchestrator.metrics.RunTable.from_csv` drops.
+        :meth:`orchestrator.results.metrics.RunTable.from_csv` drops.
         """
         if self._count:
             row_format = self._row_format

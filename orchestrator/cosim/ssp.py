@@ -39,6 +39,8 @@ from xml.etree.ElementTree import Element, ParseError, SubElement, fromstring, r
 from fmpy import read_model_description
 
 from .master import ComponentSpec, Connection
+from .system import build_system
+from ..scenario import ScenarioError, scenario_from_dict
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -202,8 +204,6 @@ def check_exportable(scenario) -> None:
     """Raise :class:`orchestrator.scenario.ScenarioError` unless ``scenario`` can run as an SSP:
     libcosim and ecos step every FMU on the previous step's outputs (Jacobi), and the
     controllers' ``delay_steps`` is chosen for the scenario's stepping."""
-    from .scenario import ScenarioError
-
     if scenario.simulation.stepping != "jacobi":
         raise ScenarioError(scenario.source, "simulation.stepping",
                             "'jacobi' for an SSP (libcosim and ecos step every FMU on the previous "
@@ -218,8 +218,6 @@ def write_scenario_ssp(path: Path, scenario, fmus: Mapping[str, Path], stop_time
     ``scenario_text`` defaults to the text of ``scenario.source``.  Only Jacobi
     scenarios can be exported (:func:`check_exportable`).
     """
-    from .system import build_system
-
     check_exportable(scenario)
     if scenario_text is None:
         scenario_text = Path(scenario.source).read_text(encoding="utf-8")
@@ -415,7 +413,7 @@ def is_prediction(variable: str) -> bool:
 def recorded_outputs(ssp: SspSystem) -> list[tuple[str, str]]:
     """The signals ``formation run`` records, from the SSD: every output connector that is
     not a prediction (:func:`is_prediction`); for an SSP of ``formation system`` this is
-    exactly :attr:`orchestrator.system.System.record`."""
+    exactly :attr:`orchestrator.cosim.system.System.record`."""
     return [(comp, c.name) for comp, cs in ssp.connectors.items() for c in cs
             if c.kind == "output" and not is_prediction(c.name)]
 
@@ -426,8 +424,6 @@ def scenario_of(ssp: SspSystem, source: str):
     Raises :class:`orchestrator.scenario.ScenarioError` naming ``source`` when
     the embedded scenario is invalid.
     """
-    from .scenario import ScenarioError, scenario_from_dict
-
     if ssp.scenario_text is None:
         return None
     try:
@@ -444,8 +440,6 @@ def scenario_of(ssp: SspSystem, source: str):
 
 def mismatch(ssp: SspSystem, scenario) -> str | None:
     """Why the SSD is not the system of ``scenario`` (components, parameters, connections), or None."""
-    from .system import build_system
-
     models: dict[str, Path] = {}
     for path in dict.fromkeys(Path(c.fmu) for c in ssp.components):
         models.setdefault(read_model_description(str(path)).modelName, path)

@@ -11,29 +11,25 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from controllers.interface import (PREVIEW, REF_SIGNALS, STATE_SIGNALS, nb_plan_port,
-                                   nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
+from controllers import registry
+from controllers.interface import (DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS, TORQUES,
+                                   nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
                                    planner_ref_port, ref_port)
-from wmr.config import ControllerConfig
+from wmr.params import parameter_names
 
+from ..scenario import Scenario
 from .master import ComponentSpec, Connection
-from .scenario import Scenario
 
 PLANNER = "planner"
-#: controller kind -> FMU model name
-CONTROLLER_FMUS = {"fl": "FeedbackLinearization", "mpc": "LinearMPC", "laguerre": "LaguerreMPC",
-                   "nmpc": "NonlinearMPC"}
-#: controller kind -> ControllerConfig fields passed to its FMU as parameters
-_MPC_COMMON = ("q", "p", "r", "wheel_speed_constraint")
-CONTROLLER_PARAMETERS = {
-    "fl": ("kp", "kd", "kf", "kfd"),
-    "mpc": _MPC_COMMON + ("control_horizon",),
-    "laguerre": _MPC_COMMON + ("laguerre_pole", "laguerre_terms"),
-    "nmpc": _MPC_COMMON + ("sqp_iterations", "sqp_converge", "terminal_cost"),
-}
 MAX_SEED_BASE = 2**31 - 1 - 16
-ROBOT_PARAMETER_NAMES = ("mass", "inertia", "half_track", "wheel_radius", "com_offset", "body_radius")
-SHARED_ROBOT_NAMES = ROBOT_PARAMETER_NAMES + ("max_torque", "max_wheel_speed")
+#: robot parameters of the plant (the robot FMU) and of the planner and controllers (with the limits)
+ROBOT_PARAMETER_NAMES = parameter_names(limits=False)
+SHARED_ROBOT_NAMES = parameter_names()
+
+
+def controller_parameters(kind: str) -> tuple[str, ...]:
+    """The tuning keys a controller FMU of ``kind`` takes as parameters (its settings' fields)."""
+    return tuple(f.name for f in registry.get(kind).tuning())
 
 
 def controller_name(robot: str) -> str:
@@ -87,13 +83,14 @@ def _robot_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
 
 
 def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
-    c: ControllerConfig = s.controller
+    c = s.controller
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
     par.update(step_size=s.simulation.step_size, horizon=c.horizon, n_neighbours=len(s.robots) - 1,
                formation_cost=c.formation_cost,
                delay_steps=1 if s.simulation.stepping == "jacobi" else 0)
-    for name in CONTROLLER_PARAMETERS.get(c.kind, ()):
-        value = getattr(c, name)
+    settings = c.settings_for(c.kind)
+    for name in controller_parameters(c.kind):
+        value = getattr(settings, name)
         if isinstance(value, tuple):
             for k, v in enumerate(value, start=1):
                 par[f"{name}[{k}]"] = float(v)
@@ -110,14 +107,14 @@ def _connections(s: Scenario) -> list[Connection]:
         conns += [Connection(PLANNER, planner_ref_port(i, sig, k), ctrl, ref_port(sig, k))
                   for sig in REF_SIGNALS for k in range(PREVIEW)]
         conns += [Connection(name, f"{sig}_meas", ctrl, sig) for sig in STATE_SIGNALS]
-        conns += [Connection(ctrl, f"tau{w}", name, f"tau{w}") for w in ("R", "L")]
+        conns += [Connection(ctrl, tau, name, tau) for tau in TORQUES]
         neighbours = [j for j in range(len(names)) if j != i]
         for m, j in enumerate(neighbours):
             other = controller_name(names[j])
             conns += [Connection(names[j], f"{sig}_meas", ctrl, nb_state_port(m, sig)) for sig in STATE_SIGNALS]
             conns += [Connection(PLANNER, planner_ref_port(j, sig, 0), ctrl, nb_ref_port(m, sig))
                       for sig in STATE_SIGNALS]
-            conns.append(Connection(other, "plan_t0", ctrl, nb_plan_t0_port(m)))
+            conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
             conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
                       for sig in STATE_SIGNALS for k in range(PREVIEW)]
     return conns
@@ -132,14 +129,14 @@ def _record(s: Scenario) -> list[tuple[str, str]]:
         rec += [(rs.name, v) for v in STATE_SIGNALS + ("v", "omega")]
         rec += [(rs.name, f"{v}_meas") for v in STATE_SIGNALS]
         ctrl = controller_name(rs.name)
-        rec += [(ctrl, v) for v in ("tauR", "tauL", "solve_time", "status", "iterations", "saturated")]
+        rec += [(ctrl, v) for v in TORQUES + DIAGNOSTICS]
     return rec
 
 
 def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
     """The block diagram of scenario ``s`` from built FMU files ``fmus`` (model name -> path)."""
     kind = s.controller.kind
-    model = CONTROLLER_FMUS[kind]
+    model = registry.get(kind).model
     if model not in fmus:
         raise ValueError(f"controller {kind!r} needs the {model} FMU, which is not built")
     components = [_planner_component(s, fmus["Planner"])]

@@ -1,7 +1,7 @@
 """Metrics of one co-simulation run, computed from its recorded columns.
 
 A run is read into a :class:`RunTable` (from the master's
-:class:`~orchestrator.recorder.MemoryRecorder` or from ``trajectories.csv``)
+:class:`~orchestrator.cosim.recorder.MemoryRecorder` or from ``trajectories.csv``)
 and reduced by :func:`compute_metrics` to a plain, JSON-serialisable dict
 whose keys are fixed (users parse ``metrics.json``).  The column names are
 those of docs/design.md, "Instance names and recorded columns":
@@ -123,7 +123,7 @@ class RunTable:
 
         Parameters
         ----------
-        rec : orchestrator.recorder.MemoryRecorder
+        rec : orchestrator.cosim.recorder.MemoryRecorder
             Anything with ``columns`` (list of str), ``data`` (T, C) and
             ``time`` (T,); when ``columns[0]`` is ``"time"`` the first data
             column is the time and is dropped from the columns.

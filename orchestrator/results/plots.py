@@ -18,7 +18,8 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from orchestrator.metrics import RunTable  # noqa: E402
+from controllers import registry  # noqa: E402
+from orchestrator.results.metrics import RunTable  # noqa: E402
 from orchestrator.scenario import Scenario  # noqa: E402
 
 __all__ = ["plot_trajectory", "controller_label"]
@@ -26,13 +27,6 @@ __all__ = ["plot_trajectory", "controller_label"]
 #: figure size [in] and resolution [dots per inch] of the saved figures
 FIGSIZE = (7.0, 7.0)
 DPI = 120
-#: readable names of the controller kinds
-CONTROLLER_NAMES = {
-    "fl": "feedback linearisation",
-    "mpc": "linear MPC",
-    "laguerre": "Laguerre MPC",
-    "nmpc": "nonlinear MPC",
-}
 _OBSTACLE_FACE = "#d9d9d9"
 _OBSTACLE_EDGE = "#404040"
 _MARGIN = 0.3  # blank border around the drawn items [m]
@@ -41,7 +35,7 @@ _MARGIN = 0.3  # blank border around the drawn items [m]
 def controller_label(scenario: Scenario) -> str:
     """``"<controller name>, formation term on|off"`` for titles and legends."""
     kind = scenario.controller.kind
-    name = CONTROLLER_NAMES.get(kind, kind)
+    name = registry.get(kind).title
     return f"{name} ({kind}), formation term {'on' if scenario.controller.formation_cost else 'off'}"
 
 

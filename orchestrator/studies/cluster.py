@@ -1,47 +1,58 @@
-"""What runs on a Dask worker for ``formation sweep``: the FMU cache and one co-simulation.
+"""Dask for the studies' executor: the FMU cache on every worker and the submission loop.
 
-The client builds the FMUs once and registers a :class:`FmuCachePlugin`
-holding their bytes; the scheduler hands it to every worker that joins, also
-to a worker the nanny starts again after a crash and to workers on other
-machines.  Its ``setup`` writes the FMUs into a local cache folder named by
-the SHA-256 of their contents (:func:`cache_dir`), so workers of one host share
+The client registers a :class:`FmuCachePlugin` holding the FMUs' bytes; the scheduler
+hands it to every worker that joins, also to a worker the nanny starts again after a crash
+and to workers on other machines.  Its ``setup`` writes the FMUs into a local cache folder
+named by the SHA-256 of their contents (:func:`cache_dir`), so workers of one host share
 one copy and a rebuilt FMU never mixes with an old one.
 
-:func:`execute_run` is the task: one run of a sweep into its folder
-``DIR/runs/<run_id>/`` (``trajectories.csv``, ``metrics.json``,
-``trajectory.png`` from :func:`orchestrator.runner.run_scenario`, and
-``run.json``: parameters, status, error, worker, attempt).  It never raises
-for a failing run: the failure is its result.
+:func:`run_on_dask` submits the jobs (:func:`orchestrator.studies.executor.run_job`, the FMUs
+from the cache), at most one per worker thread at a time, so that a crash takes down only
+the run that caused it; a run killed with another run's worker before it started is
+submitted again.  :func:`new_local_cluster` and :func:`connect` give the cluster.
 
-This module imports ``distributed`` at the top; :mod:`orchestrator.sweep`
-imports it only when a sweep runs.
+This module imports ``distributed`` at the top; the studies import it only when they run
+on Dask.
 """
 from __future__ import annotations
 
 import hashlib
-import json
+import logging
 import os
 import shutil
-import socket
 import tempfile
 import threading
 import time
-import traceback
+import uuid
+from collections import deque
 from pathlib import Path
+from typing import Callable, Sequence
 
+import dask
+from distributed import Client, LocalCluster, as_completed
 from distributed.diagnostics.plugin import WorkerPlugin
+from distributed.scheduler import KilledWorker
 
-__all__ = ["CACHE_ENV", "FmuCachePlugin", "cache_dir", "install_fmus", "cached_fmus", "execute_run",
-           "read_run_json"]
+from ..errors import UsageError, one_line
+from ..results.metrics import RunTable, compute_metrics, to_json_value
+from .executor import SINGLE_THREAD_ENV, Job, run_job
+from .run_folder import FAILED, read_run_json
+
+__all__ = ["CACHE_ENV", "FmuCachePlugin", "cache_dir", "install_fmus", "cached_fmus", "run_on_dask",
+           "new_local_cluster", "connect", "cluster", "CLUSTER_CONFIG", "CONNECT_TIMEOUT_S"]
 
 #: environment variable naming the FMU cache root on a worker (default: <tmp>/formation-fmu-cache)
 CACHE_ENV = "FORMATION_FMU_CACHE"
-#: exit status of a run made to crash its worker (test-only ``test_fault = "crash"``)
-CRASH_EXIT_STATUS = 70
-#: one co-simulation at a time per process: pythonfmu FMUs share one interpreter and
-#: sys.modules, and the planner's cache is per process (a worker with several threads
-#: runs its tasks one after the other)
-_RUN_LOCK = threading.Lock()
+#: how often a run killed with its worker while it had not started yet is submitted again
+INNOCENT_RETRIES = 3
+#: Dask settings of the LocalCluster's scheduler: a run that kills its worker fails at once
+#: (KilledWorker) instead of being retried on other workers
+CLUSTER_CONFIG = {"distributed.scheduler.allowed-failures": 0}
+#: how long ``--scheduler`` tries to connect before giving up [s]
+CONNECT_TIMEOUT_S = 10.0
+#: error of a run that killed its worker
+KILLED = ("the worker process died during this run (dask KilledWorker: a crash in native code, "
+          "os._exit or the process was killed)")
 
 
 def cache_dir(key: str) -> Path:
@@ -136,92 +147,142 @@ class FmuCachePlugin(WorkerPlugin):
         install_fmus(self.blobs, self.key)
 
 
-def read_run_json(folder: Path) -> dict | None:
-    """A run folder's ``run.json``, or None when absent or unreadable."""
+class cluster:
+    """Context manager giving a connected ``distributed.Client``: the given one, one on an
+    existing scheduler, or one on a new LocalCluster (closed on exit)."""
+
+    def __init__(self, client, scheduler: str | None, workers: int | None, n_runs: int):
+        self.given = client
+        self.scheduler = scheduler
+        self.workers = workers
+        self.n_runs = n_runs
+        self.cluster = None
+        self.client = None
+
+    def __enter__(self):
+        if self.given is not None:
+            return self.given
+        if self.scheduler is not None:
+            self.client = connect(self.scheduler)
+            return self.client
+        n = max(1, min(self.workers or os.cpu_count() or 1, self.n_runs))
+        self.cluster = new_local_cluster(n)
+        self.client = Client(self.cluster)
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        return False
+
+
+def connect(address: str, timeout: float | None = None):
+    """A ``distributed.Client`` on the scheduler at ``address``; UsageError if it cannot connect
+    within ``timeout`` [s] (default :data:`CONNECT_TIMEOUT_S`)."""
+    timeout = CONNECT_TIMEOUT_S if timeout is None else timeout
+
     try:
-        return json.loads((Path(folder) / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
+        return Client(address, timeout=f"{timeout}s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise UsageError(f"formation sweep: --scheduler {address}: cannot connect "
+                         f"({one_line(exc) or type(exc).__name__})") from None
 
 
-def _write_run_json(folder: Path, info: dict) -> None:
-    partial = folder / ".run.json.partial"
-    partial.write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
-    os.replace(partial, folder / "run.json")
+def new_local_cluster(n_workers: int):
+    """A LocalCluster for sweeps: ``n_workers`` single-threaded worker processes with one
+    BLAS thread each, no dashboard, quiet logs, and a scheduler that fails a task at the
+    first worker it kills (:data:`CLUSTER_CONFIG`)."""
+    with dask.config.set(CLUSTER_CONFIG):
+        # no dashboard; its HTTP server (health checks) on a free port, not on 8787 of another cluster
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                            scheduler_kwargs={"dashboard": False}, silence_logs=logging.CRITICAL,
+                            env=dict(SINGLE_THREAD_ENV))
 
 
-def _stop_time(s) -> float:
-    """The scenario's stop time on its step grid, planning the path (cached in this process,
-    so the Planner FMU reuses it) when it is automatic (arrival + settle time)."""
-    from wmr.path import PlanningError
-    from wmr.planner import plan_cached
-
-    from .cli import stop_time_for
-
-    if s.simulation.stop_time is not None:
-        return stop_time_for(s, None)
-    try:
-        plan = plan_cached(*s.planner_arguments())
-    except PlanningError as exc:
-        raise RuntimeError(f"planner: no reachable goal ({exc})") from None
-    return stop_time_for(s, plan)
+def _cached_task_fmus(task: dict) -> dict[str, Path]:
+    return cached_fmus(task["fmu_key"], task["fmu_names"])
 
 
-def execute_run(task: dict) -> dict:
-    """Run one sweep run; never raises for a failing run.
+def _run_cached(task: dict) -> dict:
+    """The Dask task: :func:`~orchestrator.studies.executor.run_job` with the FMUs of this worker's cache."""
+    return run_job(task, _cached_task_fmus)
 
-    Parameters
-    ----------
-    task : dict
-        ``run_id``, ``params``, ``scenario`` (a validated Scenario), ``folder`` (absolute
-        path of the run folder), ``fmu_key`` and ``fmu_names`` (the FMU cache entry),
-        ``fault`` (test-only: ``none``, ``raise`` or ``crash``), ``attempt`` (a token the
-        client uses to tell whether this submission started).
 
-    Returns
-    -------
-    dict
-        ``status`` (``ok`` or ``failed``), ``error``, ``traceback``, ``metrics`` (the
-        run's metrics, also of a run that stopped early; None if it never started
-        simulating), ``task_wall_s`` (whole task [s]), ``worker`` (``host:pid``),
-        ``stop_time`` [s].
+def run_on_dask(client, jobs: Sequence[Job], fmus: dict, done: Callable[[Job, dict], None]) -> tuple[int, int]:
+    """Submit ``jobs`` (dearest first is the caller's order; at most one per worker thread at a
+    time) and call ``done(job, result)`` as each one ends; return (jobs ended, jobs not ended).
+
+    A job whose worker dies ends as failed with :data:`KILLED` (and the metrics of what its
+    ``trajectories.csv`` holds); one killed with another run's worker before it started is
+    submitted again, up to :data:`INNOCENT_RETRIES` times.
     """
-    from .metrics import to_json_value
-    from .runner import run_scenario
+    plugin = FmuCachePlugin.from_paths(fmus)
+    client.register_plugin(plugin)
+    pending = deque(jobs)
+    in_flight: dict = {}
+    attempts: dict[str, int] = {}
+    queue = as_completed()
+    ended = 0
 
-    folder = Path(task["folder"])
-    with _RUN_LOCK:
-        start = time.perf_counter()
-        if folder.exists():
-            shutil.rmtree(folder)  # nothing left of an earlier attempt
-        folder.mkdir(parents=True)
-        info = {"run_id": task["run_id"], "params": task["params"], "status": "running", "error": None,
-                "attempt": task["attempt"], "host": socket.gethostname(), "pid": os.getpid(),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "stop_time": None}
-        _write_run_json(folder, info)
-        result = {"status": "failed", "error": None, "traceback": None, "metrics": None, "stop_time": None}
+    def capacity() -> int:
         try:
-            if task.get("fault") == "crash":  # test-only: die like a segfault would, no cleanup
-                os._exit(CRASH_EXIT_STATUS)
-            if task.get("fault") == "raise":  # test-only
-                raise RuntimeError("test fault: this run was made to fail (test_fault = 'raise')")
-            scenario = task["scenario"]
-            stop = _stop_time(scenario)
-            info["stop_time"] = result["stop_time"] = stop
-            _write_run_json(folder, info)
-            fmus = cached_fmus(task["fmu_key"], task["fmu_names"])
-            outcome = run_scenario(scenario, fmus, folder, stop_time=stop, progress=False)
-            result["metrics"] = to_json_value(outcome.metrics)
-            if outcome.completed:
-                result["status"] = "ok"
-            else:
-                result["error"] = outcome.error or "the run stopped before its stop time"
-        except Exception as exc:  # noqa: BLE001  (one failing run is a result, the sweep goes on)
-            result["error"] = f"{type(exc).__name__}: {exc}"
-            result["traceback"] = traceback.format_exc()
-        result["task_wall_s"] = time.perf_counter() - start
-        result["worker"] = f"{info['host']}:{info['pid']}"
-        info.update(status=result["status"], error=result["error"], traceback=result["traceback"],
-                    task_wall_s=result["task_wall_s"])
-        _write_run_json(folder, info)
-    return result
+            return max(1, sum(client.nthreads().values()))
+        except Exception:  # noqa: BLE001  (scheduler busy or gone: keep one run in flight)
+            return 1
+
+    def fill() -> None:
+        room = capacity() - len(in_flight)
+        while pending and room > 0:
+            job = pending.popleft()
+            token = uuid.uuid4().hex[:12]
+            task = job.task(None, fmu_key=plugin.key, fmu_names=sorted(plugin.blobs), attempt=token)
+            future = client.submit(_run_cached, task, key=f"formation-run-{job.key}-{token}", pure=False)
+            in_flight[future] = (job, token)
+            queue.add(future)
+            room -= 1
+
+    fill()
+    try:
+        for future in queue:
+            job, token = in_flight.pop(future)
+            try:
+                outcome = future.result()
+            except KilledWorker:
+                info = read_run_json(job.folder)
+                began = info is not None and info.get("attempt") == token
+                if not began and attempts.get(job.key, 0) < INNOCENT_RETRIES:
+                    attempts[job.key] = attempts.get(job.key, 0) + 1
+                    pending.appendleft(job)  # killed with another run's worker before it started
+                    future.release()
+                    fill()
+                    continue
+                outcome = _crashed(job, info if began else None)
+            except Exception as exc:  # noqa: BLE001  (e.g. the task could not be sent or unpickled)
+                outcome = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}", "metrics": None}
+            future.release()
+            ended += 1
+            done(job, outcome)
+            fill()
+    finally:
+        for future in list(in_flight):
+            future.cancel()
+    return ended, len(jobs) - ended
+
+
+def _crashed(job: Job, info: dict | None) -> dict:
+    """The result of a job that killed its worker: the error, and the metrics of what its
+    ``trajectories.csv`` holds when the client can read it."""
+    outcome = {"status": FAILED, "error": KILLED, "metrics": None,
+               "worker": None if info is None else f"{info.get('host')}:{info.get('pid')}"}
+    csv_path = Path(job.folder) / "trajectories.csv"
+    if csv_path.is_file():
+        try:
+            table = RunTable.from_csv(csv_path)
+            stop = info.get("stop_time") if info else None
+            outcome["metrics"] = to_json_value(compute_metrics(table, job.scenario, wall_time_s=float("nan"),
+                                                               completed=False, error=KILLED, stop_time=stop))
+        except Exception:  # noqa: BLE001  (a CSV cut before its header: no metrics)
+            pass
+    return outcome

@@ -1,7 +1,7 @@
 """Figures of the study report, one per figure of the paper's simulation results.
 
 Every function draws one PNG from recorded runs (:class:`Trace`: a label, a
-colour and the run's :class:`~orchestrator.metrics.RunTable`, or ``None`` for
+colour and the run's :class:`~orchestrator.results.metrics.RunTable`, or ``None`` for
 a run that failed before recording anything or was not run) and the
 :class:`~orchestrator.scenario.Scenario` (obstacles, robot names, limits,
 ``[[disturbances]]``, whose intervals are shaded on every time axis).  Time
@@ -42,24 +42,36 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 
-from orchestrator.metrics import RunTable  # noqa: E402
-from orchestrator.plots import (_draw_obstacles, _draw_robot, _draw_virtual_centre,  # noqa: E402
+from controllers import registry  # noqa: E402
+from orchestrator.results.metrics import RunTable  # noqa: E402
+from orchestrator.results.plots import (_draw_obstacles, _draw_robot, _draw_virtual_centre,  # noqa: E402
                                 _limits)
 from orchestrator.scenario import Scenario  # noqa: E402
 from wmr.formation import pair_position_errors, tracking_error  # noqa: E402
 
 __all__ = [
-    "Trace", "KIND_COLOURS", "KIND_STYLES", "DPI", "shade_disturbances", "plot_paths", "plot_formation_errors",
+    "Trace", "kind_colour", "kind_style", "DPI", "shade_disturbances", "plot_paths", "plot_formation_errors",
     "plot_tracking_errors", "plot_torques", "plot_wheel_speeds", "plot_wheel_speed_tracking",
     "plot_comparison", "tracking_total", "effort_total",
 ]
 
 #: resolution of the saved figures [dots per inch]
 DPI = 110
-#: one colour per controller kind, the same in every figure
-KIND_COLOURS = {"fl": "C0", "mpc": "C1", "laguerre": "C2", "nmpc": "C3"}
-#: and one line style (MPC and Laguerre MPC often lie on top of each other)
-KIND_STYLES = {"fl": "-", "mpc": "--", "laguerre": "-.", "nmpc": "-"}
+#: line styles by the kind's place in the registry (MPC and Laguerre MPC often lie on top of each other)
+_STYLES = ("-", "--", "-.", "-")
+
+
+def kind_colour(kind: str) -> str:
+    """One colour per controller kind, the same in every figure: matplotlib's cycle colour of
+    the kind's place in :mod:`controllers.registry` (C7 for an unregistered one)."""
+    names = registry.kind_names()
+    return f"C{names.index(kind) % 10}" if kind in names else "C7"
+
+
+def kind_style(kind: str) -> str:
+    """One line style per controller kind (by its place in the registry)."""
+    names = registry.kind_names()
+    return _STYLES[names.index(kind) % len(_STYLES)] if kind in names else "-"
 _LIMIT_STYLE = dict(color="#b2182b", linestyle=":", linewidth=1.2)
 _DISTURBANCE_COLOUR = "#fdb863"
 #: at most this many robot pairs get a panel of their own (more: one panel of the RMS over pairs)

@@ -1,11 +1,12 @@
 """The study of the paper's simulation results: runs in parallel, figures, claims, report.
 
 ``formation report`` (:func:`make_report`) runs a list of :class:`StudyRun`
-entries (default: :func:`default_study`) of one scenario in parallel worker
-processes, each with :func:`orchestrator.runner.run_scenario`, and writes::
+entries (default: :func:`~orchestrator.studies.report.study.default_study`) of one scenario in
+parallel worker processes (the studies' executor, :mod:`orchestrator.studies.executor`), each
+one pass of :func:`orchestrator.pipeline.run_scenario`, and writes::
 
     DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, run.json (what was run, status)
-    DIR/figures/       one PNG per figure of the paper (see orchestrator/report_figures.py)
+    DIR/figures/       one PNG per figure of the paper (see orchestrator/studies/report/figures.py)
     DIR/study.json     the study: scenario, stop time, runs in order, workers, wall times
     DIR/claims.json    the claims table (also in the report)
     DIR/report.md      the report (scenario, choices, Table 5 analogue, claims, figures, runs)
@@ -19,62 +20,45 @@ that needs it says "not run".
 """
 from __future__ import annotations
 
-import argparse
 import html
 import json
-import math
-import multiprocessing
 import os
 import re
 import shutil
 import time
-import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from os import PathLike
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Iterable, Sequence
 
 import markdown
+import numpy as np
+from tqdm import tqdm
 
-from wmr.config import CONTROLLER_KINDS
+from wmr.formation import pair_position_errors
 
-from .scenario import NoiseConfig, Scenario, scenario_label
+from ...errors import shorten
+from ...planning import stop_time_for
+from ...results.metrics import RunTable
+from ...scenario import Scenario, scenario_label
+from ..executor import Job, record_failure, run_local
+from ..run_folder import OK, RUNNING, fresh_folder
+from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
+                    ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
+                    load_runs)
 
 __all__ = [
-    "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "parse_controllers",
-    "parse_workers", "RunRecord", "load_runs", "run_study", "Claim", "claims_from_records",
-    "claims_from_runs", "table5_rows", "build_report", "make_report", "ReportResult", "FIGURES",
-    "VERDICTS",
+    "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "RunRecord", "load_runs",
+    "run_study", "Claim", "claims_from_records", "claims_from_runs", "table5_rows", "build_report", "make_report",
+    "ReportResult", "FIGURES", "VERDICTS",
 ]
 
-#: the controller kinds of the study, in the order of every table and figure
-STUDY_KINDS: tuple[str, ...] = tuple(CONTROLLER_KINDS)
-#: short names in tables and legends
-KIND_LABELS = {"fl": "FL", "mpc": "MPC", "laguerre": "Laguerre MPC", "nmpc": "NMPC"}
-#: measurement noise of the noise runs (the paper gives none): about 1 cm and 0.6 degree on the pose,
-#: 1 % of the wheel-speed limit on the wheel speeds; one fixed seed, so FL and NMPC see the same noise
-STUDY_NOISE = NoiseConfig(position_std=0.01, heading_std=0.01, wheel_speed_std=0.1, seed=1)
-#: controller of the wheel-speed-constraint study (the paper's Figs. 13, 14 use NMPC)
-CONSTRAINT_KIND = "nmpc"
-#: controllers compared under measurement noise (the paper: NMPC against feedback linearisation)
-NOISE_KINDS = ("nmpc", "fl")
-#: what a run stands for in the study
-ROLE_NOMINAL = "nominal"  # the scenario as given (disturbance on), formation term on or off
-ROLE_NOISE = "noise"  # formation term on, with STUDY_NOISE
-ROLE_NO_WHEEL_CONSTRAINT = "no_wheel_constraint"  # formation term on, wheel-speed constraint off
-ROLE_EXTRA = "extra"  # anything else: reported, used by no claim
-ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
 #: verdicts of a claim
 REPRODUCED, NOT_REPRODUCED, NOT_RUN = "reproduced", "not reproduced", "not run"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, NOT_RUN)
 #: a peak counts as within its limit up to this relative excess (float rounding of a clipped value)
 LIMIT_RTOL = 1e-6
-#: status of a run in run.json
-COMPLETED, FAILED, RUNNING = "completed", "failed", "running"
 #: the figure files, in report order: file stem -> (paper figure, caption)
 FIGURES = {
     "fig05_paths_without_formation": ("Fig. 5", "Paths of the robots (solid) and their references (dotted), the "
@@ -99,381 +83,10 @@ FIGURES = {
     "comparison": ("Table 5", "The controllers compared: formation error RMS, tracking IAE (sum over robots of "
                               "E1 + E2 + E3) and control effort (sum over robots of U1 + U2)."),
 }
-_REPO_ROOT = Path(__file__).resolve().parent.parent
-CHOICES_FILE = _REPO_ROOT / "docs" / "choices.md"
-
-
-# =========================================================================== the study
-@dataclass(frozen=True)
-class StudyRun:
-    """One run of the study.
-
-    Attributes
-    ----------
-    name : str
-        Folder name under ``runs/`` (letters, digits, ``_``, ``-``), unique in a study.
-    kind : str
-        Controller kind (``fl``, ``mpc``, ``laguerre``, ``nmpc``).
-    formation_cost : bool
-        Formation term on or off.
-    noise : NoiseConfig or None
-        Measurement noise replacing the scenario's ``[noise]``; None keeps the scenario's.
-    wheel_speed_constraint : bool
-        ``controller.wheel_speed_constraint`` (the MPCs' |w| <= max_wheel_speed; FL ignores it).
-    role : str
-        One of :data:`ROLES`: which claims may use the run.
-    overrides : tuple of (table, field, value)
-        Further replacements, e.g. ``(("controller", "horizon", 5),)``; applied (and
-        validated) in the worker.
-    """
-
-    name: str
-    kind: str
-    formation_cost: bool = True
-    noise: NoiseConfig | None = None
-    wheel_speed_constraint: bool = True
-    role: str = ROLE_NOMINAL
-    overrides: tuple = ()
-
-    def __post_init__(self) -> None:
-        if not re.fullmatch(r"[A-Za-z0-9_-]+", str(self.name)):
-            raise ValueError(f"study run name {self.name!r}: expected letters, digits, '_' or '-'")
-        if self.role not in ROLES:
-            raise ValueError(f"study run {self.name}: role {self.role!r} is not one of {ROLES}")
-        object.__setattr__(self, "overrides", tuple(tuple(o) for o in self.overrides))
-
-    def apply(self, base: Scenario) -> Scenario:
-        """The scenario of this run: ``base`` with the run's settings (validated again)."""
-        s = base.with_overrides(controller_kind=self.kind, formation_cost=self.formation_cost)
-        s = replace(s, controller=replace(s.controller, wheel_speed_constraint=self.wheel_speed_constraint))
-        if self.noise is not None:
-            s = replace(s, noise=self.noise)
-        for table, name, value in self.overrides:
-            s = replace(s, **{table: replace(getattr(s, table), **{name: value})})
-        return s
-
-    def describe(self) -> str:
-        """One line: controller, formation term, noise, constraint, overrides."""
-        parts = [KIND_LABELS.get(self.kind, self.kind), f"formation term {'on' if self.formation_cost else 'off'}"]
-        if self.noise is not None:
-            n = self.noise
-            parts.append(f"noise {n.position_std:g} m, {n.heading_std:g} rad, {n.wheel_speed_std:g} rad/s "
-                         f"(seed {n.seed})")
-        if not self.wheel_speed_constraint:
-            parts.append("no wheel-speed constraint")
-        parts += [f"{t}.{f} = {v!r}" for t, f, v in self.overrides]
-        return ", ".join(parts)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["noise"] = None if self.noise is None else asdict(self.noise)
-        d["overrides"] = [list(o) for o in self.overrides]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> StudyRun:
-        d = dict(d)
-        if d.get("noise") is not None:
-            d["noise"] = NoiseConfig(**d["noise"])
-        d["overrides"] = tuple(tuple(o) for o in d.get("overrides", ()))
-        return cls(**d)
-
-
-def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfig = STUDY_NOISE,
-                  constraint_kind: str = CONSTRAINT_KIND, noise_kinds: Sequence[str] = NOISE_KINDS) -> list[StudyRun]:
-    """The runs of the paper's simulation results for the given controllers.
-
-    Every run keeps the scenario's ``[[disturbances]]`` (the paper's disturbance on robot 1).
-
-    Parameters
-    ----------
-    controllers : iterable of str
-        Controller kinds to include; runs of other kinds are left out.
-    noise : NoiseConfig
-        Measurement noise of the noise runs.
-    constraint_kind : str
-        Controller run again without the wheel-speed constraint (Figs. 13, 14).
-    noise_kinds : sequence of str
-        Controllers run again under ``noise`` (the paper: NMPC and FL).
-
-    Returns
-    -------
-    list of StudyRun
-        For every kind: ``<kind>_formation`` and ``<kind>_no_formation``; for the
-        noise kinds ``<kind>_noise``; for the constraint kind ``<kind>_no_wheel_constraint``.
-    """
-    kinds = [k for k in STUDY_KINDS if k in set(controllers)]
-    runs: list[StudyRun] = []
-    for kind in kinds:
-        runs.append(StudyRun(f"{kind}_formation", kind, formation_cost=True))
-        runs.append(StudyRun(f"{kind}_no_formation", kind, formation_cost=False))
-    for kind in noise_kinds:
-        if kind in kinds:
-            runs.append(StudyRun(f"{kind}_noise", kind, noise=noise, role=ROLE_NOISE))
-    if constraint_kind in kinds:
-        runs.append(StudyRun(f"{constraint_kind}_no_wheel_constraint", constraint_kind,
-                             wheel_speed_constraint=False, role=ROLE_NO_WHEEL_CONSTRAINT))
-    return runs
-
-
-def parse_controllers(text: str) -> tuple[str, ...]:
-    """argparse type of ``--controllers``: ``"fl,mpc"`` -> ``("fl", "mpc")`` (kinds checked, order of the study)."""
-    kinds = [k.strip() for k in str(text).split(",") if k.strip()]
-    unknown = [k for k in kinds if k not in STUDY_KINDS]
-    if not kinds or unknown:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(STUDY_KINDS)}, got {text!r}")
-    return tuple(k for k in STUDY_KINDS if k in kinds)
-
-
-def parse_workers(text: str) -> int:
-    """argparse type of ``--workers``: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
-# =========================================================================== records of runs
-@dataclass
-class RunRecord:
-    """A run of the study as found in its folder.
-
-    Attributes
-    ----------
-    run : StudyRun
-    status : str
-        ``completed``, ``failed`` or ``running`` (a run that never finished).
-    error : str or None
-    wall_time_s : float or None
-    metrics : dict or None
-        ``metrics.json`` (None when the run failed before writing it).
-    folder : Path
-    """
-
-    run: StudyRun
-    status: str
-    error: str | None
-    wall_time_s: float | None
-    metrics: dict | None
-    folder: Path
-    info: dict = field(default_factory=dict)
-
-    @property
-    def usable(self) -> bool:
-        """Completed, with metrics that say so: the claims use only these."""
-        return self.status == COMPLETED and bool(self.metrics) and bool(self.metrics.get("completed"))
-
-    def why_not(self) -> str:
-        """Why the run cannot back a claim, for the evidence column."""
-        if self.status == COMPLETED and self.metrics is None:
-            return f"{self.run.name} has no metrics.json"
-        if self.status == COMPLETED and not (self.metrics or {}).get("completed"):
-            return f"{self.run.name} did not complete (metrics.json)"
-        return f"{self.run.name} {self.status}: {_short(self.error)}"
-
-
-def _short(text: str | None, limit: int = 200) -> str:
-    text = " ".join(str(text or "no message").split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _runs_dir(root: Path) -> Path:
-    return root / "runs" if (root / "runs").is_dir() else root
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-
-
-def load_runs(directory: str | PathLike) -> list[RunRecord]:
-    """Read the runs of a study from its folders.
-
-    Parameters
-    ----------
-    directory : str or path-like
-        The report directory (with ``runs/`` and ``study.json``) or its ``runs/`` folder.
-        With ``study.json`` the runs it lists are read, in its order; without it every
-        sub-folder holding a ``run.json``, sorted by name.
-
-    Returns
-    -------
-    list of RunRecord
-    """
-    root = Path(directory)
-    runs_dir = _runs_dir(root)
-    study = _read_json(root / "study.json")
-    if study and study.get("runs"):
-        names = [r["name"] for r in study["runs"]]
-        folders = [runs_dir / n for n in names]
-    else:
-        folders = sorted(p.parent for p in runs_dir.glob("*/run.json"))
-        names = [p.name for p in folders]
-    records = []
-    for name, folder in zip(names, folders):
-        info = _read_json(folder / "run.json")
-        if info is None:
-            entry = next((r for r in (study or {}).get("runs", []) if r["name"] == name), None)
-            if entry is None:
-                continue
-            info = {"run": entry, "status": FAILED, "error": f"no run.json in {folder}"}
-        records.append(RunRecord(run=StudyRun.from_dict(info["run"]), status=info.get("status", FAILED),
-                                 error=info.get("error"), wall_time_s=info.get("wall_time_s"),
-                                 metrics=_read_json(folder / "metrics.json"), folder=folder, info=info))
-    return records
-
-
-def _write_run_json(folder: Path, run: StudyRun, **info) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    payload = {"run": run.to_dict(), "description": run.describe(), **info}
-    tmp = folder / ".run.json.partial"
-    tmp.write_text(json.dumps(payload, indent=2, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, folder / "run.json")
-
-
-# =========================================================================== running
-def _execute(base: Scenario, run: StudyRun, fmus: dict, folder: str, stop_time: float) -> dict:
-    """Worker: one run into ``folder``; never raises (the failure is the result)."""
-    from .runner import run_scenario
-
-    folder = Path(folder)
-    start = time.perf_counter()
-    _write_run_json(folder, run, status=RUNNING, error=None, wall_time_s=None, stop_time=stop_time)
-    tb = None
-    try:
-        scenario = run.apply(base)
-        _write_run_json(folder, run, status=RUNNING, error=None, wall_time_s=None, stop_time=stop_time,
-                        **_scenario_facts(scenario))
-        outcome = run_scenario(scenario, fmus, folder, stop_time=stop_time, progress=False)
-        status, error = (COMPLETED, None) if outcome.completed else (FAILED, outcome.error or "stopped early")
-    except Exception as exc:  # noqa: BLE001  (any failure of one run is reported, the study goes on)
-        status, error, tb = FAILED, f"{type(exc).__name__}: {exc}", traceback.format_exc()
-    result = {"status": status, "error": error, "traceback": tb, "wall_time_s": time.perf_counter() - start,
-              "stop_time": stop_time, "pid": os.getpid(), **_scenario_facts(base)}
-    _write_run_json(folder, run, **result)
-    return result
-
-
-def _scenario_facts(s: Scenario) -> dict:
-    """What the claims need to know of a run's scenario beyond its metrics."""
-    return {"robots": [r.name for r in s.robots],
-            "disturbances": [{"robot": d.robot, "start": d.start, "stop": d.stop, "torque": list(d.torque)}
-                             for d in s.disturbances]}
-
-
-@contextmanager
-def _single_threaded_numerics():
-    """Let every worker use one BLAS/OpenMP thread (the workers already fill the cores)."""
-    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    saved = {n: os.environ.get(n) for n in names}
-    for n in names:
-        os.environ.setdefault(n, "1")
-    try:
-        yield
-    finally:
-        for n, v in saved.items():
-            if v is None:
-                os.environ.pop(n, None)
-            else:
-                os.environ[n] = v
-
-
-def _pool(jobs, base, fmus, stop_time, workers, done: Callable) -> list:
-    """Run ``jobs`` [(run, folder)] on a spawn-context pool; return the jobs whose worker died."""
-    broken = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_execute, base, run, fmus, str(folder), stop_time): (run, folder)
-                   for run, folder in jobs}
-        for future in as_completed(futures):
-            run, folder = futures[future]
-            try:
-                result = future.result()
-            except BrokenProcessPool:
-                broken.append((run, folder))
-                continue
-            except Exception as exc:  # noqa: BLE001  (e.g. arguments that could not be sent)
-                result = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}", "wall_time_s": None}
-                _write_run_json(folder, run, **result)
-            done(run, result)
-    return broken
-
-
-def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathLike, *, fmus: dict,
-              stop_time: float, workers: int | None = None, progress: bool = True) -> dict[str, dict]:
-    """Run every study entry in parallel worker processes into ``out_dir/runs/<name>/``.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        The base scenario; each run applies its settings to it in its worker.
-    runs : sequence of StudyRun
-    out_dir : str or path-like
-    fmus : dict
-        FMU model name -> path of the built FMU (built once by the caller).
-    stop_time : float
-        Simulated time of every run [s].
-    workers : int, optional
-        Worker processes (default ``os.cpu_count()``), at most one per run.
-    progress : bool
-        A tqdm bar over finished runs, and one line per finished run.
-
-    Returns
-    -------
-    dict
-        Run name -> ``{"status", "error", "wall_time_s", ...}``.  A run whose worker process
-        died is retried once alone in a fresh process; if that dies too it is failed.
-
-    Notes
-    -----
-    The workers are started with the ``spawn`` method (no fork of a threaded parent):
-    they import the parent's main module again, so a script calling this needs the
-    ``if __name__ == "__main__":`` guard (the ``formation`` command has it).
-    """
-    from tqdm import tqdm
-
-    runs_dir = Path(out_dir) / "runs"
-    jobs = []
-    for run in runs:
-        folder = runs_dir / run.name
-        if folder.exists():
-            shutil.rmtree(folder)  # no stale files of an earlier study
-        folder.mkdir(parents=True)
-        jobs.append((run, folder))
-    # longest runs first, so that the last worker is not left alone with a long run
-    cost = {"nmpc": 3, "laguerre": 2, "mpc": 2, "fl": 1}
-    jobs.sort(key=lambda job: -cost.get(job[0].kind, 2))
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
-    results: dict[str, dict] = {}
-    bar = tqdm(total=len(jobs), unit="run", desc="study", dynamic_ncols=True, disable=not progress)
-
-    def done(run: StudyRun, result: dict) -> None:
-        results[run.name] = result
-        if progress:
-            wall = result.get("wall_time_s")
-            what = "done" if result["status"] == COMPLETED else f"FAILED: {_short(result.get('error'), 120)}"
-            bar.write(f"  {run.name}: {what}" + (f" ({wall:.1f} s)" if wall else ""))
-        bar.update()
-
-    try:
-        with _single_threaded_numerics():
-            if jobs:
-                broken = _pool(jobs, scenario, fmus, stop_time, workers, done)
-                for job in broken:  # a worker died and took the pool with it: run each again on its own
-                    if _pool([job], scenario, fmus, stop_time, 1, done):
-                        result = {"status": FAILED, "wall_time_s": None,
-                                  "error": "the worker process died during this run (crashed, killed, or could not "
-                                           "start: a script that calls make_report needs an "
-                                           "`if __name__ == \"__main__\":` guard)"}
-                        _write_run_json(job[1], job[0], **result)
-                        done(job[0], result)
-    finally:
-        bar.close()
-    return results
+#: docs/choices.md as the package ships it (a link to it in the source tree; the file itself in a wheel)
+CHOICES_FILE = Path(__file__).resolve().parent / "choices.md"
+#: the copy of it that a report writes beside report.md (so its link never points outside the report)
+CHOICES_COPY = "choices.md"
 
 
 # =========================================================================== claims
@@ -561,12 +174,6 @@ def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
 
     Read from the run's trajectories.csv; None without a disturbance, robots or readable columns.
     """
-    import numpy as np
-
-    from wmr.formation import pair_position_errors
-
-    from .metrics import RunTable
-
     names, disturbances = rec.info.get("robots"), rec.info.get("disturbances")
     if not names or len(names) < 2 or not disturbances:
         return None
@@ -916,11 +523,11 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
         ["stop time", "not stated", "the same for every run of the study", "comparable integrals"],
     ])
     choices = choices_tables()
-    link = _rel(CHOICES_FILE, out_dir)
     if not choices:
-        doc.p(f"The project's choices are in [docs/choices.md]({link}) (not found when this report was written).")
+        doc.p("The project's choices (docs/choices.md) were not found when this report was written.")
         return
-    doc.p(f"The project's choices, quoted from [docs/choices.md]({link}):")
+    shutil.copyfile(CHOICES_FILE, out_dir / CHOICES_COPY)
+    doc.p(f"The project's choices, quoted from docs/choices.md (a copy: [{CHOICES_COPY}]({CHOICES_COPY})):")
     for section, header, rows in choices:
         if section:
             doc.h(3, section)
@@ -935,7 +542,7 @@ def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> Non
         link = _rel(r.folder, out_dir)
         files = " ".join(f"[{f}]({link}/{f})" for f in ("metrics.json", "trajectories.csv", "trajectory.png")
                          if (r.folder / f).exists())
-        status = r.status if r.status != COMPLETED or m.get("completed") else "incomplete"
+        status = r.status if r.status != OK or m.get("completed") else "incomplete"
         rows.append([f"`{r.run.name}`", r.run.describe(), status, _g(r.wall_time_s, 3),
                      _g(m.get("final_time"), 4), {True: "yes", False: "no"}.get(m.get("goal_reached"), "n/a"),
                      _g(m.get("formation_error_rms")), _g(m.get("max_abs_torque")), _g(m.get("max_abs_wheel_speed")),
@@ -947,11 +554,11 @@ def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> Non
     failed = [r for r in records if not r.usable]
     if failed:
         doc.p("**Failed runs** (the others went on):")
-        doc.bullets([f"`{r.run.name}`: {_short(r.error or r.why_not(), 400)}" for r in failed])
+        doc.bullets([f"`{r.run.name}`: {shorten(r.error or r.why_not(), 400)}" for r in failed])
 
 
 def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linestyle: str = "-"):
-    from .report_figures import Trace
+    from .figures import Trace  # matplotlib (~0.4 s to import): only when drawing
 
     if rec is None:
         return Trace(label, None, colour, "not run", "not in the study", linestyle)
@@ -959,12 +566,10 @@ def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linesty
     if rec.usable:
         return Trace(label, table, colour, linestyle=linestyle)
     return Trace(label, table, colour, "failed" if rec.status != RUNNING else "unfinished",
-                 _short(rec.error or rec.why_not(), 70), linestyle)
+                 shorten(rec.error or rec.why_not(), 70), linestyle)
 
 
 def _load_tables(records: Sequence[RunRecord]) -> dict:
-    from .metrics import RunTable
-
     tables = {}
     for r in records:
         csv = r.folder / "trajectories.csv"
@@ -983,7 +588,7 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
     dict
         Figure stem -> written path, or -> the reason it was not drawn (str).
     """
-    from . import report_figures as rf
+    from . import figures as rf  # matplotlib (~0.4 s to import): only when drawing
 
     fig_dir = Path(fig_dir)
     for stem in FIGURES:  # no figure of an earlier study is left to look current
@@ -993,8 +598,8 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
     out: dict[str, str | Path] = {}
     if not kinds:
         return {stem: "no nominal run in the study" for stem in FIGURES}
-    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.KIND_COLOURS.get(k, "C7"),
-                          tables, rf.KIND_STYLES.get(k, "-")) for k in kinds] for fc in (False, True)}
+    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.kind_colour(k),
+                          tables, rf.kind_style(k)) for k in kinds] for fc in (False, True)}
     case = {False: "(a) without formation term", True: "(b) with formation term"}
     no_data = "not drawn: no run of this figure recorded any data (see Runs)"
     for fc, prefix in ((False, "without"), (True, "with")):
@@ -1141,15 +746,66 @@ class ReportResult:
         return [r for r in self.records if not r.usable]
 
 
-def _stop_time(scenario: Scenario, stop_time: float | None) -> float:
-    """The given stop time, the scenario's, or the planned arrival + settle time; on the step grid."""
-    h = scenario.simulation.step_size
-    t = stop_time if stop_time is not None else scenario.simulation.stop_time
-    if t is None:
-        from .cli import _plan  # the plan `formation run` makes, bad input reported alike
+def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathLike, *, fmus: dict,
+              stop_time: float, workers: int | None = None, progress: bool = True) -> dict[str, dict]:
+    """Run every study entry in parallel worker processes into ``out_dir/runs/<name>/``.
 
-        t = _plan(scenario).arrival_time + scenario.simulation.settle_time
-    return math.ceil(t / h - 1e-9) * h
+    Parameters
+    ----------
+    scenario : Scenario
+        The base scenario; each run applies its settings to it (a run whose settings are
+        invalid fails alone, without being run).
+    runs : sequence of StudyRun
+    out_dir : str or path-like
+    fmus : dict
+        FMU model name -> path of the built FMU (built once by the caller).
+    stop_time : float
+        Simulated time of every run [s].
+    workers : int, optional
+        Worker processes (default ``os.cpu_count()``), at most one per run.
+    progress : bool
+        A tqdm bar over finished runs, and one line per finished run.
+
+    Returns
+    -------
+    dict
+        Run name -> the executor's result (``status``, ``error``, ``task_wall_s``, ...).  A run
+        whose worker process died is retried once alone in a fresh process
+        (:func:`orchestrator.studies.executor.run_local`).
+    """
+    runs_dir = Path(out_dir) / "runs"
+    results: dict[str, dict] = {}
+    jobs = []
+    bar = tqdm(total=len(runs), unit="run", desc="study", dynamic_ncols=True, disable=not progress)
+
+    def done(job: Job, result: dict) -> None:
+        results[job.key] = result
+        if progress:
+            wall = result.get("task_wall_s")
+            what = "done" if result["status"] == OK else f"FAILED: {shorten(result.get('error'), 120)}"
+            bar.write(f"  {job.key}: {what}" + (f" ({wall:.1f} s)" if wall else ""))
+        bar.update()
+
+    try:
+        for run in runs:
+            folder = fresh_folder(runs_dir / run.name)  # no stale files of an earlier study
+            info = {"run": run.to_dict(), "description": run.describe(), **_scenario_facts(scenario)}
+            try:
+                jobs.append(Job(run.name, folder, run.apply(scenario), info, stop_time))
+            except ValueError as exc:  # invalid settings of this run: it fails, the others go on
+                job = Job(run.name, folder, scenario, info, stop_time)
+                done(job, record_failure(job, f"{type(exc).__name__}: {exc}"))
+        run_local(jobs, fmus, workers=workers, done=done)
+    finally:
+        bar.close()
+    return results
+
+
+def _scenario_facts(s: Scenario) -> dict:
+    """What the claims need to know of a run's scenario beyond its metrics."""
+    return {"robots": [r.name for r in s.robots],
+            "disturbances": [{"robot": d.robot, "start": d.start, "stop": d.stop, "torque": list(d.torque)}
+                             for d in s.disturbances]}
 
 
 def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
@@ -1171,7 +827,8 @@ def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
     workers : int, optional
         Worker processes (default ``os.cpu_count()``).
     stop_time : float, optional
-        Simulated time of every run [s]; default the scenario's, else arrival + settle time.
+        Simulated time of every run [s], on the step grid; default
+        :func:`orchestrator.planning.stop_time_for` (the scenario's, else arrival + settle time).
     progress : bool
         Progress bar and a line per finished run.
 
@@ -1185,7 +842,7 @@ def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
     duplicates = sorted({r.name for r in runs if sum(q.name == r.name for q in runs) > 1})
     if duplicates:
         raise ValueError(f"study run names must be unique: {duplicates}")
-    stop = _stop_time(scenario, stop_time)
+    stop = stop_time if stop_time is not None else stop_time_for(scenario)
     out_dir.mkdir(parents=True, exist_ok=True)
     n_workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(runs))))
     study_info = {"scenario": scenario.source, "scenario_label": scenario_label(scenario), "stop_time": stop,
@@ -1201,7 +858,7 @@ def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
     records = built["records"]
     summary = [f"study: {len(records)} runs of {stop:g} s simulated, {sum(r.usable for r in records)} completed, "
                f"runs took {runs_wall:.1f} s on {n_workers} workers"]
-    summary += [f"  FAILED {r.run.name}: {_short(r.error or r.why_not(), 160)}" for r in records if not r.usable]
+    summary += [f"  FAILED {r.run.name}: {shorten(r.error or r.why_not(), 160)}" for r in records if not r.usable]
     summary += [f"claim {c.id}: {c.verdict}" for c in built["claims"]]
     summary.append(f"report: {built['markdown']} and {built['html']}")
     return ReportResult(out_dir, records, built["claims"], built["figures"], built["markdown"], built["html"],

@@ -6,7 +6,7 @@ run finishes, with the columns (:func:`result_columns`):
 * ``run_id``, ``status`` (``ok`` or ``failed``), ``error`` (empty when ok);
 * one column per parameter of the sweep (Monte Carlo: ``sample`` first), the
   value as written in the sweep file (lists as JSON);
-* every metric of :func:`orchestrator.metrics.compute_metrics`, nested keys
+* every metric of :func:`orchestrator.results.metrics.compute_metrics`, nested keys
   joined with dots and per-robot lists named by component, e.g.
   ``robots.robot1.tracking_iae.x`` or ``controller_step_ms.p95``; a metric that
   is also a parameter (``controller``, ``formation_cost``) appears once; the
@@ -21,20 +21,26 @@ that measure wall-clock time and differ between identical runs.
 A rerun reads the file back: a run id with a row whose status is ``ok`` (and,
 without ``--retry-failed``, any row) is not run again; the last row of a run
 id is its result.  ``DIR/sweep.json`` records the sweep's fingerprint
-(:attr:`orchestrator.sweep.Sweep.fingerprint`): a directory holding another
+(:attr:`orchestrator.studies.sweep.spec.Sweep.fingerprint`): a directory holding another
 sweep's results is refused rather than mixed.
 """
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .sweep import Sweep, SweepRun
+import numpy as np
+
+from controllers import registry
+from fmus.build import source_hash
+
+from ...errors import UsageError
+from ...results.metrics import RunTable, compute_metrics
+from .spec import Sweep, SweepRun
 
 __all__ = ["FIXED_COLUMNS", "TAIL_COLUMNS", "WALL_CLOCK_COLUMNS", "SUMMARY_METRICS", "flatten_metrics",
            "result_columns", "encode_cell", "read_results", "ResultsFile", "write_summary", "metric_value"]
@@ -73,10 +79,6 @@ def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
 
 def _template_metrics(scenario) -> dict:
     """The metric keys of a run of ``scenario`` (those of a run that recorded nothing)."""
-    import numpy as np
-
-    from .metrics import RunTable, compute_metrics
-
     empty = RunTable(time=np.empty(0), columns=(), data=np.empty((0, 0)))
     return flatten_metrics(compute_metrics(empty, scenario, wall_time_s=0.0, completed=False))
 
@@ -175,10 +177,6 @@ class ResultsFile:
 
     # ----------------------------------------------------------------- lock, fingerprint
     def _take_lock(self) -> None:
-        import fcntl
-
-        from .cli import UsageError
-
         self._lock = open(self.out_dir / ".sweep.lock", "a+", encoding="utf-8")
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -193,8 +191,6 @@ class ResultsFile:
             self._lock = None
 
     def _check_fingerprint(self) -> None:
-        from .cli import UsageError
-
         record = self.out_dir / "sweep.json"
         try:
             known = json.loads(record.read_text(encoding="utf-8"))
@@ -209,7 +205,6 @@ class ResultsFile:
             raise UsageError(f"formation sweep: {self.out_dir}: holds the results of another sweep "
                              f"({known.get('file', '?')}; its base scenario, overrides, seed, parameters or "
                              "distributions differ); use another --out or delete that directory")
-        from fmus.build import source_hash
 
         info = {"file": str(self.sweep.path), "fingerprint": self.sweep.fingerprint, "mode": self.sweep.mode,
                 "base": self.sweep.base, "base_path": str(self.sweep.base_path), "seed": self.sweep.seed,
@@ -316,18 +311,16 @@ _TERM_COLOURS = {"true": "tab:blue", "false": "tab:orange"}
 
 def _groups(rows: dict[str, dict]) -> dict[str, list[dict]]:
     """Rows by controller kind, in the order fl, mpc, laguerre, nmpc (then any other)."""
-    from wmr.config import CONTROLLER_KINDS
 
     groups: dict[str, list[dict]] = {}
     for row in rows.values():
         groups.setdefault(row.get("controller") or "?", []).append(row)
-    order = [k for k in CONTROLLER_KINDS if k in groups] + sorted(k for k in groups if k not in CONTROLLER_KINDS)
+    kinds = registry.kind_names()
+    order = [k for k in kinds if k in groups] + sorted(k for k in groups if k not in kinds)
     return {k: groups[k] for k in order}
 
 
 def _stats(values: list[float]) -> dict:
-    import numpy as np
-
     if not values:
         return {"n": 0}
     q25, median, q75 = np.percentile(values, [25, 50, 75])
@@ -359,11 +352,10 @@ def write_summary(sweep: Sweep, rows: dict[str, dict], png: Path, md: Path) -> N
 
 
 def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
-    import matplotlib
+    import matplotlib  # ~0.4 s to import: only when the summary is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     kinds = list(groups)
     split = "formation_cost" in sweep.parameters  # colour the points by the formation term

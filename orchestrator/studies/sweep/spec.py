@@ -21,21 +21,16 @@ dict and the concrete, validated :class:`~orchestrator.scenario.Scenario`).
 Every problem is a :class:`~orchestrator.scenario.ScenarioError` with a
 one-line message ``file: dotted.key: expected ..., got ...``.
 
-:func:`run_sweep` (:mod:`orchestrator.sweep_run`) runs them on a Dask
+:func:`~orchestrator.studies.sweep.run.run_sweep` runs them on a Dask
 ``LocalCluster`` (one single-threaded worker process per core by default) or on
 an existing scheduler, streams one row per finished run into
 ``DIR/results.csv``, skips runs already recorded there, and writes
-``DIR/summary.png`` and ``DIR/summary.md`` (:mod:`orchestrator.sweep_results`).
-What runs on a worker is in :mod:`orchestrator.sweep_worker`; the speed-up
-with the number of workers is measured by :mod:`orchestrator.sweep_bench`.
-
-The module keeps its top-level imports light (the ``formation`` command
-imports it to build its parser): NumPy, Dask and matplotlib are imported
-inside the functions that need them.
+``DIR/summary.png`` and ``DIR/summary.md`` (:mod:`orchestrator.studies.sweep.results`).
+What runs on a worker is the studies' executor (:mod:`orchestrator.studies.executor`);
+the speed-up with the number of workers is measured by :mod:`orchestrator.bench.sweep_bench`.
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import difflib
@@ -45,28 +40,25 @@ import json
 import math
 import os
 import re
-import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from wmr.config import CONTROLLER_KINDS
+import numpy as np
 
-from .scenario import MAX_SEED, Scenario, ScenarioError, builtin_scenarios, load_scenario, scenario_from_dict
-from .sweep_run import SweepResult, connect, run_sweep  # noqa: F401  (public API, light imports)
+from controllers import registry
+
+from ...scenario import (BUILTIN_DIR, MAX_SEED, Scenario, ScenarioError, builtin_scenarios, load_scenario,
+                         scenario_from_dict, table_fields)
 
 __all__ = [
-    "Parameter", "SweepRun", "Sweep", "SweepResult", "load_sweep", "sweep_from_text", "run_sweep",
-    "parameter_names", "DISTRIBUTIONS", "MAX_RUNS", "TEST_HOOKS_ENV", "add_arguments", "command",
+    "Parameter", "SweepRun", "Sweep", "load_sweep", "sweep_from_text", "parameter_names", "DISTRIBUTIONS",
+    "MAX_RUNS",
 ]
 
 #: most runs one sweep file may expand to (Cartesian product or Monte Carlo samples)
 MAX_RUNS = 100_000
-#: the environment variable that enables the test-only ``test_fault`` parameter (value ``1``)
-TEST_HOOKS_ENV = "FORMATION_SWEEP_TEST_HOOKS"
-#: values of the test-only ``test_fault`` parameter: nothing, raise an exception, kill the worker process
-TEST_FAULTS = ("none", "raise", "crash")
 #: Monte Carlo distributions and their keys (every key is required)
 DISTRIBUTIONS: dict[str, tuple[str, ...]] = {
     "choice": ("values",),
@@ -167,9 +159,13 @@ class Parameter:
     random: bool = False
 
 
+def _kinds_expected() -> str:
+    return "a controller kind: " + ", ".join(repr(k) for k in registry.kind_names())
+
+
 def _check_kind(value):
-    if not isinstance(value, str) or value not in CONTROLLER_KINDS:
-        raise _Bad("a controller kind: " + ", ".join(repr(k) for k in CONTROLLER_KINDS))
+    if not isinstance(value, str) or value not in registry.kind_names():
+        raise _Bad(_kinds_expected())
     return value
 
 
@@ -226,16 +222,9 @@ def _check_jitter(value):
     return number
 
 
-def _check_fault(value):
-    if value not in TEST_FAULTS:
-        raise _Bad("one of " + ", ".join(repr(f) for f in TEST_FAULTS))
-    return value
-
-
 #: the named parameters (docs/sweep.md lists them with their units)
 NAMED_PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
-    Parameter("controller", "str", "a controller kind: " + ", ".join(repr(k) for k in CONTROLLER_KINDS),
-              _check_kind, target=("controller", "kind")),
+    Parameter("controller", "str", _kinds_expected(), _check_kind, target=("controller", "kind")),
     Parameter("formation_cost", "bool", "true or false", _check_bool, target=("controller", "formation_cost")),
     Parameter("disturbance_torque", "vector", "a list of 2 finite numbers [tauR, tauL] [N.m]", _check_torque, 2),
     Parameter("disturbance_interval", "vector", "a list [start, stop] of 2 finite times with 0 <= start < stop [s]",
@@ -249,21 +238,13 @@ NAMED_PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
     Parameter("obstacle_jitter", "float", "a finite distance >= 0 [m]", _check_jitter, random=True),
     Parameter("perturbation_seed", "int", f"an integer from 0 to {MAX_SEED}", _check_seed),
 )}
-#: the test-only parameter, accepted only with TEST_HOOKS_ENV=1 (tests/test_sweep.py)
-_TEST_FAULT = Parameter("test_fault", "str", "one of " + ", ".join(repr(f) for f in TEST_FAULTS), _check_fault)
-
-
-def _test_hooks() -> bool:
-    return os.environ.get(TEST_HOOKS_ENV) == "1"
-
-
 def _dotted_parameter(name: str, scenario: Scenario) -> Parameter | None:
     """The parameter ``table.field`` of a scenario record (``controller.kp``), or None if there is none."""
     table, _, key = name.partition(".")
     record = getattr(scenario, table, None) if table in _SCENARIO_TABLES else None
     if record is None or not dataclasses.is_dataclass(record) or "." in key:
         return None
-    if key not in {f.name for f in dataclasses.fields(record) if f.init}:
+    if key not in {f.name for f in table_fields(type(record))}:
         return None
     value = getattr(record, key)
     if isinstance(value, bool):
@@ -303,15 +284,13 @@ def parameter_names(scenario: Scenario) -> tuple[str, ...]:
     for table in _SCENARIO_TABLES:
         record = getattr(scenario, table)
         if dataclasses.is_dataclass(record):
-            dotted += [f"{table}.{f.name}" for f in dataclasses.fields(record) if f.init]
+            dotted += [f"{table}.{f.name}" for f in table_fields(type(record))]
     return tuple(NAMED_PARAMETERS) + tuple(dotted)
 
 
 def _parameter(name: str, scenario: Scenario, file: str, prefix: str) -> Parameter:
     if name in NAMED_PARAMETERS:
         return NAMED_PARAMETERS[name]
-    if name == _TEST_FAULT.name and _test_hooks():
-        return _TEST_FAULT
     found = _dotted_parameter(name, scenario)
     if found is not None:
         return found
@@ -366,11 +345,6 @@ class SweepRun:
     params: dict
     scenario: Scenario | None
     error: str | None = None
-
-    @property
-    def fault(self) -> str:
-        """The test-only fault of this run (``none`` unless ``test_fault`` is swept)."""
-        return str(self.params.get(_TEST_FAULT.name, "none"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -431,8 +405,6 @@ def _stable_int(text: str) -> int:
 def _generator(seed: int, index: int, stream: str):
     """The NumPy generator of draw ``index`` of ``stream``: PCG64 seeded by
     ``SeedSequence(seed, spawn_key=(index, stable hash of stream))``."""
-    import numpy as np
-
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(index, _stable_int(stream)))))
 
 
@@ -535,8 +507,6 @@ class _Loader:
         if not isinstance(base, str) or not base.strip():
             raise ScenarioError(self.file, "base", self._base_expected(), base)
         if base in builtin_scenarios():
-            from .scenario import BUILTIN_DIR
-
             return BUILTIN_DIR / f"{base}.toml"
         candidate = Path(base)
         if not candidate.is_absolute():
@@ -584,7 +554,7 @@ class _Loader:
             canonical = p.check(value)
         except _Bad as bad:
             raise ScenarioError(self.file, key, bad.expected, value) from None
-        if not p.random and p.name not in ("perturbation_seed", _TEST_FAULT.name):
+        if not p.random and p.name != "perturbation_seed":
             try:
                 _build_scenario(self.merged, {p.name: canonical}, [p], 0, 0, self.file)
             except ScenarioError as error:
@@ -837,8 +807,6 @@ def _build_scenario(merged: dict, params: dict, parameters: list[Parameter], see
     the draw index only (``perturbation_seed`` for axes, the sample for Monte Carlo), not on
     the other parameters, so every controller of a sweep meets the same perturbed starts.
     """
-    import numpy as np
-
     data = copy.deepcopy(merged)
     by_name = {p.name: p for p in parameters}
     for name, value in params.items():
@@ -895,57 +863,3 @@ def _set_disturbance(data: dict, name: str, value) -> None:
         first["robot"] = value
     disturbances[0] = first
     data["disturbances"] = disturbances
-
-
-# =========================================================================== command line
-_ADDRESS = re.compile(r"^(?:(?:tcp|tls|ws|wss|ucx)://)?(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}$|^inproc://\S+$")
-
-
-def _address(text: str) -> str:
-    if not _ADDRESS.match(text):
-        raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://HOST:PORT, got {text!r}")
-    return text
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``formation sweep``."""
-    from .report import parse_workers  # the same --workers as `formation report`
-
-    parser.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML, docs/sweep.md)")
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=parse_workers, metavar="N", help="worker processes of the local Dask cluster "
-                                                        "(default: one per core)")
-    where.add_argument("--scheduler", type=_address, metavar="tcp://HOST:PORT",
-                       help="run on an existing Dask scheduler instead of a local cluster")
-    parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: sweeps/<FILE name without .toml>)")
-    parser.add_argument("--fmu-dir", type=Path, metavar="DIR", help="where FMUs are built (default: build/fmus)")
-    parser.add_argument("--retry-failed", action="store_true",
-                        help="run again the runs recorded as failed in results.csv (default: skip them)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def command(args) -> int:
-    """``formation sweep``: 0 every run ok, 1 some run failed, 2 bad input (raised)."""
-    sweep = load_sweep(args.file)
-    out = args.out if args.out is not None else Path("sweeps") / args.file.stem
-    for note in sweep.warnings:
-        print(f"formation sweep: note: {note}", file=sys.stderr)
-    client = connect(args.scheduler) if args.scheduler else None  # a bad address fails before anything is written
-    try:
-        result = run_sweep(sweep, out, workers=args.workers, client=client, fmu_dir=args.fmu_dir,
-                           retry_failed=args.retry_failed, progress=not args.quiet)
-    except KeyboardInterrupt:
-        print(f"formation sweep: interrupted; the finished runs are in {out}/results.csv and a rerun goes on "
-              "from there", file=sys.stderr)
-        return 130
-    finally:
-        if client is not None:
-            client.close()
-    for line in result.summary:
-        print(line)
-    if result.failed or result.not_run:
-        print(f"formation: {result.failed} of {result.total} runs failed"
-              + (f", {result.not_run} did not finish" if result.not_run else "")
-              + f" (see {result.results_csv})", file=sys.stderr)
-        return 1
-    return 0

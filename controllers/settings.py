@@ -1,0 +1,77 @@
+"""Settings dataclasses of the controllers: how a tuning field declares its unit and meaning
+once, and the weights shared by the MPCs.
+
+Every controller kind has one frozen settings dataclass beside its algorithm (registered in
+:mod:`controllers.registry`).  Each field is made with :func:`setting`, which puts its unit
+and description into the field's metadata; from them the controller FMU registers its
+parameters (:class:`fmus.controller_base.ControllerSlave`) and the scenario loader reads the
+``[controller]`` table.  ``__post_init__`` checks each value and raises
+:class:`wmr.config.ConfigError` naming the field; a settings class may also define
+``check_horizon(horizon)`` (rules that involve the common prediction horizon) and
+``check_selected()`` (rules that hold only when this kind is the one run).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from wmr.config import ConfigError, check_positive, check_vector
+
+#: the metadata keys of a setting
+UNIT, DESCRIPTION = "unit", "description"
+
+
+def setting(default, unit: str | None, description: str):
+    """A settings field with its default, its unit (an FMU unit such as ``"1/s2"``; None for
+    integers and booleans) and a one-line description (without the unit)."""
+    return field(default=default, metadata={UNIT: unit, DESCRIPTION: description})
+
+
+def check_integer(name: str, value, lo: int, hi: int) -> None:
+    """ConfigError ``name: expected an integer from lo to hi`` unless ``value`` is one."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ConfigError(name, f"an integer from {lo} to {hi}", value)
+
+
+def check_bool(name: str, value) -> None:
+    """ConfigError ``name: expected true or false`` unless ``value`` is a bool."""
+    if not isinstance(value, bool):
+        raise ConfigError(name, "true or false", value)
+
+
+def weights(record, name: str, n: int) -> None:
+    """Check that ``record.name`` is ``n`` finite numbers >= 0; store it as a tuple of floats."""
+    value = getattr(record, name)
+    check_vector(name, value, n)
+    if any(v < 0 for v in value):
+        raise ConfigError(name, f"a list of {n} numbers >= 0", value)
+    object.__setattr__(record, name, tuple(float(v) for v in value))
+
+
+def gain(record, name: str, allow_zero: bool = False) -> None:
+    """Check that ``record.name`` is a finite number > 0 (>= 0); store it as a float."""
+    check_positive(name, getattr(record, name), allow_zero=allow_zero)
+    object.__setattr__(record, name, float(getattr(record, name)))
+
+
+def finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """The weights of eq. 70 and the wheel-speed constraint, shared by every MPC kind
+    (defaults: the paper's simulation section; P is the paper's L)."""
+
+    q: tuple = setting((110.0, 140.0, 50.0, 0.05, 0.05), "1",
+                       "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70)")
+    p: tuple = setting((20.0, 30.0, 8.0, 0.012, 0.012), "1",
+                       "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L)")
+    r: tuple = setting((2000.0, 2000.0), "1", "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70)")
+    wheel_speed_constraint: bool = setting(True, None, "Constrain the predicted wheel speeds to |w| <= "
+                                                       "max_wheel_speed (eqs. 74, 76)")
+
+    def __post_init__(self) -> None:
+        for name, n in (("q", 5), ("p", 5), ("r", 2)):
+            weights(self, name, n)
+        check_bool("wheel_speed_constraint", self.wheel_speed_constraint)

@@ -1,0 +1,83 @@
+"""Planning a scenario, and its stop time on the communication-step grid: one rule, used by
+``formation run`` and ``system``, the report, the sweep, the bench and the SSP reader.
+
+:func:`plan_scenario` plans once (cached in this process, so that a Planner FMU loaded in
+it reuses the plan) and reports every failure as bad input; :func:`steps_for` is the one
+step-grid rule (a time ``t`` takes ``ceil(t / h)`` steps of ``h``, up to rounding);
+:func:`stop_time_for` gives the stop time of a run: the scenario's, or the planned arrival
+plus the settle time, on the grid and at most :data:`~orchestrator.scenario.MAX_STEPS`
+steps.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+from wmr.path import PlanningError
+from wmr.planner import plan_cached
+
+from .scenario import MAX_STEPS, Scenario, ScenarioError
+
+#: a time within this many steps below a grid point counts as on it (rounding of t / h)
+GRID_TOLERANCE = 1e-9
+
+
+def steps_for(t: float, h: float) -> int:
+    """Number of communication steps of ``h`` [s] that reach time ``t`` [s]: ``ceil(t / h)``,
+    a ``t`` within :data:`GRID_TOLERANCE` steps above a grid point counting as on it."""
+    return math.ceil(t / h - GRID_TOLERANCE)
+
+
+def plan_scenario(s: Scenario):
+    """Plan once (cached in-process, so the Planner FMU reuses it) and return the plan.
+
+    Every failure is bad input (ScenarioError): the plan depends on the scenario
+    only.  A goal the virtual centre cannot reach at its top speed within
+    :data:`~orchestrator.scenario.MAX_STEPS` steps is refused before planning.
+    """
+    h = s.simulation.step_size
+    distance = math.dist(s.planner.start[:2], s.planner.goal)
+    if distance / s.planner.cruise_speed > MAX_STEPS * h:
+        raise ScenarioError(s.source, "planner.goal", f"a goal the virtual centre can reach within {MAX_STEPS} steps "
+                            f"of {h:g} s at its cruise_speed {s.planner.cruise_speed:g} m/s (it is {distance:.4g} m "
+                            "from the start)", s.planner.goal)
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)  # overflow on extreme values: the result says it
+            return plan_cached(*s.planner_arguments())
+    except PlanningError as exc:
+        raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 -- extreme [robot] or [planner] values break the planner
+        raise ScenarioError(s.source, "planner", "[robot] and [planner] values the planner can handle (planning "
+                            f"failed with {type(exc).__name__}: {exc})") from None
+
+
+def stop_time_for(s: Scenario, plan=None) -> float:
+    """The scenario's stop time, or the arrival time plus the settle time, on the step grid [s].
+
+    Parameters
+    ----------
+    s : Scenario
+    plan : Plan, optional
+        The scenario's plan (:func:`plan_scenario`); planned here when the stop time is
+        automatic and no plan is given.  Unused when ``simulation.stop_time`` is set.
+
+    Raises
+    ------
+    ScenarioError
+        Key ``simulation.stop_time`` when the automatic stop time is more than
+        :data:`~orchestrator.scenario.MAX_STEPS` steps; the errors of :func:`plan_scenario`.
+    """
+    h = s.simulation.step_size
+    if s.simulation.stop_time is not None:
+        return steps_for(s.simulation.stop_time, h) * h
+    plan = plan_scenario(s) if plan is None else plan
+    t = plan.arrival_time + s.simulation.settle_time
+    steps = steps_for(t, h)
+    if steps > MAX_STEPS:
+        raise ScenarioError(s.source, "simulation.stop_time", f"a run of at most {MAX_STEPS} steps: the automatic stop "
+                            f"time (arrival {plan.arrival_time:g} s + settle_time {s.simulation.settle_time:g} s) "
+                            f"is {steps} steps of {h:g} s; set stop_time")
+    return steps * h
