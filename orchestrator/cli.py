@@ -302,14 +302,16 @@ def cmd_bench(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
+def _commands() -> dict:
+    """Command name -> its function (looked up when called)."""
+    return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
             "sweep": cmd_sweep, "bench": cmd_bench}
 
 
 def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
-        return COMMANDS[args.command](args)
+        return _commands()[args.command](args)
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT

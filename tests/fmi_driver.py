@@ -3,7 +3,7 @@
 :class:`Instance` is one FMU instance with ``loggingOn`` and a logger that keeps
 ``(status, message)`` pairs (fmpy's printf-style logger proxy is not used:
 pythonfmu passes messages as the format, and tracebacks may hold ``%``).
-:class:`SystemDriver` steps a :class:`orchestrator.system.System` Jacobi-style,
+:class:`SystemDriver` steps a :class:`orchestrator.cosim.system.System` Jacobi-style,
 as the master does, and saves, serialises and restores the FMU state of every
 instance.
 """
@@ -99,7 +99,7 @@ class SystemDriver:
 
     Parameters
     ----------
-    system : orchestrator.system.System
+    system : orchestrator.cosim.system.System
     root : Path  where the FMUs are extracted
     suffix : str  appended to the instance names
     initialise : bool  set the parameters and leave initialisation mode (else only instantiate)

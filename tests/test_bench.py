@@ -7,10 +7,11 @@ import pytest
 
 from controllers.hold import HoldTorque
 from controllers.interface import PREVIEW, Status
-from orchestrator import bench, cli
-from orchestrator.master import Master
-from orchestrator.metrics import RunTable
-from orchestrator.recorder import MemoryRecorder
+from orchestrator import cli
+from orchestrator.bench import bench
+from orchestrator.cosim.master import Master
+from orchestrator.results.metrics import RunTable
+from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.scenario import load_scenario
 from tests.controller_cases import TS, circle_reference, controller_inputs
 from wmr import robot

@@ -13,7 +13,7 @@ pytest.importorskip("casadi")
 
 from controllers.discretisation import RK4Map  # noqa: E402
 from controllers.nmpc import NonlinearMPC  # noqa: E402
-from orchestrator import bench_ipopt as bench  # noqa: E402
+from orchestrator.bench import ipopt as bench  # noqa: E402
 from wmr import robot  # noqa: E402
 from wmr.params import RobotParams  # noqa: E402
 

@@ -9,8 +9,8 @@ from pythonfmu.builder import FmuBuilder
 
 from fmus.build import REPO_ROOT
 from orchestrator import cli
-from orchestrator.metrics import RunTable
-from orchestrator.runner import run_scenario
+from orchestrator.results.metrics import RunTable
+from orchestrator.pipeline import run_scenario
 from orchestrator.scenario import load_scenario
 
 pytestmark = pytest.mark.integration
@@ -147,12 +147,13 @@ def test_every_controller_is_served_by_the_same_plant_and_planner_files(built_fm
     """Swapping controllers changes only the controller FMU: robot and planner files are byte-identical."""
     import hashlib
 
-    from orchestrator.system import CONTROLLER_FMUS, build_system
+    from controllers import registry
+    from orchestrator.cosim.system import build_system
 
     digest = lambda p: hashlib.sha256(Path(p).read_bytes()).hexdigest()
     before = {n: digest(built_fmus[n]) for n in ("Robot", "Planner")}
     s = load_scenario("paper")
-    for kind, model in CONTROLLER_FMUS.items():
+    for kind, model in ((k.name, k.model) for k in registry.kinds()):
         system = build_system(s.with_overrides(controller_kind=kind), built_fmus)
         files = {c.name: c.fmu for c in system.components}
         assert files["planner"] == built_fmus["Planner"] and files["robot1"] == built_fmus["Robot"]

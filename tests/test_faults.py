@@ -26,9 +26,9 @@ from pythonfmu.builder import FmuBuilder
 
 from fmus.build import MODEL_OPTIONS, REPO_ROOT
 from orchestrator import cli
-from orchestrator.metrics import RunTable, summary_lines
-from orchestrator.recorder import CsvRecorder
-from orchestrator.runner import IN_PROGRESS
+from orchestrator.results.metrics import RunTable, summary_lines
+from orchestrator.cosim.recorder import CsvRecorder
+from orchestrator.pipeline import IN_PROGRESS
 from orchestrator.scenario import BUILTIN_DIR
 
 TESTS = Path(__file__).resolve().parent
@@ -43,7 +43,7 @@ def build_fault_fmu(script: str, dest: Path) -> Path:
 
 def run_with(fmus: dict, argv: list[str], capsys) -> tuple[int, str]:
     """``formation run --quiet`` in-process with ``fmus`` instead of the built FMUs."""
-    with mock.patch.object(cli, "_build", return_value=fmus):
+    with mock.patch.object(cli, "build", return_value=fmus):
         code = cli.main(["run", "--quiet", *argv])
     return code, capsys.readouterr().err
 
@@ -96,7 +96,7 @@ def test_a_solver_failing_at_every_sample_stops_the_run(built_fmus, tmp_path, ca
 
 
 def test_the_streak_limit_follows_the_scenario(tmp_path):
-    from orchestrator.runner import guards_for
+    from orchestrator.pipeline import guards_for
     from orchestrator.scenario import load_scenario
 
     s = load_scenario("paper")
@@ -145,8 +145,8 @@ def test_a_run_killed_with_sigkill_leaves_readable_results(fmu_dir, tmp_path):
 
 def test_the_in_progress_metrics_have_every_key_of_a_finished_run(tmp_path):
     """Readers of metrics.json find the same keys in a killed run's file (values None)."""
-    from orchestrator.metrics import compute_metrics
-    from orchestrator.runner import _write_started
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.pipeline import _write_started
     from orchestrator.scenario import load_scenario
 
     s = load_scenario("paper")

@@ -21,7 +21,7 @@ from pythonfmu.builder import FmuBuilder
 from fmi_driver import DISCARD, ERROR, OK, Instance
 from fmus.build import MODEL_OPTIONS, REPO_ROOT
 from orchestrator.scenario import load_scenario
-from orchestrator.system import build_system
+from orchestrator.cosim.system import build_system
 
 pytestmark = pytest.mark.integration
 

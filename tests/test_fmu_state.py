@@ -16,7 +16,8 @@ from fmpy import read_model_description
 
 from fmi_driver import DISCARD, OK, Instance, SystemDriver
 from orchestrator.scenario import load_scenario
-from orchestrator.system import CONTROLLER_FMUS, build_system
+from controllers import registry
+from orchestrator.cosim.system import build_system
 
 pytestmark = pytest.mark.integration
 
@@ -117,7 +118,7 @@ def _paper(kind):
                                                             wheel_speed_std=0.05, seed=3))
 
 
-@pytest.mark.parametrize("kind", list(CONTROLLER_FMUS))
+@pytest.mark.parametrize("kind", registry.kind_names())
 def test_controllers_in_the_paper_system(kind, built_fmus, tmp_path):
     """The whole system (planner, three noisy robots, three controllers) is saved at t1 =
     10.5 s, during the disturbance on robot 1, and restored: every output of every instance
@@ -131,7 +132,7 @@ def test_controllers_in_the_paper_system(kind, built_fmus, tmp_path):
     blobs = sim.serialize(states)
     first = sim.run(k1, k2, H)
     ctrl = json.loads(blobs["robot1_controller"])
-    assert ctrl["hidden"]["controller"]["kind"] == CONTROLLER_FMUS[kind]
+    assert ctrl["hidden"]["controller"]["kind"] == registry.get(kind).model
     assert ctrl["iv"]["status"] in (0, 1)  # running normally (not a fallback)
     sim.set_states(states)
     assert sim.run(k1, k2, H) == first

@@ -132,7 +132,7 @@ def run_bad(text: str | bytes, extra: tuple[str, ...] = ()) -> tuple[int | None,
         (root / FILE).write_bytes(data)
         out, err = io.StringIO(), io.StringIO()
         with contextlib.chdir(root), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
-                mock.patch.object(cli, "_build", side_effect=Accepted):
+                mock.patch.object(cli, "build", side_effect=Accepted):
             try:
                 code = cli.main(["run", "--quiet", "--scenario", FILE, "--out", "out", "--fmu-dir", "fmus", *extra])
             except Accepted:
@@ -507,7 +507,7 @@ def test_an_output_directory_that_is_a_file(tmp_path, capsys, option):
     (tmp_path / "taken").write_text("not a directory\n")
     argv = ["run", "--quiet", "--out", str(tmp_path / "out"), "--fmu-dir", str(tmp_path / "fmus")]
     argv[argv.index(option) + 1] = str(tmp_path / "taken" / "sub")
-    with mock.patch.object(cli, "_build", side_effect=Accepted):
+    with mock.patch.object(cli, "build", side_effect=Accepted):
         assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and f"{option} {tmp_path / 'taken' / 'sub'}" in err

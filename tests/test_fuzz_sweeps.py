@@ -21,9 +21,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from orchestrator import cli
-from orchestrator import sweep as sweep_module
+from orchestrator.studies.sweep import spec as sweep_module
 from orchestrator.scenario import MAX_SEED, MAX_STEP_SIZE
-from orchestrator.sweep import MAX_RUNS
+from orchestrator.studies.sweep.spec import MAX_RUNS
 from test_fuzz_inputs import PAPER, _files, _inside, _text, changed, to_toml
 
 FILE = "fuzzed-sweep.toml"
@@ -56,8 +56,8 @@ def run_sweep_cli(text: str | bytes) -> tuple[int | None, str, str]:
         (root / FILE).write_bytes(text.encode("utf-8") if isinstance(text, str) else text)
         out, err = io.StringIO(), io.StringIO()
         with contextlib.chdir(root), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
-                mock.patch.object(sweep_module, "run_sweep", side_effect=Accepted), \
-                mock.patch.object(sweep_module, "connect", side_effect=Accepted):
+                mock.patch.object(cli, "run_sweep", side_effect=Accepted), \
+                mock.patch.object(cli, "connect", side_effect=Accepted):
             try:
                 code = cli.main(["sweep", FILE, "--out", "out", "--fmu-dir", "fmus", "--quiet"])
             except Accepted:

@@ -18,13 +18,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orchestrator import interop
-from orchestrator.master import Master
-from orchestrator.metrics import RunTable
-from orchestrator.recorder import MemoryRecorder
+from orchestrator.cosim import interop
+from orchestrator.cosim.master import Master
+from orchestrator.results.metrics import RunTable
+from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.scenario import load_scenario
-from orchestrator.ssp import write_scenario_ssp
-from orchestrator.system import build_system
+from orchestrator.cosim.ssp import write_scenario_ssp
+from orchestrator.cosim.system import build_system
 
 STOP = 14.0
 STEP = 0.05

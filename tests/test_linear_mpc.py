@@ -389,7 +389,7 @@ def test_invalid_arguments_are_refused():
 # --------------------------------------------------------------------------- FMUs (in Python)
 @pytest.mark.parametrize("kind", ["mpc", "laguerre"])
 def test_fmu_parameters_and_one_step(kind):
-    from wmr.config import ControllerConfig
+    from controllers.registry import ControllerConfig
     if kind == "mpc":
         from fmus.mpc_fmu import LinearMPC as Slave
         extra = {"control_horizon": ControllerConfig().control_horizon}

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from pythonfmu.builder import FmuBuilder
 
-from orchestrator import master as master_module
-from orchestrator.master import ComponentSpec, Connection, Master, MasterError, RunResult
-from orchestrator.recorder import CsvRecorder, MemoryRecorder, TeeRecorder
+from orchestrator.cosim import master as master_module
+from orchestrator.cosim.master import ComponentSpec, Connection, Master, MasterError, RunResult
+from orchestrator.cosim.recorder import CsvRecorder, MemoryRecorder, TeeRecorder
 
 FMU_SCRIPTS = Path(__file__).parent / "master_fmus"
 SCRIPTS = {

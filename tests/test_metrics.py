@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from orchestrator.metrics import RunTable, compute_metrics, summary_lines, to_json_value, write_metrics
-from orchestrator.plots import plot_trajectory
-from orchestrator.recorder import MemoryRecorder
+from orchestrator.results.metrics import RunTable, compute_metrics, summary_lines, to_json_value, write_metrics
+from orchestrator.results.plots import plot_trajectory
+from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.scenario import load_scenario, scenario_from_dict
 
 H = 0.05  # s
@@ -119,7 +119,7 @@ def test_from_csv_rejects_bad_files(tmp_path):
 
 
 def test_from_csv_reads_what_the_csv_recorder_writes(tmp_path, scenario):
-    from orchestrator.recorder import CsvRecorder
+    from orchestrator.cosim.recorder import CsvRecorder
 
     table = make_table(scenario, **{"robot1__x": np.linspace(0.0, 1.0, 41)})
     rec = CsvRecorder(tmp_path / "run.csv")

@@ -14,8 +14,9 @@ import shutil
 
 import pytest
 
-from orchestrator import cli, report
-from orchestrator.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
+from orchestrator import cli
+from orchestrator.studies.report import report
+from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
 from orchestrator.scenario import load_scenario
 

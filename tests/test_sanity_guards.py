@@ -21,10 +21,10 @@ from pythonfmu.builder import FmuBuilder
 
 from fmus.build import MODEL_OPTIONS, REPO_ROOT
 from orchestrator import cli
-from orchestrator import master as master_module
-from orchestrator.master import Bound, ComponentSpec, Connection, GuardError, Master, MasterError, Streak
-from orchestrator.metrics import RunTable
-from orchestrator.runner import guards_for
+from orchestrator.cosim import master as master_module
+from orchestrator.cosim.master import Bound, ComponentSpec, Connection, GuardError, Master, MasterError, Streak
+from orchestrator.results.metrics import RunTable
+from orchestrator.pipeline import guards_for
 from orchestrator.scenario import BUILTIN_DIR, bounding_box, formation_radius, load_scenario
 
 TESTS = Path(__file__).resolve().parent
@@ -144,7 +144,7 @@ def _scenario(tmp_path: Path, simulation: str, extra: str = "") -> Path:
 
 def _failed_run(capsys, argv, fmus=None):
     """Run the CLI (with ``fmus`` instead of the built FMUs, if given); return the stderr line."""
-    patch = mock.patch.object(cli, "_build", return_value=fmus) if fmus else mock.patch.object(cli, "_build", wraps=cli._build)
+    patch = mock.patch.object(cli, "build", return_value=fmus) if fmus else mock.patch.object(cli, "build", wraps=cli.build)
     with patch:
         code = cli.main(["run", "--quiet", *argv])
     err = capsys.readouterr().err

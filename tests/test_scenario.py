@@ -23,7 +23,8 @@ from orchestrator.scenario import (
     load_scenario,
     scenario_from_dict,
 )
-from wmr.config import ControllerConfig, PlannerConfig
+from controllers.registry import ControllerConfig
+from wmr.config import PlannerConfig
 from wmr.params import RobotParams
 
 ROBOT_A = """

@@ -13,13 +13,13 @@ import pytest
 from fmpy import read_model_description
 
 from orchestrator import cli
-from orchestrator.master import ComponentSpec
-from orchestrator.metrics import RunTable
-from orchestrator.runner import run_ssp
+from orchestrator.cosim.master import ComponentSpec
+from orchestrator.results.metrics import RunTable
+from orchestrator.pipeline import run_ssp
 from orchestrator.scenario import load_scenario
-from orchestrator.ssp import (NS, OVERRIDES_RESOURCE, PARAMETER_SET, SCENARIO_RESOURCE, SSD_FILE, read_ssp,
+from orchestrator.cosim.ssp import (NS, OVERRIDES_RESOURCE, PARAMETER_SET, SCENARIO_RESOURCE, SSD_FILE, read_ssp,
                               recorded_outputs, write_scenario_ssp, write_ssp)
-from orchestrator.system import build_system
+from orchestrator.cosim.system import build_system
 
 pytestmark = pytest.mark.integration
 

@@ -9,8 +9,9 @@ import pytest
 
 from orchestrator import cli
 from orchestrator.scenario import ScenarioError, load_scenario
-from orchestrator.sweep import TEST_HOOKS_ENV, load_sweep, run_sweep
-from orchestrator.sweep_results import WALL_CLOCK_COLUMNS, ResultsFile, read_results
+from orchestrator.studies.sweep.run import run_sweep
+from orchestrator.studies.sweep.spec import load_sweep
+from orchestrator.studies.sweep.results import WALL_CLOCK_COLUMNS, ResultsFile, read_results
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "sweep_16.toml"
@@ -257,10 +258,9 @@ BASE = 'base = "paper"\n'
             "high = 1 }\n", "monte_carlo.perturbation_seed", "every sample draws"),
     (BASE + "[axes]\ncontroller = ['fl'\n", "end of document", "valid TOML (Unclosed array)"),
     (BASE + "[axes]\ncontroller == ['fl']\n", "line 3, column 13", "valid TOML (Invalid value)"),
-    (BASE + "[axes]\ntest_fault = ['crash']\n", "axes.test_fault", "a parameter"),  # test hook off
+    (BASE + "[axes]\ntest_fault = ['crash']\n", "axes.test_fault", "a parameter"),  # no test hooks
 ])
-def test_bad_sweep_files_raise_one_line_errors(tmp_path, monkeypatch, text, key, needle):
-    monkeypatch.delenv(TEST_HOOKS_ENV, raising=False)
+def test_bad_sweep_files_raise_one_line_errors(tmp_path, text, key, needle):
     path = write(tmp_path, text)
     with pytest.raises(ScenarioError) as info:
         load_sweep(path)
@@ -310,7 +310,7 @@ def test_cli_bad_sweep_file_exits_2_with_one_line(tmp_path, capsys):
 
 
 def test_cli_unreachable_scheduler_exits_2(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("orchestrator.sweep_run.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("orchestrator.studies.cluster.CONNECT_TIMEOUT_S", 1.0)
     path = write(tmp_path, QUICK + "[axes]\nnoise_seed = [1]\n")
     code = cli.main(["sweep", str(path), "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path / "o"),
                      "--quiet"])
@@ -348,7 +348,7 @@ def test_results_file_streams_rows_resumes_and_locks(tmp_path):
 
 
 def test_fmu_cache_is_keyed_by_content_and_pruned(tmp_path, monkeypatch):
-    from orchestrator import sweep_worker as sw
+    from orchestrator.studies import cluster as sw
 
     monkeypatch.setenv(sw.CACHE_ENV, str(tmp_path / "cache"))
     plugin = sw.FmuCachePlugin({"Robot": b"robot bytes", "Planner": b"planner"})
@@ -381,7 +381,7 @@ def test_noise_seed_without_noise_is_noted(tmp_path):
 def client():
     from distributed import Client
 
-    from orchestrator.sweep_run import new_local_cluster
+    from orchestrator.studies.cluster import new_local_cluster
 
     cluster = new_local_cluster(2)
     c = Client(cluster)
@@ -475,38 +475,51 @@ def test_same_seed_same_results_on_one_worker(tmp_path, client, built_fmus):
         assert [[row[k] for k in keep] for row in t1] == [[row[k] for k in keep] for row in t2]
 
 
-def test_a_failing_and_a_crashing_run_are_recorded_and_the_others_finish(tmp_path, client, built_fmus,
-                                                                          monkeypatch):
-    monkeypatch.setenv(TEST_HOOKS_ENV, "1")
+@pytest.fixture(scope="module")
+def crashing_fmus(built_fmus, tmp_path_factory):
+    """The built FMUs with feedback linearisation replaced by tests/fault_fmus/crashing_controller_fmu.py
+    (kp = 7 raises at the first sample, kp = 13 kills the worker process)."""
+    from pythonfmu.builder import FmuBuilder
+
+    from fmus.build import MODEL_OPTIONS
+
+    fmu = FmuBuilder.build_FMU(REPO / "tests" / "fault_fmus" / "crashing_controller_fmu.py",
+                               dest=tmp_path_factory.mktemp("crashing"),
+                               project_files=[REPO / "wmr", REPO / "controllers", REPO / "fmus"], **MODEL_OPTIONS)
+    return {**built_fmus, "FeedbackLinearization": Path(fmu)}
+
+
+@pytest.mark.slow
+def test_a_failing_and_a_crashing_run_are_recorded_and_the_others_finish(tmp_path, client, crashing_fmus):
     assert client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.allowed_failures) == 0
     text = QUICK.replace("stop_time = 2.0", "stop_time = 1.0") + """
 [axes]
-test_fault = ["none", "raise", "crash"]
+"controller.kp" = [4.0, 7.0, 13.0]
 noise_seed = [1, 2]
 """
     path = write(tmp_path, text)
     sweep = load_sweep(path)
     out = tmp_path / "out"
-    result = run_sweep(sweep, out, client=client, fmus=built_fmus, progress=False)
+    result = run_sweep(sweep, out, client=client, fmus=crashing_fmus, progress=False)
     assert (result.executed, result.ok, result.failed) == (6, 2, 4)
     _, rows = rows_of(out)
     for run in sweep.runs:
         row = rows[run.run_id]
-        fault = run.params["test_fault"]
-        if fault == "none":
+        kp = run.params["controller.kp"]
+        if kp == 4.0:
             assert row["status"] == "ok" and float(row["final_time"]) == pytest.approx(1.0)
-        elif fault == "raise":
-            assert row["status"] == "failed" and row["error"].startswith("RuntimeError: test fault")
+        elif kp == 7.0:
+            assert row["status"] == "failed" and "injected controller fault (kp = 7)" in row["error"]
         else:
             assert row["status"] == "failed" and "KilledWorker" in row["error"]
             assert (out / "runs" / run.run_id / "run.json").is_file()
     assert "## Failed runs" in (out / "summary.md").read_text()
     client.wait_for_workers(2, timeout=60)  # the nanny restarted the crashed workers
 
-    again = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
+    again = run_sweep(load_sweep(path), out, client=client, fmus=crashing_fmus, progress=False)
     assert (again.executed, again.skipped) == (0, 6)  # failed runs are not retried by default
-    path.write_text(text.replace('"none", "raise", "crash"', '"none", "raise"'))
-    retried = run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False, retry_failed=True)
+    path.write_text(text.replace("[4.0, 7.0, 13.0]", "[4.0, 7.0]"))
+    retried = run_sweep(load_sweep(path), out, client=client, fmus=crashing_fmus, progress=False, retry_failed=True)
     assert (retried.total, retried.executed, retried.skipped, retried.ok, retried.failed) == (4, 2, 2, 2, 2)
     _, rows = rows_of(out)
     assert len(rows) == 6  # the crash rows stay in results.csv; the summary covers the current runs
