@@ -130,4 +130,4 @@ def test_host_environment_preloads_libpython_and_puts_this_python_first():
     import sys
     from pathlib import Path
     assert first == str(Path(sys.executable).parent)
-    assert (Path(env["PYTHONPATH"].split(":")[0]) / "orchestrator" / "interop.py").is_file()
+    assert (Path(env["PYTHONPATH"].split(":")[0]) / "orchestrator" / "cosim" / "interop.py").is_file()

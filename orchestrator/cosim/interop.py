@@ -41,7 +41,7 @@ from .ssp import PARAMETER_SET
 TBB_LIBRARY = "libtbb.so.12"
 TBB_PACKAGE = "libtbb12"
 TBB_PYPI = "tbb"
-_PACKAGE_ROOT = Path(__file__).resolve().parent.parent  #: the folder holding orchestrator/, wmr/, ...
+_PACKAGE_ROOT = Path(__file__).resolve().parents[2]  #: the folder holding orchestrator/, wmr/, ...
 
 
 def n_steps(step_size: float, stop_time: float) -> int:
