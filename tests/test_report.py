@@ -19,6 +19,7 @@ from orchestrator.studies.report import report
 from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
 from orchestrator.scenario import load_scenario
+from orchestrator.studies import run_folder
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
@@ -94,7 +95,7 @@ def test_every_run_has_its_folder_and_the_bad_one_failed_alone(study):
             assert (folder / f).is_file(), f"{name}/{f}"
         info = json.loads((folder / "run.json").read_text())
         metrics = json.loads((folder / "metrics.json").read_text())
-        assert info["status"] == "completed" and metrics["completed"]
+        assert info["status"] == run_folder.OK and metrics["completed"]
         assert metrics["final_time"] == pytest.approx(STOP_TIME)
     bad = json.loads((out / "runs" / BAD / "run.json").read_text())
     assert bad["status"] == "failed" and "horizon" in bad["error"]

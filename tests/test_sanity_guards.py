@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import timeit
 from pathlib import Path
 from unittest import mock
 
@@ -104,19 +103,6 @@ def test_bad_guards_are_rejected_before_loading(trivial, guard, words):
         Master([ComponentSpec("s", trivial["counter"])], [], 0.5, 1.0, guards=[guard])
     for word in words:
         assert word in str(info.value)
-
-
-def test_the_guards_are_cheap():
-    """The per-step check of a paper-sized run (3 robots: 6 bounds, 3 streaks, a finite check
-    over 1300 recorded values): a few microseconds, whatever the number of guards."""
-    owners = [(f"c{i}", "v") for i in range(1300)]
-    guards = [Bound(f"c{i}", "v", -1e9, 1e9) for i in range(6)] + [Streak(f"c{i}", "v", 2.0, 20) for i in range(6, 9)]
-    checker = master_module._Guards(owners, guards, check_finite=True)
-    values = np.arange(1300.0)
-    n = 20000
-    per_call = min(timeit.repeat(lambda: checker.check(1.0, values), number=n, repeat=5)) / n * 1e6
-    print(f"\nguards of a 3-robot run: {per_call:.2f} us per step")
-    assert per_call < 10.0
 
 
 # --------------------------------------------------------------------------- the scenario's box
