@@ -18,13 +18,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orchestrator import interop
-from orchestrator.master import Master
-from orchestrator.metrics import RunTable
-from orchestrator.recorder import MemoryRecorder
+from orchestrator.cosim import interop
+from orchestrator.cosim.master import Master
+from orchestrator.results.metrics import RunTable
+from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.scenario import load_scenario
-from orchestrator.ssp import write_scenario_ssp
-from orchestrator.system import build_system
+from orchestrator.cosim.ssp import write_scenario_ssp
+from orchestrator.cosim.system import build_system
 
 STOP = 14.0
 STEP = 0.05
@@ -130,4 +130,4 @@ def test_host_environment_preloads_libpython_and_puts_this_python_first():
     import sys
     from pathlib import Path
     assert first == str(Path(sys.executable).parent)
-    assert (Path(env["PYTHONPATH"].split(":")[0]) / "orchestrator" / "interop.py").is_file()
+    assert (Path(env["PYTHONPATH"].split(":")[0]) / "orchestrator" / "cosim" / "interop.py").is_file()

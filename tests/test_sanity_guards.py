@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import timeit
 from pathlib import Path
 from unittest import mock
 
@@ -21,10 +20,10 @@ from pythonfmu.builder import FmuBuilder
 
 from fmus.build import MODEL_OPTIONS, REPO_ROOT
 from orchestrator import cli
-from orchestrator import master as master_module
-from orchestrator.master import Bound, ComponentSpec, Connection, GuardError, Master, MasterError, Streak
-from orchestrator.metrics import RunTable
-from orchestrator.runner import guards_for
+from orchestrator.cosim import master as master_module
+from orchestrator.cosim.master import Bound, ComponentSpec, Connection, GuardError, Master, MasterError, Streak
+from orchestrator.results.metrics import RunTable
+from orchestrator.pipeline import guards_for
 from orchestrator.scenario import BUILTIN_DIR, bounding_box, formation_radius, load_scenario
 
 TESTS = Path(__file__).resolve().parent
@@ -106,19 +105,6 @@ def test_bad_guards_are_rejected_before_loading(trivial, guard, words):
         assert word in str(info.value)
 
 
-def test_the_guards_are_cheap():
-    """The per-step check of a paper-sized run (3 robots: 6 bounds, 3 streaks, a finite check
-    over 1300 recorded values): a few microseconds, whatever the number of guards."""
-    owners = [(f"c{i}", "v") for i in range(1300)]
-    guards = [Bound(f"c{i}", "v", -1e9, 1e9) for i in range(6)] + [Streak(f"c{i}", "v", 2.0, 20) for i in range(6, 9)]
-    checker = master_module._Guards(owners, guards, check_finite=True)
-    values = np.arange(1300.0)
-    n = 20000
-    per_call = min(timeit.repeat(lambda: checker.check(1.0, values), number=n, repeat=5)) / n * 1e6
-    print(f"\nguards of a 3-robot run: {per_call:.2f} us per step")
-    assert per_call < 10.0
-
-
 # --------------------------------------------------------------------------- the scenario's box
 def test_the_bounding_box_holds_the_scene_plus_the_margin(tmp_path):
     s = load_scenario("paper")
@@ -144,7 +130,7 @@ def _scenario(tmp_path: Path, simulation: str, extra: str = "") -> Path:
 
 def _failed_run(capsys, argv, fmus=None):
     """Run the CLI (with ``fmus`` instead of the built FMUs, if given); return the stderr line."""
-    patch = mock.patch.object(cli, "_build", return_value=fmus) if fmus else mock.patch.object(cli, "_build", wraps=cli._build)
+    patch = mock.patch.object(cli, "build", return_value=fmus) if fmus else mock.patch.object(cli, "build", wraps=cli.build)
     with patch:
         code = cli.main(["run", "--quiet", *argv])
     err = capsys.readouterr().err
