@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from orchestrator.contact import chord_approach, chords
 from orchestrator.scenario import Scenario
 from wmr.formation import pair_position_errors, tracking_error
 
 __all__ = [
-    "GOAL_TOLERANCE", "SLOT_TOLERANCE", "FALLBACK_STATUS", "RunTable", "compute_metrics",
-    "write_metrics", "summary_lines", "to_json_value",
+    "GOAL_TOLERANCE", "SLOT_TOLERANCE", "FALLBACK_STATUS", "LIMIT_RTOL", "FIRST_COLLISION_FIELDS", "RunTable",
+    "compute_metrics", "write_metrics", "summary_lines", "to_json_value",
 ]
 
 #: the virtual centre counts as arrived within this distance of the goal [m]
@@ -39,8 +40,11 @@ GOAL_TOLERANCE = 0.05
 SLOT_TOLERANCE = 0.10
 #: controller ``status`` value of a solver failure (controllers.interface.Status.FALLBACK)
 FALLBACK_STATUS = 2
-#: relative tolerance when comparing a peak with its limit in the summary
-_LIMIT_RTOL = 1e-6
+#: a peak counts as within its limit up to this relative excess: a torque clipped to its limit, or a
+#: wheel speed driven onto its limit, equals the limit up to rounding (docs/choices.md, "Safety verdicts")
+LIMIT_RTOL = 1e-6
+#: the keys of ``first_collision`` (when there is one)
+FIRST_COLLISION_FIELDS = ("time", "robot", "with")
 
 
 # --------------------------------------------------------------------------- run table
@@ -269,24 +273,99 @@ def _time_to_goal(time: np.ndarray, holds: np.ndarray) -> float | None:
     return float(time[first])
 
 
-def _min_obstacle_clearance(sig: _Signals, scenario: Scenario) -> float | None:
-    """min over robots, obstacles and time of |p - c| - r_obs - body_radius [m]; None without obstacles."""
-    if not scenario.obstacles:
+def _earliest(time: np.ndarray, entry: np.ndarray):
+    """The earliest contact of :func:`~orchestrator.contact.chord_approach` entries.
+
+    Parameters
+    ----------
+    time : (T,) array [s]
+    entry : (S, ...) array
+        Entry parameter in [0, 1] on each chord (NaN: no contact), chords as
+        :func:`~orchestrator.contact.chords` gives them.
+
+    Returns
+    -------
+    tuple or None
+        ``(time [s], index of the trailing axes)`` of the earliest contact, the
+        first in index order among equal times; None without contact.
+    """
+    if not np.isfinite(entry).any():
         return None
+    t0, dt = (time[:-1], np.diff(time)) if time.size > 1 else (time, np.zeros(1))
+    shape = (-1,) + (1,) * (entry.ndim - 1)
+    when = np.where(np.isfinite(entry), t0.reshape(shape) + entry * dt.reshape(shape), np.inf)
+    index = np.unravel_index(np.argmin(when), when.shape)
+    return float(when[index]), tuple(int(k) for k in index[1:])
+
+
+def _obstacle_contacts(sig: _Signals, scenario: Scenario):
+    """(min surface gap of robot bodies and obstacles along the chords [m], earliest contact) ;
+    (None, None) without obstacles.  The contact is ``(time, (robot, obstacle))``, 0-based."""
+    if not scenario.obstacles:
+        return None, None
     centres = np.array([o.center for o in scenario.obstacles])  # (K, 2)
-    radii = np.array([o.radius for o in scenario.obstacles])  # (K,)
-    distance = np.linalg.norm(sig.pose[:, :, None, :2] - centres, axis=-1)  # (T, N, K)
-    return _float(np.min(distance - radii) - scenario.robot.body_radius)
+    reach = np.array([o.radius for o in scenario.obstacles]) + scenario.robot.body_radius  # (K,)
+    start, end = chords(sig.pose[..., :2])  # (S, N, 2)
+    distance, entry = chord_approach(start[:, :, None] - centres, end[:, :, None] - centres, reach)  # (S, N, K)
+    return _float(np.min(distance - reach)), _earliest(sig.time, entry)
 
 
-def _min_robot_separation(sig: _Signals) -> float | None:
-    """min over robot pairs and time of the centre distance [m]; None for one robot."""
+def _pair_contacts(sig: _Signals, body_radius: float):
+    """(min centre distance of two robots along the chords [m], earliest contact); (None, None)
+    for one robot.  The contact is ``(time, i, j)``, 0-based robot indices with i < j."""
     n = len(sig.names)
     if n < 2:
-        return None
+        return None, None
     i, j = np.triu_indices(n, k=1)
-    distance = np.linalg.norm(sig.pose[:, i, :2] - sig.pose[:, j, :2], axis=-1)  # (T, pairs)
-    return _float(np.min(distance))
+    start, end = chords(sig.pose[:, i, :2] - sig.pose[:, j, :2])  # relative motion, (S, pairs, 2)
+    distance, entry = chord_approach(start, end, 2.0 * body_radius)
+    hit = _earliest(sig.time, entry)
+    return _float(np.min(distance)), None if hit is None else (hit[0], int(i[hit[1][0]]), int(j[hit[1][0]]))
+
+
+def _collision_metrics(sig: _Signals, scenario: Scenario) -> dict:
+    """``collision_free``, ``first_collision``, ``min_obstacle_clearance``, ``min_robot_separation``
+    and ``min_robot_gap``, along the chords between samples (see :func:`compute_metrics`)."""
+    body = scenario.robot.body_radius
+    clearance, obstacle_hit = _obstacle_contacts(sig, scenario)
+    separation, pair_hit = _pair_contacts(sig, body)
+    events = []  # (time, obstacles before robots at equal times, robot, partner)
+    if obstacle_hit is not None:
+        when, (n, k) = obstacle_hit
+        events.append((when, 0, sig.names[n], f"obstacles[{k + 1}]"))
+    if pair_hit is not None:
+        when, i, j = pair_hit
+        events.append((when, 1, sig.names[i], sig.names[j]))
+    first = min(events) if events else None
+    return {
+        "collision_free": first is None,
+        "first_collision": None if first is None else dict(zip(FIRST_COLLISION_FIELDS, (first[0],) + first[2:])),
+        "min_obstacle_clearance": clearance,
+        "min_robot_separation": separation,
+        "min_robot_gap": None if separation is None else _float(separation - 2.0 * body),
+    }
+
+
+def _within_limit(peak, limit: float) -> bool:
+    """Whether a peak value is within its limit up to :data:`LIMIT_RTOL` (False for NaN or None)."""
+    return peak is not None and bool(peak <= limit * (1.0 + LIMIT_RTOL))
+
+
+def _limit_metrics(sig: _Signals, scenario: Scenario) -> dict:
+    """Peak |commanded torque| and |true wheel speed|, and whether each is within its limit."""
+    tau = float(np.max(np.abs(sig.torque)))
+    speed = float(np.max(np.abs(sig.wheel_speed)))
+    return {
+        "max_abs_torque": _float(tau),
+        "max_abs_wheel_speed": _float(speed),
+        "limits_respected": {"torque": _within_limit(tau, scenario.robot.max_torque),
+                             "wheel_speed": _within_limit(speed, scenario.robot.max_wheel_speed)},
+    }
+
+
+def _path_length(vc: np.ndarray) -> float:
+    """Length of the polyline through the virtual centre's samples (T, 2) [m]."""
+    return float(np.sum(np.linalg.norm(np.diff(vc, axis=0), axis=-1)))
 
 
 def _formation_errors(sig: _Signals) -> tuple[float, float]:
@@ -382,10 +461,33 @@ def compute_metrics(table: RunTable, scenario: Scenario, *, wall_time_s: float, 
         - ``final_slot_error`` [m]: max over robots of the final distance to the reference;
         - ``time_to_goal`` [s]: earliest time from which the goal condition
           holds until the end, None if it does not hold at the end;
-        - ``min_obstacle_clearance`` [m]: min of |p - c| - r_obs - body_radius
-          (negative: collision; None without obstacles);
-        - ``min_robot_separation`` [m]: min centre distance of two robots (None for one robot);
-        - ``max_abs_torque`` [N.m], ``max_abs_wheel_speed`` [rad/s];
+        - ``safe`` (bool): ``collision_free`` and both ``limits_respected``
+          (false when no row was recorded);
+        - ``collision_free`` (bool, None if no row): no robot body (the disc of
+          ``body_radius`` around its centre of mass C, the state's x, y) ever
+          touches (distance of the centres at most the sum of the radii) an
+          obstacle disc or another robot's body, at a communication point or
+          between two: each centre moves on the straight chord between its
+          consecutive samples (:mod:`orchestrator.contact`);
+        - ``first_collision``: the earliest contact, ``{"time": t [s], "robot":
+          name, "with": "obstacles[k]" (1-based, as in the scenario file) or the
+          other robot's name}`` (of two robots, ``robot`` is the one listed
+          first in the scenario), or None;
+        - ``min_obstacle_clearance`` [m]: min over robots, obstacles and the chords
+          of the surface gap |C - c| - r_obs - body_radius (<= 0: contact; None
+          without obstacles);
+        - ``min_robot_separation`` [m]: min over robot pairs and the chords of the
+          centre distance |C_i - C_j| (None for one robot);
+        - ``min_robot_gap`` [m]: the same as a surface gap, ``min_robot_separation``
+          - 2 body_radius (<= 0: contact; None for one robot);
+        - ``max_abs_torque`` [N.m]: peak |tauR|, |tauL| commanded by the controllers
+          (the disturbance is not the actuator's);
+        - ``max_abs_wheel_speed`` [rad/s]: peak true |wR|, |wL|;
+        - ``limits_respected``: ``torque`` and ``wheel_speed`` (bool, None if no
+          row): the peak is at most ``max_torque`` / ``max_wheel_speed`` times
+          (1 + :data:`LIMIT_RTOL`);
+        - ``path_length`` [m]: length of the virtual centre's recorded path
+          (``planner.vc_x``, ``vc_y``; None if no row);
         - ``formation_error_rms``, ``formation_error_max`` [m]: over time and
           robot pairs of |(p_i - p_j) - (p_di - p_dj)| (0 for one robot);
         - ``solver_failures`` (int): controller samples with status 2, summed over controllers;
@@ -399,6 +501,9 @@ def compute_metrics(table: RunTable, scenario: Scenario, *, wall_time_s: float, 
           ``step_size`` [s], ``final_time`` [s] (last recorded time, None if no rows);
         - ``limits``: ``body_radius`` [m], ``max_torque`` [N.m],
           ``max_wheel_speed`` [rad/s] (for :func:`summary_lines`).
+
+        Every position is the true state (``<robot>.x``, ``.y``), never the
+        measured one.
 
     Raises
     ------
@@ -440,15 +545,17 @@ def _run_metrics(sig: _Signals, scenario: Scenario) -> dict:
     goal = scenario.planner.goal
     holds = _goal_condition(sig, goal)
     rms, peak = _formation_errors(sig)
+    collisions, limits = _collision_metrics(sig, scenario), _limit_metrics(sig, scenario)
+    safe = collisions["collision_free"] and all(limits["limits_respected"].values())
     return {
         "goal_reached": bool(holds[-1]),
         "goal_error": _float(np.linalg.norm(sig.vc[-1] - np.asarray(goal, float)[:2])),
         "final_slot_error": _float(np.max(_slot_errors(sig)[-1])),
         "time_to_goal": _time_to_goal(sig.time, holds),
-        "min_obstacle_clearance": _min_obstacle_clearance(sig, scenario),
-        "min_robot_separation": _min_robot_separation(sig),
-        "max_abs_torque": _float(np.max(np.abs(sig.torque))),
-        "max_abs_wheel_speed": _float(np.max(np.abs(sig.wheel_speed))),
+        "safe": safe,
+        **collisions,
+        **limits,
+        "path_length": _path_length(sig.vc),
         "formation_error_rms": rms,
         "formation_error_max": peak,
         "solver_failures": int(np.count_nonzero(np.round(sig.status) == FALLBACK_STATUS)),
@@ -461,8 +568,11 @@ def _empty_metrics(names: tuple[str, ...]) -> dict:
     """The metrics of a run that recorded no row (it failed before the first point)."""
     return {
         "goal_reached": False, "goal_error": None, "final_slot_error": None, "time_to_goal": None,
-        "min_obstacle_clearance": None, "min_robot_separation": None, "max_abs_torque": None,
-        "max_abs_wheel_speed": None, "formation_error_rms": None, "formation_error_max": None,
+        "safe": False, "collision_free": None, "first_collision": None,
+        "min_obstacle_clearance": None, "min_robot_separation": None, "min_robot_gap": None,
+        "max_abs_torque": None, "max_abs_wheel_speed": None,
+        "limits_respected": {"torque": None, "wheel_speed": None}, "path_length": None,
+        "formation_error_rms": None, "formation_error_max": None,
         "solver_failures": 0,
         "robots": {name: {"control_effort": [0.0, 0.0], "tracking_iae": [0.0, 0.0, 0.0],
                           "max_tracking_error": None} for name in names},
@@ -532,9 +642,9 @@ def _against_limit(value, limit: float, unit: str, digits: int = 3) -> str:
     """Peak value, its limit and a verdict (within / at / EXCEEDS)."""
     if value is None:
         return "n/a"
-    if value > limit * (1.0 + _LIMIT_RTOL):
+    if not _within_limit(value, limit):
         verdict = "EXCEEDS limit"
-    elif value >= limit * (1.0 - _LIMIT_RTOL):
+    elif value >= limit * (1.0 - LIMIT_RTOL):
         verdict = "at limit"
     else:
         verdict = f"{100.0 * value / limit:.0f} % of limit"
@@ -555,20 +665,57 @@ def _missing(m: dict, reason: str) -> str:
     return "n/a (no recorded data)" if m.get("final_time") is None else f"n/a ({reason})"
 
 
+def _contact_verdict(gap) -> str:
+    return "COLLISION" if gap <= 0.0 else "ok"
+
+
 def _clearance_line(m: dict) -> str:
     value = m.get("min_obstacle_clearance")
     if value is None:
         return "obstacle clearance:    " + _missing(m, "no obstacles")
-    return f"obstacle clearance:    min {value:.3f} m ({'COLLISION' if value < 0 else 'ok'})"
+    return f"obstacle clearance:    min {value:.3f} m, body surface to obstacle surface ({_contact_verdict(value)})"
 
 
 def _separation_line(m: dict) -> str:
-    value = m.get("min_robot_separation")
-    if value is None:
+    value, gap = m.get("min_robot_separation"), m.get("min_robot_gap")
+    if value is None or gap is None:
         return "robot separation:      " + _missing(m, "one robot")
     contact = 2.0 * m["limits"]["body_radius"]
-    verdict = "COLLISION" if value < contact else "ok"
-    return f"robot separation:      min {value:.3f} m (2 * body_radius = {contact:.3f} m, {verdict})"
+    return (f"robot separation:      min {value:.3f} m centre to centre (2 * body_radius = {contact:.3f} m), "
+            f"gap {gap:.3f} m ({_contact_verdict(gap)})")
+
+
+def _safety_problems(m: dict) -> list[str]:
+    """What made the run unsafe, in words: the first collision and every limit exceeded."""
+    problems = []
+    hit = m.get("first_collision")
+    if hit:
+        problems.append(f"{hit['robot']} hit {hit['with']} at t = {hit['time']:.2f} s")
+    respected, limits = m.get("limits_respected") or {}, m["limits"]
+    for key, peak, limit, what, unit in (("torque", "max_abs_torque", "max_torque", "torque", "N.m"),
+                                         ("wheel_speed", "max_abs_wheel_speed", "max_wheel_speed", "wheel-speed",
+                                          "rad/s")):
+        if respected.get(key) is False:
+            value = m.get(peak)
+            shown = "n/a" if value is None else f"{value:.4g} {unit}"
+            problems.append(f"{what} limit exceeded ({shown} > {limits[limit]:g} {unit})")
+    return problems
+
+
+def _verdict_line(m: dict) -> str:
+    """The summary's first line: did the run work, and was it safe?"""
+    if m.get("final_time") is None:
+        return "NO RESULT: the run failed before its first communication point (nothing recorded to judge)"
+    problems = "; ".join(_safety_problems(m))
+    fine = "no collision, torques and wheel speeds within their limits"
+    if not m.get("completed"):
+        judged = f"NOT SAFE before it stopped: {problems}" if problems else f"{fine} up to then"
+        return f"RUN FAILED at t = {m['final_time']:.2f} s; {judged}"
+    if m.get("goal_reached"):
+        if problems:
+            return f"REACHED THE GOAL BUT NOT SAFE: {problems}"
+        return f"OK: reached the goal (from t = {_fmt(m.get('time_to_goal'), 's', 2)}), {fine}"
+    return f"GOAL NOT REACHED AND NOT SAFE: {problems}" if problems else f"GOAL NOT REACHED ({fine})"
 
 
 def _timing_line(m: dict) -> str:
@@ -596,19 +743,24 @@ def summary_lines(metrics: dict) -> list[str]:
     Returns
     -------
     list of str
-        About a dozen lines: run status, goal, obstacle clearance, robot
-        separation against 2 * body_radius, torque and wheel speed against
-        their limits, formation error, solver failures, real-time factor and
-        one line per robot; units shown.
+        About a dozen lines, units shown.  The first says plainly whether the
+        run reached its goal and whether it was safe (``OK: ...``, ``REACHED
+        THE GOAL BUT NOT SAFE: robot2 hit obstacles[1] at t = 4.35 s; wheel-speed
+        limit exceeded (36.69 rad/s > 12 rad/s)``, ``GOAL NOT REACHED ...``,
+        ``RUN FAILED at t = ...``, ``NO RESULT: ...``); then run status, goal,
+        obstacle clearance, robot separation and gap against 2 * body_radius,
+        torque and wheel speed against their limits, formation error, solver
+        failures, real-time factor and one line per robot.
     """
     m = metrics
     limits = m["limits"]
     formation = "on" if m.get("formation_cost") else "off"
     status = "completed" if m.get("completed") else f"FAILED: {m.get('error') or 'stopped early'}"
     lines = [
+        _verdict_line(m),
         f"controller:            {m.get('controller')} (formation term {formation}); run {status}",
         f"simulated:             {_fmt(m.get('final_time'), 's', 2)} of {_fmt(m.get('stop_time'), 's', 2)}"
-        f" at step {_fmt(m.get('step_size'), 's', 3)}",
+        f" at step {_fmt(m.get('step_size'), 's', 3)}; virtual centre's path {_fmt(m.get('path_length'), 'm', 2)}",
         _goal_line(m),
         _clearance_line(m),
         _separation_line(m),
