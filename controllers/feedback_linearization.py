@@ -24,6 +24,7 @@ first predicted one step ahead with the torque already being applied.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,10 @@ PREDICTION_SUBSTEPS = 4
 #: the wheel-speed guard aims this fraction of the limit: the one-step prediction is
 #: linear in the wheel acceleration, the plant's drift is not
 WHEEL_SPEED_GUARD = 0.99
+#: largest condition number of the decoupling matrix B for which the law is usable: 1/sqrt(eps),
+#: 6.7e7; beyond it the solve for the torques loses more than half of their digits (B is singular
+#: at d = 0 and its condition number grows as 0.1 m / d with the paper's robot, d < 1.5e-9 m here)
+MAX_DECOUPLING_CONDITION = 1.0 / math.sqrt(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,23 @@ def output_terms(x: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray,
     a_mat, _ = robot.jacobian(x, zero, p)
     jp = a_mat[:2]  # d p' / d x (p' depends on phi, wR, wL)
     return xdot[:2], jp @ xdot, jp[:, 3:5] @ robot.input_matrix(p)[3:5]
+
+
+def decoupling_condition(p: RobotParams) -> float:
+    """Condition number of the decoupling matrix ``B`` of :func:`output_terms` (inf at d = 0).
+
+    From eq. 34, ``B = (r/2) Rot(phi) diag(c1 + c2, (d/b) (c1 - c2)) [[1, 1], [1, -1]]``: its
+    singular values are in the ratio ``rho = (c1 + c2) / ((d/b) (c1 - c2)) = (m d^2 + I) / (m b d)``,
+    whatever the state, so the condition number is ``max(rho, 1/rho)``.  Written in this closed
+    form so that extreme masses do not underflow; ``tests/test_feedback_linearization.py``
+    checks it against ``np.linalg.cond`` of :func:`output_terms`' ``B``.
+    """
+    m, inertia, b, d = p.mass, p.inertia, p.half_track, p.com_offset
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        rho = (m * d * d + inertia) / (m * b * d) if d > 0.0 else math.inf
+    if not math.isfinite(rho) or rho == 0.0:
+        return math.inf
+    return max(rho, 1.0 / rho)
 
 
 def reference_output(ref_state: np.ndarray, ref_tau: np.ndarray, p: RobotParams):

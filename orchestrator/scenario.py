@@ -295,8 +295,12 @@ class Scenario:
     """A complete, validated scenario.
 
     Construction checks what involves several tables: the number of robots
-    and obstacles, unique robot names, disturbances naming known robots and
-    the clearance of the initial poses and of the planner's start and goal.
+    and obstacles, unique robot names, disturbances naming known robots, what
+    the controller kind cannot do with its settings (``fl`` with a singular
+    decoupling matrix, an MPC without position weight, more Laguerre functions
+    than horizon samples, ``nmpc`` without torque weight), the clearance of the
+    initial poses, slots whose bodies would overlap, and the planner's start
+    and goal.
     Problems raise :class:`ScenarioError` naming ``source``.
     """
 
@@ -319,6 +323,7 @@ class Scenario:
         _check_controller(self)
         _check_obstacle_clearance(self)
         _check_robot_clearance(self)
+        _check_slots(self)
         _check_planner_points(self)
 
     def planner_arguments(self) -> tuple:
@@ -458,10 +463,32 @@ def _check_disturbances(s: Scenario) -> None:
 
 
 def _check_controller(s: Scenario) -> None:
-    """What a controller FMU would refuse in its setup, refused here (bad input, not a failed run)."""
-    if s.controller.kind == "nmpc" and min(s.controller.r) <= 0.0:
+    """What a controller cannot do with these settings, refused here (bad input, not a failed run)."""
+    c, kind = s.controller, s.controller.kind
+    if kind == "nmpc" and min(c.r) <= 0.0:
         raise ScenarioError(s.source, "controller.r", "a list of 2 numbers > 0 for the nmpc controller (its QP "
-                                                      "must be strictly convex in the torques)", s.controller.r)
+                                                      "must be strictly convex in the torques)", c.r)
+    if kind != "fl" and min(c.q[:2]) <= 0.0:
+        raise ScenarioError(s.source, "controller.q", f"weights q[1] (x) and q[2] (y) > 0 for the {kind} controller "
+                            "(without a weight on the position error nothing steers a robot to its slot)", c.q)
+    if kind == "laguerre" and c.laguerre_terms > c.horizon:
+        raise ScenarioError(s.source, "controller.laguerre_terms", f"at most horizon = {c.horizon} Laguerre "
+                            "functions for the laguerre controller (over the horizon's samples more are linearly "
+                            "dependent: the QP is not strictly convex and its solver can fail)", c.laguerre_terms)
+    if kind == "fl":
+        _check_decoupling(s)
+
+
+def _check_decoupling(s: Scenario) -> None:
+    """Feedback linearisation of the centre of mass needs com_offset d != 0 (its decoupling matrix is singular at 0)."""
+    from controllers.feedback_linearization import MAX_DECOUPLING_CONDITION, decoupling_condition
+
+    condition = decoupling_condition(s.robot)
+    if condition > MAX_DECOUPLING_CONDITION:
+        raise ScenarioError(s.source, "robot.com_offset", "a centre-of-mass offset d the fl controller can use (its "
+                            "decoupling matrix is singular at d = 0; here its condition number is "
+                            f"{condition:.3g}, at most {MAX_DECOUPLING_CONDITION:.3g} allowed): a larger d, or another "
+                            "[controller] kind", s.robot.com_offset)
 
 
 def _check_obstacle_clearance(s: Scenario) -> None:
@@ -488,6 +515,21 @@ def _check_robot_clearance(s: Scenario) -> None:
                     s.source, f"robots[{j}].initial_pose",
                     f"a position at least {clearance:g} m (2 * body_radius) from robots[{i}] ({first.name}) "
                     f"at {_point(first.initial_pose)} (it is {distance:.3g} m)", second.initial_pose)
+
+
+def _check_slots(s: Scenario) -> None:
+    """No two slots of the formation may hold overlapping bodies: offsets at least
+    2 * body_radius + planner.margin apart (the margin every reference keeps from an obstacle)."""
+    clearance = 2.0 * s.robot.body_radius + s.planner.margin
+    for j, second in enumerate(s.robots, 1):
+        for i, first in enumerate(s.robots[: j - 1], 1):
+            distance = math.dist(first.offset, second.offset)
+            if distance < clearance:
+                raise ScenarioError(
+                    s.source, f"robots[{j}].offset",
+                    f"a slot at least {clearance:g} m (2 * body_radius + planner.margin) from the slot "
+                    f"{_point(first.offset)} of robots[{i}] ({first.name}): the two bodies would overlap in the "
+                    f"formation (it is {distance:.3g} m)", second.offset)
 
 
 def _check_planner_points(s: Scenario) -> None:

@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from controllers.feedback_linearization import (PREDICTION_SUBSTEPS, WHEEL_SPEED_GUARD, FeedbackLinearization,
-                                                FLGains, output_terms, reference_output)
+from controllers.feedback_linearization import (MAX_DECOUPLING_CONDITION, PREDICTION_SUBSTEPS, WHEEL_SPEED_GUARD,
+                                                FeedbackLinearization, FLGains, decoupling_condition, output_terms,
+                                                reference_output)
 from controllers.interface import PREVIEW, Status
 from wmr import robot
 from wmr.formation import tracking_error
@@ -76,6 +77,18 @@ def test_decoupling_matrix_is_invertible_iff_d_nonzero():
     assert abs(np.linalg.det(b)) > 1e-3
     _, _, b0 = output_terms(x, RobotParams(com_offset=0.0))
     assert abs(np.linalg.det(b0)) < 1e-12
+
+
+def test_the_decoupling_condition_is_that_of_the_models_matrix():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        p = RobotParams(mass=rng.uniform(1, 10), inertia=rng.uniform(0.01, 0.2), half_track=rng.uniform(0.05, 0.3),
+                        wheel_radius=rng.uniform(0.02, 0.1), com_offset=10 ** rng.uniform(-4, 0))
+        x = np.array([0.0, 0.0, rng.uniform(-3, 3), rng.uniform(-10, 10), rng.uniform(-10, 10)])
+        assert decoupling_condition(p) == pytest.approx(np.linalg.cond(output_terms(x, p)[2]), rel=1e-9)
+    assert decoupling_condition(RobotParams(com_offset=0.0)) == np.inf
+    assert decoupling_condition(RobotParams(mass=1e300)) < 2.0  # no underflow for extreme masses
+    assert decoupling_condition(RobotParams()) < 2.0 < 6e7 < MAX_DECOUPLING_CONDITION
 
 
 def test_formation_coupling_pulls_towards_the_neighbours_error():

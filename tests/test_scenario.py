@@ -67,7 +67,7 @@ def error_of(path, key: str | None = None) -> ScenarioError:
 
 def robots(n: int, spacing: float = 1.0) -> str:
     return "".join(
-        f'[[robots]]\nname = "r{i}"\noffset = [0.0, 0.0]\ninitial_pose = [{i * spacing}, -3.0, 0.0]\n'
+        f'[[robots]]\nname = "r{i}"\noffset = [0.0, {0.5 * i}]\ninitial_pose = [{i * spacing}, -3.0, 0.0]\n'
         for i in range(1, n + 1))
 
 
