@@ -31,7 +31,7 @@ from wmr.formation import pair_position_errors, tracking_error
 
 __all__ = [
     "GOAL_TOLERANCE", "SLOT_TOLERANCE", "FALLBACK_STATUS", "LIMIT_RTOL", "FIRST_COLLISION_FIELDS", "RunTable",
-    "compute_metrics", "write_metrics", "summary_lines", "to_json_value",
+    "compute_metrics", "within_limit", "write_metrics", "summary_lines", "safety_problems", "to_json_value",
 ]
 
 #: the virtual centre counts as arrived within this distance of the goal [m]
@@ -346,8 +346,11 @@ def _collision_metrics(sig: _Signals, scenario: Scenario) -> dict:
     }
 
 
-def _within_limit(peak, limit: float) -> bool:
-    """Whether a peak value is within its limit up to :data:`LIMIT_RTOL` (False for NaN or None)."""
+def within_limit(peak, limit: float) -> bool:
+    """Whether a peak value is within its limit up to :data:`LIMIT_RTOL` (False for NaN or None).
+
+    The rule of ``limits_respected``; :mod:`orchestrator.report` applies it to the peaks too.
+    """
     return peak is not None and bool(peak <= limit * (1.0 + LIMIT_RTOL))
 
 
@@ -358,8 +361,8 @@ def _limit_metrics(sig: _Signals, scenario: Scenario) -> dict:
     return {
         "max_abs_torque": _float(tau),
         "max_abs_wheel_speed": _float(speed),
-        "limits_respected": {"torque": _within_limit(tau, scenario.robot.max_torque),
-                             "wheel_speed": _within_limit(speed, scenario.robot.max_wheel_speed)},
+        "limits_respected": {"torque": within_limit(tau, scenario.robot.max_torque),
+                             "wheel_speed": within_limit(speed, scenario.robot.max_wheel_speed)},
     }
 
 
@@ -642,7 +645,7 @@ def _against_limit(value, limit: float, unit: str, digits: int = 3) -> str:
     """Peak value, its limit and a verdict (within / at / EXCEEDS)."""
     if value is None:
         return "n/a"
-    if not _within_limit(value, limit):
+    if not within_limit(value, limit):
         verdict = "EXCEEDS limit"
     elif value >= limit * (1.0 - LIMIT_RTOL):
         verdict = "at limit"
@@ -685,8 +688,21 @@ def _separation_line(m: dict) -> str:
             f"gap {gap:.3f} m ({_contact_verdict(gap)})")
 
 
-def _safety_problems(m: dict) -> list[str]:
-    """What made the run unsafe, in words: the first collision and every limit exceeded."""
+def safety_problems(m: dict) -> list[str]:
+    """What made a run unsafe, in words: its first collision and every limit it exceeded.
+
+    Parameters
+    ----------
+    m : dict
+        As returned by :func:`compute_metrics` (or read back from its JSON).
+
+    Returns
+    -------
+    list of str
+        E.g. ``["robot2 hit obstacles[1] at t = 4.35 s", "wheel-speed limit exceeded
+        (36.69 rad/s > 12 rad/s)"]``; empty for a safe run (and for one without rows:
+        ``safe`` is false there, with nothing to name).
+    """
     problems = []
     hit = m.get("first_collision")
     if hit:
@@ -706,7 +722,7 @@ def _verdict_line(m: dict) -> str:
     """The summary's first line: did the run work, and was it safe?"""
     if m.get("final_time") is None:
         return "NO RESULT: the run failed before its first communication point (nothing recorded to judge)"
-    problems = "; ".join(_safety_problems(m))
+    problems = "; ".join(safety_problems(m))
     fine = "no collision, torques and wheel speeds within their limits"
     if not m.get("completed"):
         judged = f"NOT SAFE before it stopped: {problems}" if problems else f"{fine} up to then"

@@ -71,8 +71,6 @@ ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
 #: verdicts of a claim
 REPRODUCED, NOT_REPRODUCED, NOT_RUN = "reproduced", "not reproduced", "not run"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, NOT_RUN)
-#: a peak counts as within its limit up to this relative excess (float rounding of a clipped value)
-LIMIT_RTOL = 1e-6
 #: status of a run in run.json
 COMPLETED, FAILED, RUNNING = "completed", "failed", "running"
 #: the figure files, in report order: file stem -> (paper figure, caption)
@@ -553,7 +551,7 @@ def _claim_formation(records, kind: str) -> Claim:
         evidence += (f". Not used for the verdict, from trajectories.csv: RMS from the disturbance's start "
                      f"(t = {late_on[1]:g} s) on, after the start-up transient, {_g(late_on[0])} m with, "
                      f"{_g(late_off[0])} m without: {late:+.1f} %")
-    return Claim(**base, verdict=verdict, evidence=evidence)
+    return Claim(**base, verdict=verdict, evidence=evidence + _unsafe_note(on, off))
 
 
 def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
@@ -586,29 +584,41 @@ def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
     return float(np.sqrt(np.mean(errors**2))), t0
 
 
+def _no_completed_run(records: Sequence[RunRecord]) -> str:
+    """Evidence of a claim over all runs when none completed."""
+    return "no completed run" + ("; " + "; ".join(r.why_not() for r in records) if records else "")
+
+
+def _not_counted(records: Sequence[RunRecord]) -> list[str]:
+    """``["not counted (failed or incomplete): a, b"]`` for the runs a claim over all runs skipped, or []."""
+    skipped = [r.run.name for r in records if not r.usable]
+    return ["not counted (failed or incomplete): " + ", ".join(skipped)] if skipped else []
+
+
 def _claim_limits(records) -> Claim:
-    base = dict(id="b", claim="Torque and wheel-speed limits are respected: max_abs_torque <= max_torque in every "
-                              "run, max_abs_wheel_speed <= max_wheel_speed in every run with the wheel-speed "
-                              "constraint",
+    base = dict(id="b", claim="Torque and wheel-speed limits are respected (limits_respected): max_abs_torque <= "
+                              "max_torque in every run, max_abs_wheel_speed <= max_wheel_speed in every run with the "
+                              "wheel-speed constraint",
                 paper="Fig. 8: torques \"bounded so that the constraints are satisfied\"; Fig. 13: \"the velocities "
                       "cannot exceed the limits\"")
     usable = [r for r in records if r.usable]
     if not usable:
-        return Claim(**base, verdict=NOT_RUN, evidence="no completed run" + (
-            "; " + "; ".join(r.why_not() for r in records) if records else ""))
+        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records))
+    from .metrics import within_limit
+
     violations, torques, speeds, unconstrained = [], [], [], []
     for r in usable:
         m, lim = r.metrics, r.metrics["limits"]
         tau, w = m.get("max_abs_torque"), m.get("max_abs_wheel_speed")
         if tau is not None:
             torques.append((tau, r.run.name, lim["max_torque"]))
-            if tau > lim["max_torque"] * (1 + LIMIT_RTOL):
+            if not within_limit(tau, lim["max_torque"]):
                 violations.append(f"{r.run.name}: torque {_g(tau)} N.m > {_g(lim['max_torque'])} N.m")
         if w is None:
             continue
         if r.run.wheel_speed_constraint:
             speeds.append((w, r.run.name, lim["max_wheel_speed"]))
-            if w > lim["max_wheel_speed"] * (1 + LIMIT_RTOL):
+            if not within_limit(w, lim["max_wheel_speed"]):
                 violations.append(f"{r.run.name}: wheel speed {_g(w)} rad/s > {_g(lim['max_wheel_speed'])} rad/s")
         else:
             unconstrained.append(f"{r.run.name} {_g(w)} rad/s")
@@ -622,12 +632,47 @@ def _claim_limits(records) -> Claim:
                      f"limit {_g(lim)} rad/s")
     if unconstrained:
         parts.append("without the constraint (not checked): " + ", ".join(unconstrained))
-    skipped = [r.run.name for r in records if not r.usable]
-    if skipped:
-        parts.append("not counted (failed or incomplete): " + ", ".join(skipped))
+    parts += _not_counted(records)
     if violations:
         parts.insert(0, "EXCEEDED in " + "; ".join(violations))
     return Claim(**base, verdict=NOT_REPRODUCED if violations else REPRODUCED, evidence="; ".join(parts))
+
+
+def _claim_collisions(records) -> Claim:
+    base = dict(id="e", claim="The robots avoid the obstacles and each other: collision_free in every run (no robot "
+                              "body touches an obstacle or another robot, also between samples)",
+                paper="\"trajectory tracking ... while maintaining a desired formation and avoiding obstacles\" "
+                      "(introduction); Figs. 5, 9")
+    usable = [r for r in records if r.usable]
+    if not usable:
+        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records))
+    hits = [f"{r.run.name}: {_collision_text(r.metrics)}" for r in usable if r.metrics.get("collision_free") is not True]
+    parts = [f"collision-free in {len(usable) - len(hits)} of {len(usable)} completed runs"]
+    for key, what in (("min_obstacle_clearance", "obstacle clearance"), ("min_robot_gap", "gap between robots")):
+        values = [(r.metrics[key], r.run.name) for r in usable if r.metrics.get(key) is not None]
+        if values:
+            value, name = min(values)
+            parts.append(f"smallest {what} {_g(value, 3)} m ({name})")
+    parts += _not_counted(records)
+    if hits:
+        parts.insert(0, "COLLISION in " + "; ".join(hits))
+    return Claim(**base, verdict=NOT_REPRODUCED if hits else REPRODUCED, evidence="; ".join(parts))
+
+
+def _collision_text(m: dict) -> str:
+    hit = m.get("first_collision")
+    if not hit:
+        return "not judged (no collision_free in its metrics.json)"
+    return f"{hit['robot']} hit {hit['with']} at t = {hit['time']:.2f} s"
+
+
+def _unsafe_note(*runs: RunRecord) -> str:
+    """``"; NOT SAFE: <run> (what happened)"`` for the runs behind a claim that were not safe, else ``""``."""
+    from .metrics import safety_problems
+
+    unsafe = [f"{r.run.name} ({'; '.join(safety_problems(r.metrics)) or 'safe is false'})"
+              for r in runs if r is not None and r.metrics and r.metrics.get("safe") is not True]
+    return "; NOT SAFE: " + ", ".join(unsafe) if unsafe else ""
 
 
 def _claim_nmpc_best(records) -> Claim:
@@ -642,7 +687,7 @@ def _claim_nmpc_best(records) -> Claim:
     verdict = REPRODUCED if totals["nmpc"][0] < min(totals["mpc"][0], totals["laguerre"][0]) else NOT_REPRODUCED
     text = "; ".join(f"{KIND_LABELS[k]} {_g(t[0])} (x + y {_g(t[1])} m.s, phi {_g(t[2])} rad.s)"
                      for k, t in totals.items())
-    return Claim(**base, verdict=verdict, evidence=f"tracking IAE: {text}")
+    return Claim(**base, verdict=verdict, evidence=f"tracking IAE: {text}" + _unsafe_note(*runs.values()))
 
 
 def _claim_noise(records) -> Claim:
@@ -668,7 +713,7 @@ def _claim_noise(records) -> Claim:
         text += (f"; without noise: tracking IAE NMPC {_g(_tracking(clean_n.metrics)[0])} vs FL "
                  f"{_g(_tracking(clean_f.metrics)[0])}, formation error RMS NMPC "
                  f"{_g(clean_n.metrics['formation_error_rms'])} m vs FL {_g(clean_f.metrics['formation_error_rms'])} m")
-    return Claim(**base, verdict=verdict, evidence=text)
+    return Claim(**base, verdict=verdict, evidence=text + _unsafe_note(nmpc, fl))
 
 
 def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
@@ -676,10 +721,11 @@ def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
 
     Rows: ``a.<kind>`` for every kind of :data:`STUDY_KINDS` (formation term reduces the
     formation error), ``b`` (limits), ``c`` (NMPC tracks best of the MPCs), ``d`` (NMPC
-    against FL under noise).  A claim whose runs are missing or did not complete is "not run".
+    against FL under noise), ``e`` (no collision).  A claim whose runs are missing or did not
+    complete is "not run"; the evidence of a, c and d names the runs behind it that were not safe.
     """
     claims = [_claim_formation(records, kind) for kind in STUDY_KINDS]
-    claims += [_claim_limits(records), _claim_nmpc_best(records), _claim_noise(records)]
+    claims += [_claim_limits(records), _claim_nmpc_best(records), _claim_noise(records), _claim_collisions(records)]
     return claims
 
 
@@ -882,6 +928,8 @@ def _scenario_section(doc: _Doc, s: Scenario, stop_time: float) -> None:
 
 
 def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> None:
+    from .metrics import LIMIT_RTOL
+
     doc.h(2, "Choices where the paper is silent")
     doc.p("Choices of this study:")
     n = next((r.run.noise for r in records if r.run.role == ROLE_NOISE and r.run.noise), None) or STUDY_NOISE
@@ -910,6 +958,9 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
         ["limit check (claim b)", "\"bounded\"", f"peak <= limit x (1 + {LIMIT_RTOL:g}); wheel speeds checked only "
                                                  "in runs with the constraint on", "a clipped torque equals the limit "
                                                                                    "up to rounding"],
+        ["collision check (claim e)", "\"avoiding obstacles\"", "no robot body (disc of body_radius round its "
+         "centre of mass) touches an obstacle or another robot, at the samples or on the straight chords between "
+         "them (`collision_free`)", "a robot passes between two samples too"],
         ["robot of Figs. 8, 12", "robot 1", "the scenario's first robot", ""],
         ["controller of Figs. 13, 14", "NMPC", f"{free} (`controller.wheel_speed_constraint` true / false)",
          "the paper's choice" if free == "NMPC" else "the paper uses NMPC"],
@@ -938,16 +989,26 @@ def _runs_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> Non
         status = r.status if r.status != COMPLETED or m.get("completed") else "incomplete"
         rows.append([f"`{r.run.name}`", r.run.describe(), status, _g(r.wall_time_s, 3),
                      _g(m.get("final_time"), 4), {True: "yes", False: "no"}.get(m.get("goal_reached"), "n/a"),
-                     _g(m.get("formation_error_rms")), _g(m.get("max_abs_torque")), _g(m.get("max_abs_wheel_speed")),
-                     _g(m.get("min_obstacle_clearance"), 3), str(m.get("solver_failures", "n/a")),
+                     _safe_cell(m), _g(m.get("formation_error_rms")), _g(m.get("max_abs_torque")),
+                     _g(m.get("max_abs_wheel_speed")), _g(m.get("min_obstacle_clearance"), 3),
+                     _g(m.get("min_robot_gap"), 3), str(m.get("solver_failures", "n/a")),
                      _g((m.get("controller_step_ms") or {}).get("median"), 3), files or "-"])
-    doc.table(["run", "what", "status", "wall [s]", "simulated [s]", "goal reached", "formation RMS [m]",
-               "max |torque| [N.m]", "max |wheel speed| [rad/s]", "min clearance [m]", "solver failures",
-               "controller step median [ms]", "files"], rows)
+    doc.table(["run", "what", "status", "wall [s]", "simulated [s]", "goal reached", "safe", "formation RMS [m]",
+               "max |torque| [N.m]", "max |wheel speed| [rad/s]", "min clearance [m]", "min robot gap [m]",
+               "solver failures", "controller step median [ms]", "files"], rows)
     failed = [r for r in records if not r.usable]
     if failed:
         doc.p("**Failed runs** (the others went on):")
         doc.bullets([f"`{r.run.name}`: {_short(r.error or r.why_not(), 400)}" for r in failed])
+
+
+def _safe_cell(m: dict) -> str:
+    """``yes``, or ``NO: robot2 hit obstacles[1] at t = 4.35 s; ...``, or ``n/a`` without metrics."""
+    from .metrics import safety_problems
+
+    if "safe" not in m:
+        return "n/a"
+    return "yes" if m["safe"] else "**NO**: " + ("; ".join(safety_problems(m)) or "nothing recorded")
 
 
 def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linestyle: str = "-"):

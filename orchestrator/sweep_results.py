@@ -8,7 +8,11 @@ run finishes, with the columns (:func:`result_columns`):
   value as written in the sweep file (lists as JSON);
 * every metric of :func:`orchestrator.metrics.compute_metrics`, nested keys
   joined with dots and per-robot lists named by component, e.g.
-  ``robots.robot1.tracking_iae.x`` or ``controller_step_ms.p95``; a metric that
+  ``robots.robot1.tracking_iae.x`` or ``controller_step_ms.p95``; the safety
+  verdicts as ``safe``, ``collision_free``, ``first_collision.time``,
+  ``first_collision.robot``, ``first_collision.with`` (empty without a
+  collision), ``min_robot_gap``, ``limits_respected.torque``,
+  ``limits_respected.wheel_speed``; a metric that
   is also a parameter (``controller``, ``formation_cost``) appears once; the
   constant ``limits.*`` and the ``completed`` / ``error`` keys are left out;
 * ``task_wall_s`` (the whole task on its worker [s]) and ``worker`` (``host:pid``).
@@ -37,7 +41,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .sweep import Sweep, SweepRun
 
 __all__ = ["FIXED_COLUMNS", "TAIL_COLUMNS", "WALL_CLOCK_COLUMNS", "SUMMARY_METRICS", "flatten_metrics",
-           "result_columns", "encode_cell", "read_results", "ResultsFile", "write_summary", "metric_value"]
+           "result_columns", "encode_cell", "read_results", "ResultsFile", "write_summary", "metric_value",
+           "is_safe"]
 
 FIXED_COLUMNS = ("run_id", "status", "error")
 TAIL_COLUMNS = ("task_wall_s", "worker")
@@ -49,15 +54,22 @@ _DROPPED = ("completed", "error")
 _DROPPED_PREFIXES = ("limits.",)
 #: component names of the per-robot list metrics
 _LIST_LABELS = {"control_effort": ("tauR", "tauL"), "tracking_iae": ("x", "y", "phi")}
+#: metrics that are a record or None: None becomes the record's fields, empty (same columns in every row)
+_RECORDS = ("first_collision",)
 
 
 # =========================================================================== columns and cells
 def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
     """Nested metrics -> ``{"a.b.c": value}``; lists become one key per component
-    (``tracking_iae.x``, ``.y``, ``.phi``; unknown lists ``[1]``, ``[2]``, ...)."""
+    (``tracking_iae.x``, ``.y``, ``.phi``; unknown lists ``[1]``, ``[2]``, ...); a record
+    metric that is None (``first_collision``) becomes its fields, each None."""
+    from .metrics import FIRST_COLLISION_FIELDS
+
     flat: dict = {}
     for name, value in metrics.items():
         key = f"{prefix}{name}"
+        if value is None and not prefix and name in _RECORDS:
+            value = dict.fromkeys(FIRST_COLLISION_FIELDS)
         if isinstance(value, dict):
             flat.update(flatten_metrics(value, key + "."))
         elif isinstance(value, (list, tuple)):
@@ -339,9 +351,37 @@ def _g(value, digits: int = 4) -> str:
     return "" if value is None else f"{value:.{digits}g}"
 
 
+def is_safe(row: dict) -> bool:
+    """Whether a results row says its run was safe (``safe`` is ``true``)."""
+    return row.get("safe") == "true"
+
+
+def _collision_text(row: dict) -> str:
+    """``robot2 hit obstacles[1] at t = 4.35 s`` from a results row, or ``none``."""
+    if not row.get("first_collision.robot"):
+        return "none"
+    when = _number(row.get("first_collision.time"))
+    at = "" if when is None else f" at t = {when:.2f} s"
+    return f"{row['first_collision.robot']} hit {row.get('first_collision.with', '?')}{at}"
+
+
+def _limits_text(row: dict) -> str:
+    """The limits a results row says were exceeded, with the peaks (``wheel speed 36.69 rad/s``), or ``none``."""
+    exceeded = [f"{what} {_g(_number(row.get(peak)))} {unit}"
+                for key, what, peak, unit in (("torque", "torque", "max_abs_torque", "N.m"),
+                                              ("wheel_speed", "wheel speed", "max_abs_wheel_speed", "rad/s"))
+                if row.get(f"limits_respected.{key}") == "false"]
+    return ", ".join(exceeded) or "none"
+
+
+def _parameters(sweep: Sweep, row: dict) -> str:
+    return ", ".join(f"{p}={row.get(p, '')}" for p in sweep.parameters)
+
+
 def write_summary(sweep: Sweep, rows: dict[str, dict], png: Path, md: Path) -> None:
     """Write ``summary.png`` (box plots of :data:`SUMMARY_METRICS` per controller, ok runs)
-    and ``summary.md`` (the table behind it, the counts and the failed runs).
+    and ``summary.md`` (the table behind it, the counts with the goals reached and the
+    safe runs, the runs that were not safe and the failed runs).
 
     Parameters
     ----------
@@ -412,11 +452,21 @@ def _markdown(sweep: Sweep, rows, groups, ok, values, png: Path) -> str:
            + "; parameters " + ", ".join(f"`{p}`" for p in sweep.parameters),
            f"- recorded: {len(rows)} of {len(sweep.runs)}; ok {n_ok}, failed {len(failed)}", "",
            f"![summary]({png.name})", "", "## Runs per controller", "",
-           "| controller | recorded | ok | failed | goal reached |", "|---|---|---|---|---|"]
+           "| controller | recorded | ok | failed | goal reached | safe (no collision, limits respected) |",
+           "|---|---|---|---|---|---|"]
     for kind, group in groups.items():
         reached = sum(1 for r in ok[kind] if r.get("goal_reached") == "true")
+        safe = sum(1 for r in ok[kind] if is_safe(r))
         out.append(f"| {kind} | {len(group)} | {len(ok[kind])} | {len(group) - len(ok[kind])} | "
-                   f"{reached} of {len(ok[kind])} |")
+                   f"{reached} of {len(ok[kind])} | {safe} of {len(ok[kind])} |")
+    unsafe = [r for g in ok.values() for r in g if not is_safe(r)]
+    if unsafe:
+        out += ["", "## Runs that were not safe", "",
+                "Completed runs with a collision or a limit exceeded (`safe` false in results.csv).", "",
+                "| run_id | parameters | goal reached | first collision | limits exceeded |", "|---|---|---|---|---|"]
+        for row in unsafe:
+            out.append(f"| {row['run_id']} | {_parameters(sweep, row)} | {row.get('goal_reached', '')} | "
+                       f"{_collision_text(row)} | {_limits_text(row)} |")
     out += ["", "## Metrics of the ok runs", "",
             "Median, quartiles (q25, q75), interquartile range, min and max over the ok runs of each controller.",
             "", "| metric | controller | n | median | q25 | q75 | IQR | min | max |",
@@ -429,7 +479,7 @@ def _markdown(sweep: Sweep, rows, groups, ok, values, png: Path) -> str:
     if failed:
         out += ["", "## Failed runs", "", "| run_id | parameters | error |", "|---|---|---|"]
         for row in failed:
-            params = ", ".join(f"{p}={row.get(p, '')}" for p in sweep.parameters)
+            params = _parameters(sweep, row)
             error = " ".join(row.get("error", "").split()).replace("|", "\\|")
             out.append(f"| {row['run_id']} | {params} | {error[:300]} |")
     out.append("")

@@ -46,6 +46,8 @@ class SweepResult:
         Runs neither recorded nor finished (interrupted, scheduler lost): a rerun runs them.
     ok, failed : int
         Over the current runs of the sweep, after this call.
+    unsafe : int
+        Of the ok runs, those that were not safe (a collision or a limit exceeded).
     wall_time_s : float
         Wall-clock time of the call [s].
     workers : int
@@ -65,6 +67,7 @@ class SweepResult:
     not_run: int = 0
     ok: int = 0
     failed: int = 0
+    unsafe: int = 0
     wall_time_s: float = 0.0
     workers: int = 0
     summary: list[str] = field(default_factory=list)
@@ -126,7 +129,7 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
     submitted at a time, so that a crash takes down only the run that caused it; a run
     killed before it started is submitted again.
     """
-    from .sweep_results import ResultsFile, write_summary
+    from .sweep_results import ResultsFile, is_safe, write_summary
 
     started = time.perf_counter()
     if sum(x is not None for x in (scheduler, client)) > 1 or (workers is not None and (scheduler or client)):
@@ -158,6 +161,7 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
         rows = results.current_rows()
     result.ok = sum(1 for r in rows.values() if r.get("status") == "ok")
     result.failed = sum(1 for r in rows.values() if r.get("status") != "ok")
+    result.unsafe = sum(1 for r in rows.values() if r.get("status") == "ok" and not is_safe(r))
     write_summary(sweep, rows, result.summary_png, result.summary_md)
     result.wall_time_s = time.perf_counter() - started
     result.summary = _summary_lines(sweep, result)
@@ -172,6 +176,11 @@ def _summary_lines(sweep: Sweep, r: SweepResult) -> list[str]:
     if r.not_run:
         lines.append(f"{r.not_run} runs did not finish (interrupted or scheduler lost): rerun the command to run them")
     lines.append(f"{r.ok} ok, {r.failed} failed (results.csv status); wall time {r.wall_time_s:.1f} s")
+    if r.unsafe:
+        lines.append(f"NOT SAFE: {r.unsafe} of the {r.ok} ok runs (a collision or a limit exceeded; "
+                     "results.csv column safe, summary.md lists them)")
+    elif r.ok:
+        lines.append(f"safe: all {r.ok} ok runs (no collision, torques and wheel speeds within their limits)")
     lines.append(f"results in {r.out_dir}/: results.csv, summary.png, summary.md, runs/<run_id>/")
     return lines
 

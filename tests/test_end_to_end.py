@@ -42,6 +42,11 @@ def test_paper_scenario_reaches_the_goal_safely(paper_run):
     assert m["min_robot_separation"] >= 2 * 0.15
     assert m["max_abs_torque"] <= 0.25 + 1e-12
     assert m["max_abs_wheel_speed"] <= 12.0
+    assert m["safe"] is m["collision_free"] is True and m["first_collision"] is None
+    assert m["limits_respected"] == {"torque": True, "wheel_speed": True}
+    assert m["min_robot_gap"] == pytest.approx(m["min_robot_separation"] - 0.3) and m["min_robot_gap"] > 0.0
+    straight = np.hypot(2.2 - -0.2, 4.8 - -1.5)  # start to goal: the path goes round the obstacles
+    assert straight < m["path_length"] < 3 * straight
     assert set(m["robots"]) == {"robot1", "robot2", "robot3"}
     for r in m["robots"].values():
         assert len(r["control_effort"]) == 2 and len(r["tracking_iae"]) == 3

@@ -453,6 +453,8 @@ def test_paper_scenario_end_to_end(kind, fmu_dir, tmp_path):
         assert m["max_abs_torque"] <= 0.25
         assert m["max_abs_wheel_speed"] <= 12.0
         assert m["solver_failures"] == 0
+        assert m["safe"] is m["collision_free"] is True and m["first_collision"] is None
+        assert m["limits_respected"] == {"torque": True, "wheel_speed": True}
     assert with_f["formation_cost"] and not without["formation_cost"]
     assert with_f["formation_error_rms"] < without["formation_error_rms"]
 

@@ -481,6 +481,9 @@ def test_paper_scenario_reaches_the_goal_within_the_limits(paper_runs, name):
     assert m["max_abs_torque"] <= 0.25
     assert m["max_abs_wheel_speed"] <= 12.0
     assert m["solver_failures"] == 0
+    # NMPC drives the wheels onto their limit (11.99999989 rad/s): within it
+    assert m["safe"] is m["collision_free"] is True and m["first_collision"] is None
+    assert m["limits_respected"] == {"torque": True, "wheel_speed": True}
 
 
 @pytest.mark.integration

@@ -130,7 +130,14 @@ def test_report_holds_table5_claims_and_figures(study):
         for claim in claims:
             assert claim["id"] in text and claim["verdict"] in text
     assert page.startswith("<!DOCTYPE html>") and page.count("<table>") >= 4
-    assert [c["id"] for c in claims] == [f"a.{k}" for k in STUDY_KINDS] + ["b", "c", "d"]
+    assert [c["id"] for c in claims] == [f"a.{k}" for k in STUDY_KINDS] + ["b", "c", "d", "e"]
+    # every run has its safety verdict in the runs table
+    header = next(line for line in md.splitlines() if line.startswith("| run | what |"))
+    assert "| goal reached | safe |" in header and "| min robot gap [m] |" in header
+    for name in FL_RUNS:  # (FL's wheel-speed guard acts on the measured speeds: under noise it can let 12 pass)
+        row = next(line for line in md.splitlines() if line.startswith(f"| `{name}` |"))
+        run = json.loads((out / "runs" / name / "metrics.json").read_text())
+        assert ("| yes |" in row) == run["safe"] and ("| **NO**: " in row) == (not run["safe"]), row
     # the Table 5 analogue holds the numbers of metrics.json
     m = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
     u1 = m["robots"]["robot1"]["control_effort"][0]
@@ -152,6 +159,8 @@ def test_claims_follow_the_metrics(study, tmp_path):
     for kind in ("mpc", "laguerre", "nmpc"):
         assert claims[f"a.{kind}"].verdict == NOT_RUN
     assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
+    assert claims["e"].verdict == REPRODUCED and "collision-free in 4 of 4 completed runs" in claims["e"].evidence
+    assert "NOT SAFE" not in claims["a.fl"].evidence
 
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
@@ -167,6 +176,18 @@ def test_claims_follow_the_metrics(study, tmp_path):
     assert {c.id: c.verdict for c in built["claims"]} == {k: c.verdict for k, c in changed.items()}
     row = next(line for line in built["markdown"].read_text().splitlines() if line.startswith("| a.fl |"))
     assert "**not reproduced**" in row
+
+    # a run that collided: claim e is not reproduced, the claims it backs say so, the runs table too
+    hit = {"time": 3.25, "robot": "robot2", "with": "obstacles[1]"}
+    crashed = dict(off, safe=False, collision_free=False, first_collision=hit)
+    (copy / "runs" / "fl_no_formation" / "metrics.json").write_text(json.dumps(crashed))
+    changed = {c.id: c for c in claims_from_runs(copy)}
+    assert changed["e"].verdict == NOT_REPRODUCED
+    assert "COLLISION in fl_no_formation: robot2 hit obstacles[1] at t = 3.25 s" in changed["e"].evidence
+    assert changed["a.fl"].evidence.endswith("; NOT SAFE: fl_no_formation (robot2 hit obstacles[1] at t = 3.25 s)")
+    built = build_report(copy, load_scenario("paper"))
+    row = next(line for line in built["markdown"].read_text().splitlines() if line.startswith("| `fl_no_formation` |"))
+    assert "**NO**: robot2 hit obstacles[1] at t = 3.25 s" in row
 
     # a run without metrics backs no claim
     (copy / "runs" / "fl_no_formation" / "metrics.json").unlink()

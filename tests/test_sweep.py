@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator import cli
+from orchestrator.metrics import LIMIT_RTOL
 from orchestrator.scenario import ScenarioError, load_scenario
 from orchestrator.sweep import TEST_HOOKS_ENV, load_sweep, run_sweep
 from orchestrator.sweep_results import WALL_CLOCK_COLUMNS, ResultsFile, read_results
@@ -399,6 +400,42 @@ def deterministic(header):
     return [c for c in header if c not in WALL_CLOCK_COLUMNS]
 
 
+def test_results_rows_and_summary_carry_the_safety_verdicts(tmp_path):
+    """A row per run says whether it was safe, its first collision (empty without one) and which
+    limit it exceeded; summary.md counts the safe runs and lists the others."""
+    from orchestrator.sweep_results import write_summary
+
+    sweep = load_text(tmp_path, QUICK + "[axes]\nnoise_seed = [1, 2]\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    fine = {"controller": "fl", "goal_reached": True, "safe": True, "collision_free": True, "first_collision": None,
+            "limits_respected": {"torque": True, "wheel_speed": True}, "max_abs_wheel_speed": 11.9, "min_robot_gap": 0.4}
+    hit = {"time": 4.35, "robot": "robot2", "with": "obstacles[1]"}
+    bad = dict(fine, safe=False, collision_free=False, first_collision=hit, max_abs_wheel_speed=36.69,
+               limits_respected={"torque": True, "wheel_speed": False}, min_robot_gap=-0.2)
+    with ResultsFile(out, sweep) as results:
+        results.append(sweep.runs[0], {"status": "ok", "metrics": fine})
+        results.append(sweep.runs[1], {"status": "ok", "metrics": bad})
+        rows = results.current_rows()
+    header, _ = read_results(out / "results.csv")
+    for column in ("safe", "collision_free", "first_collision.time", "first_collision.robot", "first_collision.with",
+                   "min_robot_gap", "limits_respected.torque", "limits_respected.wheel_speed", "path_length"):
+        assert column in header, column
+    ok_row, bad_row = rows[sweep.runs[0].run_id], rows[sweep.runs[1].run_id]
+    assert (ok_row["safe"], ok_row["first_collision.robot"], ok_row["first_collision.time"]) == ("true", "", "")
+    assert (bad_row["safe"], bad_row["collision_free"], bad_row["limits_respected.wheel_speed"]) == \
+        ("false", "false", "false")
+    assert (bad_row["first_collision.time"], bad_row["first_collision.robot"], bad_row["first_collision.with"]) == \
+        ("4.35", "robot2", "obstacles[1]")
+    write_summary(sweep, rows, out / "summary.png", out / "summary.md")
+    summary = (out / "summary.md").read_text()
+    assert "| fl | 2 | 2 | 0 | 2 of 2 | 1 of 2 |" in summary
+    assert "## Runs that were not safe" in summary
+    assert f"| {sweep.runs[1].run_id} | noise_seed=2 | true | robot2 hit obstacles[1] at t = 4.35 s | wheel speed " \
+           "36.69 rad/s |" in summary
+    assert sweep.runs[0].run_id not in summary.split("## Runs that were not safe")[1]
+
+
 DETERMINISM = QUICK + """
 [axes]
 controller = ["fl", "mpc"]
@@ -413,6 +450,10 @@ def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmu
     result = run_sweep(sweep, out, client=client, fmus=built_fmus, progress=False)
     assert (result.executed, result.skipped, result.ok, result.failed) == (4, 0, 4, 0)
     header, rows = rows_of(out)
+    # under measurement noise FL's wheel-speed guard (on the measured speeds) can let a true speed pass 12 rad/s
+    unsafe = sum(row["safe"] == "false" for row in rows.values())
+    assert result.unsafe == unsafe
+    assert (f"NOT SAFE: {unsafe} of the 4 ok runs" if unsafe else "safe: all 4 ok runs") in "\n".join(result.summary)
     assert set(rows) == {r.run_id for r in sweep.runs}
     assert header[:5] == ["run_id", "status", "error", "controller", "initial_pose_perturbation"]
     for run in sweep.runs:
@@ -421,6 +462,10 @@ def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmu
         assert row["controller"] == run.params["controller"]
         assert float(row["final_time"]) == pytest.approx(2.0)
         assert float(row["formation_error_rms"]) > 0 and float(row["max_abs_torque"]) <= 0.25 + 1e-9
+        assert row["collision_free"] == "true" and row["first_collision.robot"] == ""
+        within = float(row["max_abs_wheel_speed"]) <= 12.0 * (1 + LIMIT_RTOL)
+        assert row["limits_respected.wheel_speed"] == ("true" if within else "false")
+        assert row["limits_respected.torque"] == "true" and row["safe"] == row["limits_respected.wheel_speed"]
         # the perturbation reached the simulation: the recorded start is the perturbed initial pose
         with open(out / "runs" / run.run_id / "trajectories.csv") as f:
             first = next(csv.DictReader(f))
@@ -432,6 +477,7 @@ def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmu
         assert (out / name).stat().st_size > 1000
     summary = (out / "summary.md").read_text()
     assert "| fl | 2 | 2 | 0 |" in summary and "| mpc | 2 | 2 | 0 |" in summary
+    assert ("## Runs that were not safe" in summary) == (unsafe > 0)
 
     before = (out / "results.csv").read_bytes()
     stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/run.json")}
