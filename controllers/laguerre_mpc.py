@@ -54,6 +54,16 @@ class LaguerreSettings(MPCSettings):
             raise ConfigError("laguerre_pole", "a number in [0, 1)", self.laguerre_pole)
         object.__setattr__(self, "laguerre_pole", float(self.laguerre_pole))
 
+    def check_selected(self, horizon: int) -> None:
+        """The MPC rules, and at most ``horizon`` Laguerre functions (over the horizon's samples more
+        are linearly dependent: the QP is not strictly convex and its solver can fail)."""
+        super().check_selected(horizon)
+        if self.laguerre_terms > horizon:
+            raise ConfigError("laguerre_terms", f"at most horizon = {horizon} Laguerre functions for the laguerre "
+                                                "controller (over the horizon's samples more are linearly dependent: "
+                                                "the QP is not strictly convex and its solver can fail)",
+                              self.laguerre_terms)
+
 
 class LaguerreMPC(IncrementalMPC):
     """Laguerre MPC.  Parameters are those of

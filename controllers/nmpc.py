@@ -202,8 +202,9 @@ class NMPCTuning(MPCSettings):
         for name in ("sqp_converge", "terminal_cost"):
             check_bool(name, getattr(self, name))
 
-    def check_selected(self) -> None:
-        """The QP must be strictly convex in the torques: every r > 0."""
+    def check_selected(self, horizon: int) -> None:
+        """The MPC rules, and the QP must be strictly convex in the torques: every r > 0."""
+        super().check_selected(horizon)
         if not all(a > 0 for a in self.r):
             raise ConfigError("r", "a list of 2 numbers > 0 for the nmpc controller (its QP must be strictly "
                                    "convex in the torques)", self.r)
@@ -354,7 +355,7 @@ class NonlinearMPC:
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
                  substeps: int = SQP_SUBSTEPS):
         check_common_arguments(step_size, horizon, delay_steps)
-        tuning.check_selected()
+        tuning.check_selected(horizon)
         self.p = params
         self.ts = float(step_size)
         self.tuning = tuning

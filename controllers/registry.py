@@ -197,7 +197,7 @@ class ControllerConfig:
             if hasattr(settings, "check_horizon"):
                 settings.check_horizon(self.horizon)
             if k.name == self.kind and hasattr(settings, "check_selected"):
-                settings.check_selected()
+                settings.check_selected(self.horizon)
             for f in k.tuning():
                 values.setdefault(f.name, getattr(settings, f.name))
         object.__setattr__(self, "tuning", tuple(values.items()))

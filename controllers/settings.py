@@ -8,7 +8,8 @@ parameters (:class:`fmus.controller_base.ControllerSlave`) and the scenario load
 ``[controller]`` table.  ``__post_init__`` checks each value and raises
 :class:`wmr.config.ConfigError` naming the field; a settings class may also define
 ``check_horizon(horizon)`` (rules that involve the common prediction horizon) and
-``check_selected()`` (rules that hold only when this kind is the one run).
+``check_selected(horizon)`` (rules that hold only when this kind is the one run) and
+``check_robot(robot)`` (rules on the robot's parameters when this kind is the one run).
 """
 from __future__ import annotations
 
@@ -75,3 +76,9 @@ class MPCSettings:
         for name, n in (("q", 5), ("p", 5), ("r", 2)):
             weights(self, name, n)
         check_bool("wheel_speed_constraint", self.wheel_speed_constraint)
+
+    def check_selected(self, horizon: int) -> None:
+        """An MPC needs a weight on the position error: q[1] (x) and q[2] (y) > 0."""
+        if min(self.q[:2]) <= 0.0:
+            raise ConfigError("q", "weights q[1] (x) and q[2] (y) > 0 for an MPC controller (without a weight on "
+                                   "the position error nothing steers a robot to its slot)", self.q)

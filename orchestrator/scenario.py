@@ -297,8 +297,12 @@ class Scenario:
     """A complete, validated scenario.
 
     Construction checks what involves several tables: the number of robots
-    and obstacles, unique robot names, disturbances naming known robots and
-    the clearance of the initial poses and of the planner's start and goal.
+    and obstacles, unique robot names, disturbances naming known robots, what
+    the controller kind cannot do with its settings (``fl`` with a singular
+    decoupling matrix, an MPC without position weight, more Laguerre functions
+    than horizon samples, ``nmpc`` without torque weight), the clearance of the
+    initial poses, slots whose bodies would overlap, and the planner's start
+    and goal.
     Problems raise :class:`ScenarioError` naming ``source``.
     """
 
@@ -318,8 +322,10 @@ class Scenario:
         _check_counts(self)
         _check_names(self)
         _check_disturbances(self)
+        _check_controller(self)
         _check_obstacle_clearance(self)
         _check_robot_clearance(self)
+        _check_slots(self)
         _check_planner_points(self)
 
     def planner_arguments(self) -> tuple:
@@ -458,6 +464,17 @@ def _check_disturbances(s: Scenario) -> None:
                                 f"{disturbance.robot!r})", disturbance.robot)
 
 
+def _check_controller(s: Scenario) -> None:
+    """The selected kind's rules on the robot (its settings' ``check_robot``), refused here as bad
+    input naming ``robot.<key>`` instead of a failed run."""
+    settings = s.controller.settings_for()
+    if hasattr(settings, "check_robot"):
+        try:
+            settings.check_robot(s.robot)
+        except ConfigError as error:
+            raise _reraise(error, s.source, "robot") from error
+
+
 def _check_obstacle_clearance(s: Scenario) -> None:
     """No robot's initial disc (radius body_radius) may intersect an obstacle."""
     for i, spec in enumerate(s.robots, 1):
@@ -482,6 +499,21 @@ def _check_robot_clearance(s: Scenario) -> None:
                     s.source, f"robots[{j}].initial_pose",
                     f"a position at least {clearance:g} m (2 * body_radius) from robots[{i}] ({first.name}) "
                     f"at {_point(first.initial_pose)} (it is {distance:.3g} m)", second.initial_pose)
+
+
+def _check_slots(s: Scenario) -> None:
+    """No two slots of the formation may hold overlapping bodies: offsets at least
+    2 * body_radius + planner.margin apart (the margin every reference keeps from an obstacle)."""
+    clearance = 2.0 * s.robot.body_radius + s.planner.margin
+    for j, second in enumerate(s.robots, 1):
+        for i, first in enumerate(s.robots[: j - 1], 1):
+            distance = math.dist(first.offset, second.offset)
+            if distance < clearance:
+                raise ScenarioError(
+                    s.source, f"robots[{j}].offset",
+                    f"a slot at least {clearance:g} m (2 * body_radius + planner.margin) from the slot "
+                    f"{_point(first.offset)} of robots[{i}] ({first.name}): the two bodies would overlap in the "
+                    f"formation (it is {distance:.3g} m)", second.offset)
 
 
 def _check_planner_points(s: Scenario) -> None:

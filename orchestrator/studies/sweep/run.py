@@ -21,7 +21,7 @@ from ...cosim.build import DEFAULT_FMU_DIR, build
 from ...errors import shorten
 from ..executor import Job, by_cost
 from ..run_folder import FAILED, OK
-from .results import ResultsFile, write_summary
+from .results import ResultsFile, is_safe, write_summary
 from .spec import Sweep, SweepRun
 
 __all__ = ["SweepResult", "run_sweep", "connect"]
@@ -47,6 +47,8 @@ class SweepResult:
         Runs neither recorded nor finished (interrupted, scheduler lost): a rerun runs them.
     ok, failed : int
         Over the current runs of the sweep, after this call.
+    unsafe : int
+        Of the ok runs, those that were not safe (a collision or a limit exceeded).
     wall_time_s : float
         Wall-clock time of the call [s].
     workers : int
@@ -66,6 +68,7 @@ class SweepResult:
     not_run: int = 0
     ok: int = 0
     failed: int = 0
+    unsafe: int = 0
     wall_time_s: float = 0.0
     workers: int = 0
     summary: list[str] = field(default_factory=list)
@@ -143,6 +146,7 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
         rows = results.current_rows()
     result.ok = sum(1 for r in rows.values() if r.get("status") == OK)
     result.failed = sum(1 for r in rows.values() if r.get("status") != OK)
+    result.unsafe = sum(1 for r in rows.values() if r.get("status") == OK and not is_safe(r))
     write_summary(sweep, rows, result.summary_png, result.summary_md)
     result.wall_time_s = time.perf_counter() - started
     result.summary = _summary_lines(sweep, result)
@@ -157,6 +161,11 @@ def _summary_lines(sweep: Sweep, r: SweepResult) -> list[str]:
     if r.not_run:
         lines.append(f"{r.not_run} runs did not finish (interrupted or scheduler lost): rerun the command to run them")
     lines.append(f"{r.ok} ok, {r.failed} failed (results.csv status); wall time {r.wall_time_s:.1f} s")
+    if r.unsafe:
+        lines.append(f"NOT SAFE: {r.unsafe} of the {r.ok} ok runs (a collision or a limit exceeded; "
+                     "results.csv column safe, summary.md lists them)")
+    elif r.ok:
+        lines.append(f"safe: all {r.ok} ok runs (no collision, torques and wheel speeds within their limits)")
     lines.append(f"results in {r.out_dir}/: results.csv, summary.png, summary.md, runs/<run_id>/")
     return lines
 
