@@ -43,7 +43,7 @@ from controllers import registry
 from fmus.build import source_hash
 
 from ...errors import UsageError
-from ...results.metrics import RunTable, compute_metrics
+from ...results.metrics import FIRST_COLLISION_FIELDS, RunTable, compute_metrics
 from .spec import Sweep, SweepRun
 
 __all__ = ["FIXED_COLUMNS", "TAIL_COLUMNS", "WALL_CLOCK_COLUMNS", "SUMMARY_METRICS", "flatten_metrics",
@@ -69,8 +69,6 @@ def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
     """Nested metrics -> ``{"a.b.c": value}``; lists become one key per component
     (``tracking_iae.x``, ``.y``, ``.phi``; unknown lists ``[1]``, ``[2]``, ...); a record
     metric that is None (``first_collision``) becomes its fields, each None."""
-    from .metrics import FIRST_COLLISION_FIELDS
-
     flat: dict = {}
     for name, value in metrics.items():
         key = f"{prefix}{name}"
