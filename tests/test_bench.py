@@ -104,6 +104,7 @@ def test_scaling_scenarios_put_every_robot_on_its_slot():
                                                             y0 + np.sin(phi0) * ox + np.cos(phi0) * oy], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_bench_command_writes_every_key(fmu_dir, tmp_path, capsys):
     """A short bench (1 s simulated, 20 IPOPT samples): every key the issue asks for, and
     the numbers consistent with each other."""

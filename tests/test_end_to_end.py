@@ -33,6 +33,7 @@ def paper_run(fmu_dir, tmp_path_factory):
     return out, json.loads((out / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 def test_paper_scenario_reaches_the_goal_safely(paper_run):
     out, m = paper_run
     assert METRIC_KEYS <= set(m)
@@ -52,6 +53,7 @@ def test_paper_scenario_reaches_the_goal_safely(paper_run):
         assert len(r["control_effort"]) == 2 and len(r["tracking_iae"]) == 3
 
 
+@pytest.mark.slow
 def test_outputs_are_written_and_readable(paper_run):
     out, m = paper_run
     table = RunTable.from_csv(out / "trajectories.csv")
@@ -63,6 +65,7 @@ def test_outputs_are_written_and_readable(paper_run):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
 
+@pytest.mark.slow
 def test_recorded_torques_drive_the_recorded_states(paper_run):
     """The CSV is a faithful record: replaying robot1's recorded torques (+ disturbance) through
     wmr.robot.step reproduces its recorded states (Jacobi: torque output at t_k acts over [t_k, t_k+1])."""
@@ -79,6 +82,7 @@ def test_recorded_torques_drive_the_recorded_states(paper_run):
         np.testing.assert_allclose(robot.step(x[k], u[k] + dist, 0.05, p), x[k + 1], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_five_robots_four_obstacles(fmu_dir, tmp_path):
     s = load_scenario(EXAMPLES / "five_robots.toml")
     assert len(s.robots) == 5 and len(s.obstacles) == 4
@@ -90,6 +94,7 @@ def test_five_robots_four_obstacles(fmu_dir, tmp_path):
     assert m["max_abs_torque"] <= s.robot.max_torque + 1e-12
 
 
+@pytest.mark.slow
 def test_gauss_seidel_option_removes_the_loop_delay(fmu_dir, tmp_path):
     """Under Gauss-Seidel the torque computed at t_k acts over [t_k, t_k+1]; under Jacobi one step later."""
     outs = {}

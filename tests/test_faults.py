@@ -111,6 +111,7 @@ def _complete_rows(path: Path) -> int:
         return 0
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_run_killed_with_sigkill_leaves_readable_results(fmu_dir, tmp_path):
     out = tmp_path / "out"

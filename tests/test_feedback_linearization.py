@@ -166,6 +166,7 @@ class NumpyReference:
         return tau, plan, saturated
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0, 1])
 def test_float_path_equals_the_numpy_formulation(delay):
     """Three robots on concentric circles, each the others' neighbour, started off their

@@ -118,6 +118,7 @@ def _paper(kind):
                                                             wheel_speed_std=0.05, seed=3))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", registry.kind_names())
 def test_controllers_in_the_paper_system(kind, built_fmus, tmp_path):
     """The whole system (planner, three noisy robots, three controllers) is saved at t1 =

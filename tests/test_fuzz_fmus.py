@@ -314,6 +314,7 @@ def _fmu_names() -> list[str]:
     return sorted(FMU_SCRIPTS)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("name", _fmu_names())
 def test_random_fmi_call_sequences(built_fmus, tmp_path, name):

@@ -524,6 +524,7 @@ SUBPROCESS_CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("doc, key", SUBPROCESS_CASES, ids=[k for _, k in SUBPROCESS_CASES])
 def test_no_traceback_reaches_the_terminal(tmp_path, doc, key):
     (tmp_path / FILE).write_text(to_toml(doc), encoding="utf-8")

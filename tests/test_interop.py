@@ -73,6 +73,7 @@ def max_abs_difference(ours: RunTable, theirs: RunTable, first_row: int = 0,
     return worst, where
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("kind", CONTROLLERS)
 def test_libcosim_matches_our_master(paper, kind):
@@ -83,6 +84,7 @@ def test_libcosim_matches_our_master(paper, kind):
     assert worst <= IN_PROCESS_TOL, f"{where} differs by {worst:.3g}"
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("kind", ["nmpc"])
 def test_ecos_matches_our_master(paper, kind):
@@ -93,6 +95,7 @@ def test_ecos_matches_our_master(paper, kind):
     assert worst <= IN_PROCESS_TOL, f"{where} differs by {worst:.3g}"
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_ecos_command_line_tool_matches_our_master(paper, tmp_path):
     """``ecos simulate --path X.ssp --stepSize 0.05 --stopTime 14 --parameterSet initial``, a C++

@@ -256,6 +256,7 @@ def far_reference(t, v=0.55, th=0.3):
                      wr * one, wl * one, 0 * one, 0 * one], axis=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0, 1])
 @pytest.mark.parametrize("kind", ["mpc", "laguerre"])
 def test_limits_bind_and_are_never_exceeded(kind, delay):
@@ -282,6 +283,7 @@ def test_without_the_wheel_speed_constraint_the_speed_limit_is_not_enforced_by_t
     assert np.max(np.abs(xs[:, 3:5])) > 0.995 * P.max_wheel_speed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0, 1])
 @pytest.mark.parametrize("kind", ["mpc", "laguerre"])
 def test_tracks_a_circle_and_converges_from_an_offset(kind, delay):
@@ -303,6 +305,7 @@ def test_tracks_a_circle_and_converges_from_an_offset(kind, delay):
     assert np.max(np.abs([o.tau for o in outs])) <= P.max_torque
 
 
+@pytest.mark.slow
 def test_delay_compensation_keeps_the_incremental_model_offset_free():
     """A constant torque disturbance: the velocity form (eq. 64) removes the tracking error;
     under Jacobi delay the one-step prediction carries the unexplained increment over."""
@@ -441,6 +444,7 @@ def _run_paper(fmu_dir, out, kind, formation):
     return json.loads((out / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("kind", ["mpc", "laguerre"])
 def test_paper_scenario_end_to_end(kind, fmu_dir, tmp_path):

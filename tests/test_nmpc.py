@@ -471,6 +471,7 @@ def paper_runs(tmp_path_factory):
     return metrics
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("name", ["formation", "no_formation"])
 def test_paper_scenario_reaches_the_goal_within_the_limits(paper_runs, name):
@@ -486,6 +487,7 @@ def test_paper_scenario_reaches_the_goal_within_the_limits(paper_runs, name):
     assert m["limits_respected"] == {"torque": True, "wheel_speed": True}
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_paper_scenario_formation_term_reduces_the_formation_error(paper_runs):
     assert paper_runs["formation"]["formation_cost"] is True

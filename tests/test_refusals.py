@@ -53,6 +53,7 @@ def test_a_body_radius_that_does_not_fit_the_slots_or_the_initial_poses_is_refus
     assert_bad_input(to_toml(mutated(("robot", "body_radius"), 0.55)), "robots[3].initial_pose")
 
 
+@pytest.mark.slow
 def test_the_slot_check_through_a_real_process_creates_nothing(tmp_path):
     """The issue's first case, three robots at offset [0.5, 0.0], as `python -m orchestrator.cli run`."""
     scenario = tmp_path / "same.toml"

@@ -84,6 +84,7 @@ def test_choices_are_parsed_with_pipes_inside_code():
 
 
 # --------------------------------------------------------------------------- the study
+@pytest.mark.slow
 @pytest.mark.integration
 def test_every_run_has_its_folder_and_the_bad_one_failed_alone(study):
     out, code, stdout = study
@@ -104,6 +105,7 @@ def test_every_run_has_its_folder_and_the_bad_one_failed_alone(study):
     assert [n for n, r in records.items() if not r.usable] == [BAD]
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_every_figure_is_a_png(study):
     out, _, _ = study
@@ -115,6 +117,7 @@ def test_every_figure_is_a_png(study):
         assert len(data) > 10_000, f"{stem}: {len(data)} bytes"
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_report_holds_table5_claims_and_figures(study):
     out, _, _ = study
@@ -147,6 +150,7 @@ def test_report_holds_table5_claims_and_figures(study):
     assert f"| FL | robot1 | {u1:.4f} |" in md and f"{e3:.4f}" in md
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_claims_follow_the_metrics(study, tmp_path):
     out, _, _ = study

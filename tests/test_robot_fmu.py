@@ -155,6 +155,7 @@ def test_every_script_is_built(built_fmus):
     assert set(built_fmus) == set(FMU_SCRIPTS) >= {"Robot"}
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_built_fmus_validate(built_fmus):
     for name, path in built_fmus.items():

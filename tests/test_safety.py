@@ -57,6 +57,7 @@ def test_chords_of_one_sample_are_the_sample_itself():
     assert start.shape == end.shape == (3, 1, 2)
 
 
+@pytest.mark.slow
 def test_chord_approach_agrees_with_dense_sampling():
     """Random chords and radii: distance and entry agree with those of 20001 points on each chord."""
     rng = np.random.default_rng(7)

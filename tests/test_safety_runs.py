@@ -33,6 +33,7 @@ def wheel_speeds(table: RunTable) -> np.ndarray:
     return np.stack([table.column(f"robot{i}.w{s}") for i in (1, 2, 3) for s in "RL"], axis=-1)
 
 
+@pytest.mark.slow
 def test_a_robot_starting_across_an_obstacle_from_its_slot_reaches_the_goal_but_not_safely(tmp_path, fmu_dir, capsys):
     """robot3 starts at (-1.25, 3.2), beyond obstacles[1] (centre (-1.25, 1.3), radius 1.5) from its slot:
     it drives through the obstacle, then the formation reaches the goal."""
@@ -50,6 +51,7 @@ def test_a_robot_starting_across_an_obstacle_from_its_slot_reaches_the_goal_but_
     assert m["min_obstacle_clearance"] == pytest.approx(distance.min() - 1.65, abs=0.01)
 
 
+@pytest.mark.slow
 def test_a_large_disturbance_breaks_the_wheel_speed_limit_and_the_formation(tmp_path, fmu_dir, capsys):
     """[5, -5] N.m on robot1 from 10 s to 12 s: 20 times the torque limit, which the controller cannot counter."""
     doc = changed(mutated(("disturbances", 0, "torque"), [5.0, -5.0]), ("simulation", "stop_time"), 13.0)
@@ -61,6 +63,7 @@ def test_a_large_disturbance_breaks_the_wheel_speed_limit_and_the_formation(tmp_
     assert lines[0].startswith("GOAL NOT REACHED AND NOT SAFE: ") and "wheel-speed limit exceeded (" in lines[0]
 
 
+@pytest.mark.slow
 def test_a_one_second_step_breaks_the_wheel_speed_limit(tmp_path, fmu_dir, capsys):
     """The controllers sample once a second while the wheels reach 12 rad/s in 0.3 s."""
     m, lines, table = run(mutated(("simulation", "stop_time"), 4.0), tmp_path, fmu_dir, capsys, "--step-size", "1.0")

@@ -151,6 +151,7 @@ def _check_results(out: Path, line: str) -> RunTable:
     return table
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_robot_leaving_the_bounding_box_stops_the_run(fmu_dir, tmp_path, capsys):
     """A huge disturbance torque on robot 1 drives it out of the (default, 50 m) box."""
@@ -170,6 +171,7 @@ def test_a_robot_leaving_the_bounding_box_stops_the_run(fmu_dir, tmp_path, capsy
     assert (out / "trajectory.png").is_file()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_non_finite_robot_state_stops_the_run(built_fmus, tmp_path, capsys):
     fmus = dict(built_fmus, Robot=build_fault_fmu("nan_robot_fmu.py", tmp_path / "fmus"))

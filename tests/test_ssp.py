@@ -89,6 +89,7 @@ def test_every_connection_endpoint_is_a_declared_typed_connector(paper_ssp, tmp_
         assert start[0] == "output" and end[0] == "input" and start[1] == end[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", CONTROLLERS)
 def test_parameter_bindings_round_trip(built_fmus, tmp_path, kind):
     s = load_scenario("paper").with_overrides(controller_kind=kind)
@@ -113,6 +114,7 @@ def trajectories(d: Path) -> RunTable:
     return RunTable.from_csv(d / "trajectories.csv")
 
 
+@pytest.mark.slow
 def test_run_system_reproduces_run(paper_ssp, fmu_dir, tmp_path):
     direct, via_ssp = tmp_path / "run", tmp_path / "system"
     assert cli.main(["run", "--quiet", "--stop-time", SHORT, "--fmu-dir", str(fmu_dir), "--out", str(direct)]) == 0
@@ -130,6 +132,7 @@ def test_run_system_reproduces_run(paper_ssp, fmu_dir, tmp_path):
     assert mb["completed"] is True
 
 
+@pytest.mark.slow
 def test_csv_columns_are_the_ssd_recorded_connectors(paper_ssp, tmp_path):
     out = tmp_path / "out"
     assert cli.main(["run", "--quiet", "--system", str(paper_ssp), "--out", str(out)]) == 0
@@ -145,6 +148,7 @@ def test_csv_columns_are_the_ssd_recorded_connectors(paper_ssp, tmp_path):
     assert not any(re.search(r"\[(?:[2-9]|\d\d+)\]$|\.plan_", h) for h in header)  # no predictions
 
 
+@pytest.mark.slow
 def test_ssp_without_matching_scenario_gives_trajectories_only(built_fmus, tmp_path):
     s = load_scenario("paper")
     system = build_system(s, built_fmus)

@@ -310,6 +310,7 @@ def test_cli_bad_sweep_file_exits_2_with_one_line(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cli_unreachable_scheduler_exits_2(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr("orchestrator.studies.cluster.CONNECT_TIMEOUT_S", 1.0)
     path = write(tmp_path, QUICK + "[axes]\nnoise_seed = [1]\n")
@@ -443,6 +444,7 @@ initial_pose_perturbation = [0.0, [0.05, 0.02]]
 """
 
 
+@pytest.mark.slow
 def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmus):
     path = write(tmp_path, DETERMINISM)
     sweep = load_sweep(path)
@@ -497,6 +499,7 @@ def test_sweep_on_two_workers_then_resume_and_extend(tmp_path, client, built_fmu
         run_sweep(load_sweep(path), out, client=client, fmus=built_fmus, progress=False)
 
 
+@pytest.mark.slow
 def test_same_seed_same_results_on_one_worker(tmp_path, client, built_fmus):
     """The sweep above, on a new 1-worker LocalCluster, twice: bit-identical metrics
     (wall-clock columns excluded), and equal to the 2-worker run."""
