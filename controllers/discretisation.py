@@ -1,36 +1,31 @@
 """RK4 discretisation of eq. 34 over one sample, with its exact sensitivities.
 
 The discrete map ``x+ = F(x, u)`` integrates the continuous dynamics of
-:mod:`wmr.robot` (eq. 34) over ``h = Ts`` with ``substeps`` classical RK4
+:func:`wmr.robot.eq34` over ``h = Ts`` with ``substeps`` classical RK4
 steps, the input held constant (zero-order hold).  Its Jacobians
 ``A = dF/dx`` and ``B = dF/du`` are *exact* for this map (not a finite
-difference and not the continuous-time Jacobian times Ts): the chain rule is
-propagated through every RK4 stage,
+difference and not the continuous-time Jacobian times Ts): the complex-step
+derivative of the map itself, ``dF/dz_j = Im F(z + i h e_j) / h`` with
+``h`` = :data:`wmr.robot.COMPLEX_STEP`, one RK4 integration of :func:`wmr.robot.eq34`
+in complex arithmetic for all directions at once.  No difference is taken, so the
+derivative is exact to rounding, and nothing of eq. 34 is written here.
+:func:`reference_linearise` (tests) reaches the same Jacobians by the chain rule
+through the RK4 stages instead.
 
-    x_s = x + a_s h K_{s-1},           dx_s = S + a_s h dK_{s-1}
-    K_s = f(x_s, u),                   dK_s = Jx(x_s) dx_s + [0 | G]
-    x+  = x + h/6 (K1 + 2K2 + 2K3 + K4),  S+ = S + h/6 (dK1 + 2dK2 + 2dK3 + dK4)
-
-with ``Jx`` the exact continuous Jacobian of eq. 34 (the same formulas as
-:func:`wmr.robot.jacobian`) and ``G`` its constant input matrix.
-
-Everything is batched over the leading axis (all horizon stages at once); the
-model evaluation :func:`rhs_and_jacobian` is a fused re-implementation of
-:func:`wmr.robot.dynamics` and :func:`wmr.robot.jacobian` that shares the
-trigonometric and wheel-speed terms and needs ~25 NumPy calls per stage instead
-of ~60 (tests check that it agrees with :mod:`wmr.robot` to rounding).
+Everything is batched over the leading axis (all horizon stages at once).
 
 Structure used to keep it cheap: eq. 34 does not depend on the position
 (X, Y), so ``dF/dX = e_X`` and ``dF/dY = e_Y`` exactly; only the sensitivities
 with respect to ``z = (phi, wR, wL, tauR, tauL)`` are propagated
 (:meth:`RK4Map.linearise_compact` returns them as ``S = dF/dz``, shape (N, 5, 5)).
+This is the NumPy path of the NMPC; :mod:`controllers.nmpc_codegen` generates
+the same map and sensitivities as C.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from wmr import robot
-from wmr.robot import ModelConstants, rhs_and_jacobian  # noqa: F401 (re-exported)
 from wmr.params import RobotParams
 
 NX, NU = robot.NX, robot.NU
@@ -39,6 +34,8 @@ NX, NU = robot.NX, robot.NU
 #: RK4 stage coefficients: x_s = x + A_S[s] h K_{s-1}; weights of the stages
 _RK4_A = (0.0, 0.5, 0.5, 1.0)
 _RK4_W = (1.0, 2.0, 2.0, 1.0)
+#: the directions z = (phi, wR, wL, tauR, tauL) of the compact sensitivities
+_Z_STATES = (2, 3, 4)
 
 
 class RK4Map:
@@ -59,35 +56,28 @@ class RK4Map:
         self.params = params
         self.h = float(h)
         self.substeps = int(substeps)
-        self.mc = ModelConstants(params)
+        self.k = robot.model_parameters(params)
+
+    def _integrate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``substeps`` RK4 steps of :func:`wmr.robot.eq34` on component-first arrays
+        ``x`` (5, ...) and ``u`` (2, ...) (real or complex); returns (5, ...)."""
+        hs = self.h / self.substeps
+        k = self.k
+        for _ in range(self.substeps):
+            acc = None
+            ks = None
+            for a, wgt in zip(_RK4_A, _RK4_W):
+                xs = x if ks is None else x + (a * hs) * ks
+                ks = np.array(robot.eq34(xs, u, k, np))
+                acc = ks if acc is None else acc + wgt * ks
+            x = x + (hs / 6.0) * acc
+        return x
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``F(x, u)`` for (N, 5) states and (N, 2) inputs (no sensitivities)."""
         x = np.array(x, dtype=float, ndmin=2)
         u = np.array(u, dtype=float, ndmin=2)
-        hs = self.h / self.substeps
-        ug = u @ self.mc.g2_t
-        for _ in range(self.substeps):
-            acc = np.zeros_like(x)
-            k = None
-            for a, wgt in zip(_RK4_A, _RK4_W):
-                xs = x if k is None else x + (a * hs) * k
-                k = self._rhs(xs, ug)
-                acc += wgt * k
-            x = x + (hs / 6.0) * acc
-        return x
-
-    def _rhs(self, x, ug):
-        mc = self.mc
-        n = x.shape[0]
-        w = x[:, 3:5]
-        v01 = np.exp(1j * x[:, 2]) * (w @ mc.tc)
-        om = w @ mc.kv
-        f = np.empty((n, NX))
-        f[:, 0:2] = v01.view(np.float64).reshape(n, 2)
-        f[:, 2] = om
-        f[:, 3:5] = om[:, None] * (w @ mc.mh) + ug
-        return f
+        return self._integrate(x.T, u.T).T
 
     def linearise_compact(self, x: np.ndarray, u: np.ndarray):
         """``F(x, u)`` (N, 5) and ``S = dF/dz`` (N, 5, 5), ``z = (phi, wR, wL, tauR, tauL)``.
@@ -95,28 +85,18 @@ class RK4Map:
         ``dF/dX = e_X`` and ``dF/dY = e_Y`` exactly (eq. 34 does not depend on the
         position), so ``A = [e_X, e_Y, S[:, :, 0:3]]`` and ``B = S[:, :, 3:5]``.
         """
-        mc = self.mc
         n = x.shape[0]
-        hs = self.h / self.substeps
-        s = np.zeros((n, NX, 5))
-        s[:, 2:5, 0:3] = np.eye(3)
-        for _ in range(self.substeps):
-            acc_k = np.zeros((n, NX))
-            acc_dk = np.zeros((n, NX, 5))
-            k = dk = None
-            for a, wgt in zip(_RK4_A, _RK4_W):
-                if k is None:
-                    xs, ss = x, s
-                else:
-                    xs = x + (a * hs) * k
-                    ss = s + (a * hs) * dk
-                k, j3 = rhs_and_jacobian(xs, u, mc)
-                dk = j3 @ ss[:, 2:5, :] + mc.gz
-                acc_k += wgt * k
-                acc_dk += wgt * dk
-            x = x + (hs / 6.0) * acc_k
-            s = s + (hs / 6.0) * acc_dk
-        return x, s
+        nz = len(_Z_STATES) + NU
+        xc = np.empty((NX, nz, n), dtype=complex)  # (component, direction, sample)
+        xc[:] = x.T[:, None, :]
+        uc = np.empty((NU, nz, n), dtype=complex)
+        uc[:] = u.T[:, None, :]
+        for j, i in enumerate(_Z_STATES):
+            xc[i, j] += 1j * robot.COMPLEX_STEP
+        for j in range(NU):
+            uc[j, len(_Z_STATES) + j] += 1j * robot.COMPLEX_STEP
+        f = self._integrate(xc, uc)
+        return f[:, 0].real.T.copy(), (f.imag / robot.COMPLEX_STEP).transpose(2, 0, 1)
 
     def linearise(self, x: np.ndarray, u: np.ndarray):
         """``F`` (N, 5), ``A = dF/dx`` (N, 5, 5) and ``B = dF/du`` (N, 5, 2) of the map.

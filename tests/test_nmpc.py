@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from controllers.discretisation import ModelConstants, RK4Map, reference_linearise, rhs_and_jacobian
+from controllers.discretisation import RK4Map, reference_linearise
 from controllers.interface import NO_PLAN, PREVIEW, ControllerInputs, Status
 from controllers.nmpc import CONVERGE_TOL, REST_SPEED, NMPCTuning, NonlinearMPC
 from wmr import robot
@@ -48,13 +48,27 @@ def random_states(n, seed=0):
 
 
 # -- discrete map ------------------------------------------------------------------------------
-def test_fused_model_equals_wmr_robot():
-    x, u = random_states(50)
-    f, j3 = rhs_and_jacobian(x, u, ModelConstants(P))
-    jac, _ = robot.jacobian(x, u, P)
-    np.testing.assert_allclose(f, robot.dynamics(x, u, P), rtol=1e-13, atol=1e-12)
-    np.testing.assert_allclose(j3, jac[:, :, 2:5], rtol=1e-13, atol=1e-12)
-    np.testing.assert_array_equal(jac[:, :, :2], 0.0)  # eq. 34 does not depend on the position
+def test_map_sensitivities_equal_casadi_ad_of_eq34():
+    """The complex-step sensitivities of the RK4 map against CasADi's algorithmic
+    differentiation of the same map written on :func:`wmr.robot.eq34` in symbols."""
+    import casadi as ca
+
+    x, u = random_states(30)
+    xs, us = ca.SX.sym("x", 5), ca.SX.sym("u", 2)
+    k = robot.model_parameters(P)
+    xn = xs
+    f = lambda z: ca.vertcat(*robot.eq34(ca.vertsplit(z), ca.vertsplit(us), k, ca))  # noqa: E731
+    k1 = f(xn)
+    k2 = f(xn + 0.5 * TS * k1)
+    k3 = f(xn + 0.5 * TS * k2)
+    k4 = f(xn + TS * k3)
+    xn = xn + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    jac = ca.Function("j", [xs, us], [xn, ca.jacobian(xn, ca.vertcat(xs, us))])
+    fm, a, b = RK4Map(P, TS).linearise(x, u)
+    for n in range(len(x)):
+        fr, jr = (np.array(v) for v in jac(x[n], u[n]))
+        np.testing.assert_allclose(fm[n], fr.ravel(), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(np.hstack([a[n], b[n]]), jr, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("substeps", [1, 2, 3])

@@ -38,6 +38,57 @@ def test_eq34_equals_newton_euler(seed):
     np.testing.assert_allclose(robot.dynamics(x, u, P), newton_euler(x, u, P), rtol=1e-12, atol=1e-12)
 
 
+def paper_state_space(x, u, p: RobotParams):
+    """Eq. 34 as the paper writes it, x' = f(x) + G u with c, c1, c2 (independent form)."""
+    m, inertia, b, r, d = p.mass, p.inertia, p.half_track, p.wheel_radius, p.com_offset
+    phi, wr, wl = x[2], x[3], x[4]
+    alpha, beta = b * b * m - inertia - d * d * m, inertia + b * b * m + d * d * m
+    om = r * (wr - wl) / (2 * b)
+    return np.array([r / 2 * (wr + wl) * np.cos(phi) - d * om * np.sin(phi),
+                     r / 2 * (wr + wl) * np.sin(phi) + d * om * np.cos(phi), om,
+                     -(d / p.c) * om * (alpha * wr + beta * wl) + p.c1 * u[0] + p.c2 * u[1],
+                     (d / p.c) * om * (beta * wr + alpha * wl) + p.c2 * u[0] + p.c1 * u[1]])
+
+
+def test_the_one_definition_in_floats_arrays_and_symbols():
+    """eq34 evaluated with math (floats), NumPy (a batch) and CasADi (symbols) gives the same
+    numbers, equal to the paper's state-space form; dynamics is its NumPy evaluation."""
+    import math
+
+    import casadi as ca
+
+    xs = np.array([random_state() for _ in range(8)])
+    us = RNG.uniform(-0.5, 0.5, (8, 2))
+    k = robot.model_parameters(P)
+    batch = np.array(robot.eq34(xs.T, us.T, k, np)).T
+    xsym, usym = ca.SX.sym("x", 5), ca.SX.sym("u", 2)
+    fsym = ca.Function("f", [xsym, usym], [ca.vertcat(*robot.eq34(ca.vertsplit(xsym), ca.vertsplit(usym), k, ca))])
+    for n in range(len(xs)):
+        floats = robot.eq34(tuple(xs[n].tolist()), tuple(us[n].tolist()), k, math)
+        assert all(type(v) is float for v in floats)
+        np.testing.assert_array_equal(batch[n], floats)
+        np.testing.assert_allclose(np.array(fsym(xs[n], us[n])).ravel(), floats, rtol=1e-15, atol=1e-15)
+        np.testing.assert_allclose(floats, paper_state_space(xs[n], us[n], P), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(robot.dynamics(xs, us, P), batch)
+
+
+def test_jacobian_equals_casadi_ad_of_the_one_definition():
+    """The complex-step Jacobian of eq34 against CasADi's algorithmic differentiation of eq34."""
+    import casadi as ca
+
+    xsym, usym = ca.SX.sym("x", 5), ca.SX.sym("u", 2)
+    f = ca.vertcat(*robot.eq34(ca.vertsplit(xsym), ca.vertsplit(usym), robot.model_parameters(P), ca))
+    jac = ca.Function("j", [xsym, usym], [ca.jacobian(f, xsym), ca.jacobian(f, usym)])
+    xs = np.array([random_state() for _ in range(10)])
+    us = RNG.uniform(-0.5, 0.5, (10, 2))
+    a, b = robot.jacobian(xs, us, P)
+    for n in range(len(xs)):
+        a_ad, b_ad = (np.array(v) for v in jac(xs[n], us[n]))
+        np.testing.assert_allclose(a[n], a_ad, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(b[n], b_ad, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(b[0], robot.input_matrix(P), rtol=1e-14)
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_jacobian_matches_finite_differences(seed):
     x, u = random_state(), RNG.uniform(-0.5, 0.5, 2)

@@ -5,8 +5,17 @@ heading [rad], right and left wheel speeds [rad/s].  Input
 ``u = [tauR, tauL]``: wheel torques [N.m].  The centre of mass lies a
 distance ``d = com_offset`` ahead of the wheel-axle midpoint A.
 
-All functions accept a single state of shape ``(5,)`` or a batch of shape
-``(..., 5)`` (inputs ``(..., 2)``), and return arrays of matching shape.
+The model is written once, :func:`eq34`, as a function of the state, the
+input and the parameters over a math namespace (``math`` for floats, ``numpy``
+for arrays, ``casadi`` for symbols).  Every other evaluation is derived from
+it: :func:`dynamics` evaluates it on NumPy arrays, :func:`jacobian`
+differentiates it by the complex step (exact to rounding), :mod:`controllers`
+discretise it and :mod:`controllers.nmpc_codegen` generates C from it.
+:class:`ScalarModel` keeps a few fused float forms for speed, tested equal to
+:func:`eq34` to 1e-12 (``tests/test_robot_model.py``).
+
+The NumPy functions accept a single state of shape ``(5,)`` or a batch of
+shape ``(..., 5)`` (inputs ``(..., 2)``), and return arrays of matching shape.
 """
 from __future__ import annotations
 
@@ -22,10 +31,59 @@ NU = 2  #: number of inputs
 STATE_NAMES = ("x", "y", "phi", "wR", "wL")
 STATE_UNITS = ("m", "m", "rad", "rad/s", "rad/s")
 INPUT_NAMES = ("tauR", "tauL")
+#: the physical parameters eq. 34 depends on, in the order :func:`eq34` takes them
+MODEL_PARAMETERS = ("mass", "inertia", "half_track", "wheel_radius", "com_offset")
 
 #: largest RK4 sub-step [s]; keeps the integration error per 0.05 s
 #: communication step below 1e-9 for every state the torque limits allow.
 MAX_SUBSTEP = 0.0025
+#: imaginary step of the complex-step derivative (:func:`jacobian`): far below rounding
+COMPLEX_STEP = 1e-30
+
+
+def eq34(x, u, k, m=math) -> tuple:
+    """Right-hand side ``x'`` of eq. 34: the one definition of the robot model.
+
+    Written in the body velocities of the axle midpoint A,
+    ``v = r (wR + wL) / 2`` and ``omega = r (wR - wL) / (2 b)``, where eq. 34 is
+    the Newton-Euler form (docs/NOTES: equal to the paper's state-space form)::
+
+        v'     = d omega^2 + (tauR + tauL) / (m r)
+        omega' = (b (tauR - tauL) / r - m d v omega) / (I + m d^2)
+        X' + i Y' = exp(i phi) (v + i d omega),   phi' = omega,
+        wR' = (v' + b omega') / r,   wL' = (v' - b omega') / r
+
+    Only ``+ - * /`` and ``m.sin``, ``m.cos`` are used, so any arithmetic with
+    such a namespace evaluates it: floats (``math``), NumPy arrays of any one
+    broadcastable shape (``numpy``, complex too), CasADi symbols (``casadi``).
+
+    Parameters
+    ----------
+    x : sequence of 5  ``(X, Y, phi, wR, wL)`` [m, m, rad, rad/s, rad/s] (X, Y do not enter)
+    u : sequence of 2  ``(tauR, tauL)`` [N.m]
+    k : sequence of 5  ``(mass, inertia, half_track, wheel_radius, com_offset)``
+        [kg, kg.m^2, m, m, m] (:data:`MODEL_PARAMETERS`, :func:`model_parameters`)
+    m : namespace with ``sin`` and ``cos`` for the numbers in x, u and k
+
+    Returns
+    -------
+    tuple of 5  ``(X', Y', phi', wR', wL')`` [m/s, m/s, rad/s, rad/s^2, rad/s^2]
+    """
+    _, _, phi, wr, wl = x
+    tr, tl = u
+    mass, inertia, b, r, d = k
+    v = 0.5 * r * (wr + wl)
+    om = r * (wr - wl) / (2.0 * b)
+    vd = d * om * om + (tr + tl) / (mass * r)
+    omd = (b * (tr - tl) / r - mass * d * v * om) / (inertia + mass * d * d)
+    c, s = m.cos(phi), m.sin(phi)
+    q = d * om
+    return v * c - q * s, v * s + q * c, om, (vd + b * omd) / r, (vd - b * omd) / r
+
+
+def model_parameters(p: RobotParams) -> tuple[float, ...]:
+    """The argument ``k`` of :func:`eq34` for ``p`` (floats, :data:`MODEL_PARAMETERS`)."""
+    return tuple(float(getattr(p, name)) for name in MODEL_PARAMETERS)
 
 
 def body_velocity(x: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +106,9 @@ def _alpha_beta(p: RobotParams) -> tuple[float, float]:
 
 
 class ModelConstants:
-    """Constant matrices of eq. 34 arranged for :func:`rhs_and_jacobian` (see :func:`model_constants`)."""
+    """The constants of eq. 34 in the paper's wheel-speed form (``x' = f(x) + G u``), as
+    matrices: what the independent IPOPT reference (``orchestrator/bench_ipopt.py``) reads
+    its numbers from.  Get one with :func:`model_constants`."""
 
     def __init__(self, p: RobotParams):
         r, b, d, c = p.wheel_radius, p.half_track, p.com_offset, p.c
@@ -59,55 +119,11 @@ class ModelConstants:
         self.kv = np.array([k, -k])
         #: complex velocity of C per wheel speed: xdot + i ydot = exp(i phi) (W @ tc)
         self.tc = np.array([0.5 * r + 1j * d * k, 0.5 * r - 1j * d * k])
-        #: H = W @ mh = [-(d/c) (alpha wR + beta wL), (d/c) (beta wR + alpha wL)]
+        #: wheel accelerations at zero torque: omega * (W @ mh),
+        #: mh = (d/c) [[-alpha, beta], [-beta, alpha]]
         self.mh = (d / c) * np.array([[-alpha, beta], [-beta, alpha]])
-        self.mh_t = self.mh.T.copy()
         #: wheel accelerations per torque (rows wR, wL of G)
         self.g2_t = input_matrix(p)[3:5].T.copy()
-        #: d xdot / d u for z = (phi, wR, wL, tauR, tauL): G in the u columns
-        gz = np.zeros((NX, 5))
-        gz[3:5, 3:5] = input_matrix(p)[3:5]
-        self.gz = gz
-
-
-def rhs_and_jacobian(x: np.ndarray, u: np.ndarray, mc: ModelConstants, jacobian: bool = True):
-    """Eq. 34 right-hand side and its Jacobian w.r.t. (phi, wR, wL), batched.
-
-    The one vectorised implementation of eq. 34: :func:`dynamics` and
-    :func:`jacobian` are views of it, and the NMPC's RK4 sensitivities use it
-    directly (the trigonometric and wheel-speed terms are shared).
-
-    Parameters
-    ----------
-    x : (N, 5) array  states [m, m, rad, rad/s, rad/s]
-    u : (N, 2) array  torques [N.m]
-    mc : ModelConstants
-
-    Returns
-    -------
-    f : (N, 5) array  ``x'`` (equal to :func:`wmr.robot.dynamics`)
-    j3 : (N, 5, 3) array or None  ``d x' / d(phi, wR, wL)`` (columns 2..4 of
-        :func:`jacobian`; its columns 0, 1 are zero); None if ``jacobian`` is false
-    """
-    n = x.shape[0]
-    w = x[:, 3:5]
-    e = np.exp(1j * x[:, 2])
-    ew = e[:, None] * mc.tc  # (N, 2): d(xdot + i ydot)/d(wR, wL)
-    v01 = e * (w @ mc.tc)  # xdot + i ydot
-    om = w @ mc.kv
-    h = w @ mc.mh
-    f = np.empty((n, NX))
-    f[:, 0:2] = v01.view(np.float64).reshape(n, 2)
-    f[:, 2] = om
-    f[:, 3:5] = om[:, None] * h + u @ mc.g2_t
-    if not jacobian:
-        return f, None
-    j3 = np.zeros((n, NX, 3))
-    j3[:, 0:2, 0] = (1j * v01).view(np.float64).reshape(n, 2)  # (-ydot, xdot)
-    j3[:, 0:2, 1:3] = ew.view(np.float64).reshape(n, 2, 2).transpose(0, 2, 1)
-    j3[:, 2, 1:3] = mc.kv
-    j3[:, 3:5, 1:3] = h[:, :, None] * mc.kv + om[:, None, None] * mc.mh_t
-    return f, j3
 
 
 @functools.lru_cache(maxsize=32)
@@ -117,7 +133,7 @@ def model_constants(p: RobotParams) -> ModelConstants:
 
 
 def dynamics(x: np.ndarray, u: np.ndarray, p: RobotParams) -> np.ndarray:
-    """Right-hand side ``x' = f(x) + G u`` of eq. 34.
+    """Right-hand side ``x' = f(x) + G u`` of eq. 34 (:func:`eq34` on NumPy arrays).
 
     Parameters
     ----------
@@ -132,17 +148,11 @@ def dynamics(x: np.ndarray, u: np.ndarray, p: RobotParams) -> np.ndarray:
     xdot : array (..., 5)
         [m/s, m/s, rad/s, rad/s^2, rad/s^2].
     """
-    x, u, shape = _flatten(x, u)
-    f, _ = rhs_and_jacobian(x, u, model_constants(p), jacobian=False)
-    return f.reshape(shape + (NX,))
-
-
-def _flatten(x, u):
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    return (np.broadcast_to(x, shape + (NX,)).reshape(-1, NX),
-            np.broadcast_to(u, shape + (NU,)).reshape(-1, NU), shape)
+    f = eq34(np.moveaxis(x, -1, 0), np.moveaxis(u, -1, 0), model_parameters(p), np)
+    return np.stack([np.broadcast_to(c, shape) for c in f], axis=-1)
 
 
 def input_matrix(p: RobotParams) -> np.ndarray:
@@ -156,15 +166,22 @@ def input_matrix(p: RobotParams) -> np.ndarray:
 def jacobian(x: np.ndarray, u: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """Exact Jacobians ``A = df/dx`` (..., 5, 5) and ``B = df/du`` (..., 5, 2) of eq. 34.
 
+    The complex-step derivative of :func:`eq34` (``Im f(z + i h e_j) / h`` with
+    h = :data:`COMPLEX_STEP`: no difference is taken, so it is exact to rounding).
     Unlike the paper's eq. 38 this keeps sin(phi) and cos(phi) exact.  The
     dynamics do not depend on the position, so columns 0 and 1 of A are zero.
     """
-    x, u, shape = _flatten(x, u)
-    _, j3 = rhs_and_jacobian(x, u, model_constants(p))
-    a = np.zeros((len(x), NX, NX))
-    a[:, :, 2:5] = j3
-    bm = np.broadcast_to(input_matrix(p), shape + (NX, NU)).copy()
-    return a.reshape(shape + (NX, NX)), bm
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    n = NX + NU
+    z = np.empty((n, n) + shape, dtype=complex)  # (direction, variable, ...)
+    z[:, :NX] = np.moveaxis(np.broadcast_to(x, shape + (NX,)), -1, 0)
+    z[:, NX:] = np.moveaxis(np.broadcast_to(u, shape + (NU,)), -1, 0)
+    z[np.arange(n), np.arange(n)] += 1j * COMPLEX_STEP
+    f = eq34(z[:, :NX].swapaxes(0, 1), z[:, NX:].swapaxes(0, 1), model_parameters(p), np)
+    jac = np.moveaxis(np.stack([np.broadcast_to(c, (n,) + shape) for c in f]).imag / COMPLEX_STEP, (0, 1), (-2, -1))
+    return jac[..., :NX].copy(), jac[..., NX:].copy()
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, h: float, p: RobotParams) -> np.ndarray:
@@ -203,19 +220,16 @@ def step(x: np.ndarray, u: np.ndarray, dt: float, p: RobotParams,
 
 class ScalarModel:
     """Eq. 34 for ONE robot in Python floats (no NumPy): the fast path of a controller's
-    own prediction, where NumPy's per-call overhead on 5-vectors would dominate.
+    own prediction and of the robot FMU, where NumPy's per-call overhead on 5-vectors
+    would dominate.
 
-    Written in the body velocities of the axle midpoint A, ``v = r (wR + wL) / 2``
-    and ``omega = r (wR - wL) / (2 b)`` (:func:`body_velocity`), in which eq. 34
-    is the Newton-Euler form that :func:`torques_for` inverts::
-
-        v'     = d omega^2 + (tauR + tauL) / (m r)
-        omega' = (b (tauR - tauL) / r - m d v omega) / (I + m d^2)
-        X' + i Y' = exp(i phi) (v + i d omega),   phi' = omega
-
-    ``(v, omega)`` is a linear change of the wheel speeds, so RK4 in these
-    coordinates is RK4 of eq. 34 up to rounding.  Every method agrees with
-    :func:`dynamics`, :func:`jacobian` and :func:`step` to 1e-12
+    :meth:`rhs` is :func:`eq34` on floats.  The other methods are fused float forms of
+    it in the body velocities of the axle midpoint A, ``v = r (wR + wL) / 2`` and
+    ``omega = r (wR - wL) / (2 b)`` (:func:`body_velocity`; see :func:`eq34`):
+    :meth:`step` integrates ``(v, omega)`` instead of the wheel speeds (a linear
+    change of coordinates, so RK4 in them is RK4 of eq. 34 up to rounding), the C-point
+    methods are eq. 34 differentiated once by hand.  Every method agrees with
+    :func:`eq34`, :func:`dynamics`, :func:`jacobian` and :func:`step` to 1e-12
     (``tests/test_robot_model.py``).  Get one with :func:`scalar_model`.
 
     The point C (the state's ``X, Y``) is the output a feedback-linearising
@@ -223,12 +237,13 @@ class ScalarModel:
     :meth:`c_output_terms` the acceleration's drift and its torque sensitivity.
     """
 
-    __slots__ = ("params", "r", "b", "d", "kv", "kw", "mr", "rj", "kappa", "one_m_dkappa", "_step_k")
+    __slots__ = ("params", "k", "r", "b", "d", "kv", "kw", "mr", "rj", "kappa", "one_m_dkappa", "_step_k")
 
     def __init__(self, p: RobotParams):
         m, r, b, d, inertia = p.mass, p.wheel_radius, p.half_track, p.com_offset, p.inertia
         j = inertia + m * d * d
         self.params = p
+        self.k = model_parameters(p)
         self.r, self.b, self.d = r, b, d
         self.kv = 0.5 * r  #: v per (wR + wL)
         self.kw = r / (2.0 * b)  #: omega per (wR - wL)
@@ -239,15 +254,8 @@ class ScalarModel:
         self._step_k = (self.kv, self.kw, self.mr, self.rj, d, self.kappa, b, r)
 
     def rhs(self, phi: float, wr: float, wl: float, tr: float, tl: float) -> tuple:
-        """``x'`` of eq. 34 (5 floats, as :func:`dynamics`); X and Y do not enter."""
-        b, r, d = self.b, self.r, self.d
-        v = self.kv * (wr + wl)
-        om = self.kw * (wr - wl)
-        vd = d * om * om + (tr + tl) / self.mr
-        omd = (tr - tl) / self.rj - self.kappa * v * om
-        c, s = math.cos(phi), math.sin(phi)
-        q = d * om
-        return v * c - q * s, v * s + q * c, om, (vd + b * omd) / r, (vd - b * omd) / r
+        """``x'`` of eq. 34 (5 floats: :func:`eq34` on floats); X and Y do not enter."""
+        return eq34((0.0, 0.0, phi, wr, wl), (tr, tl), self.k)
 
     def wheel_drift(self, wr: float, wl: float) -> tuple[float, float]:
         """Wheel accelerations (wR', wL') at zero torque [rad/s^2] (rows 3, 4 of :func:`dynamics`)."""
