@@ -149,6 +149,7 @@ from wmr.config import ControllerConfig
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
+from . import nmpc_codegen
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
@@ -352,11 +353,18 @@ class NonlinearMPC:
     delay_steps : int  0 (Gauss-Seidel) or 1 (Jacobi: command applies one sample later)
     horizon : int  Np, 1..PREVIEW-1
     substeps : int  RK4 steps per sample of the prediction model
+    codegen : "auto", "off" or a folder
+        Where the generated C library of the hot path comes from
+        (:mod:`controllers.nmpc_codegen`): "auto" its cache (generated and compiled on
+        first use), a folder (e.g. an FMU's resources: only loaded from there), "off" none.
+        Without it the NumPy path runs; :attr:`backend` says which one runs and
+        :attr:`backend_note` why not the generated one.  Both give the same results to
+        rounding (1e-12).
     """
 
     def __init__(self, params: RobotParams, step_size: float, tuning: NMPCTuning = NMPCTuning(),
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
-                 substeps: int = SQP_SUBSTEPS):
+                 substeps: int = SQP_SUBSTEPS, codegen="auto"):
         check_common_arguments(step_size, horizon, delay_steps)
         self.p = params
         self.ts = float(step_size)
@@ -377,7 +385,29 @@ class NonlinearMPC:
         self._lim_u = np.full(NU * n, params.max_torque)
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
+        self._gen = self._load_generated(codegen, substeps)
         self.reset()
+
+    def _load_generated(self, codegen, substeps: int):
+        """The bound generated library (sets :attr:`backend` and :attr:`backend_note`), or None."""
+        self.backend, self.backend_note = "numpy", "code generation off"
+        if isinstance(codegen, str) and codegen == "off":
+            return None
+        spec = nmpc_codegen.Spec(self.horizon, int(substeps), PREDICTION_SUBSTEPS)
+        gen, note = nmpc_codegen.load(spec, None if isinstance(codegen, str) and codegen == "auto" else codegen)
+        if gen is None:
+            self.backend_note = note
+            return None
+        self.backend, self.backend_note = "generated C", ""
+        a = gen.qp.arg
+        a["par"][:] = robot.model_parameters(self.p) + (self.ts,)
+        a["lim"][:] = (self.p.max_torque, self.p.max_wheel_speed)
+        a["r2"][:] = 2.0 * self.rd
+        a["gq"][:] = 2.0 * self.qd
+        a["gp"][:] = 2.0 * self.pd
+        self._gt_q = np.diag(2.0 * self.qd)
+        self._n_nb = 0
+        return gen
 
     # -- state -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -494,7 +524,7 @@ class NonlinearMPC:
                 self._term_turn = turn
                 return self.terminal_weight, True
         key = np.array(key)
-        _, a, b = self.map.linearise(xl, ul)
+        a, b = self._linearise(xl, ul)
         try:
             pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight)
         except Exception:  # noqa: BLE001  (not stabilisable / detectable): keep the previous weight
@@ -565,11 +595,32 @@ class NonlinearMPC:
     def _x0(self, inp: ControllerInputs) -> np.ndarray:
         x = np.asarray(inp.state, float)
         if self.delay:
-            x = robot.step(x, self.u_prev, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
+            x = self._predict(x, self.u_prev)
         return x
 
+    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The state one sample after ``x`` under the torques ``u`` (PREDICTION_SUBSTEPS RK4 steps)."""
+        if self._gen is None:
+            return robot.step(x, u, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
+        fn = self._gen.predict
+        fn.arg["x"][:] = x
+        fn.arg["u"][:] = u
+        fn()
+        return fn.res["x"].copy()
+
+    def _linearise(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians A (5, 5) and B (5, 2) of the prediction model's RK4 map at ``(x, u)``."""
+        if self._gen is None:
+            _, a, b = self.map.linearise(x, u)
+            return a, b
+        fn = self._gen.stage
+        fn.arg["x"][:] = x
+        fn.arg["u"][:] = u
+        fn()
+        return fn.res["a"].copy(), fn.res["b"].copy()
+
     def _compute(self, inp: ControllerInputs) -> ControllerOutputs:
-        n, qp = self.horizon, self.qp
+        n = self.horizon
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
         if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
@@ -577,12 +628,40 @@ class NonlinearMPC:
         rr = ref[self.rows]
         xr = rr[1:, :NX]
         ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
-        n_nb = len(ej)
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
-        w_stage, w_term = self._state_weights(n_nb, pf)
         self._guess(x0)
+        self._backup = (self.xbar.copy(), self.ubar.copy())
+        sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
+        it, total_iter, status, step, bw, e_plan = sqp(x0, xr, ej, pf)
+        if e_plan is None:
+            return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
-        self._backup = (xbar.copy(), ubar.copy())
+        tau, saturated, guarded = self._limit(x0, ubar[0].copy(), bw)
+        plan = np.empty((PREVIEW, NX))
+        plan[0] = tracking_error(x0, rr[0])
+        plan[1:n + 1] = e_plan
+        plan[n + 1:] = e_plan[-1]
+        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
+            return self._fallback(inp, "non-finite solution", x0=x0)
+        extra = {"qp_iterations": total_iter, "qp_status": status,
+                 "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
+                 "x0": x0, "xbar": xbar.copy(), "ubar": ubar.copy()}
+        self._backup = None
+        self._prepare_next(tau)
+        return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
+                                 status=Status.SATURATED if saturated else Status.OK,
+                                 iterations=it, saturated=saturated, extra=extra)
+
+    def _sqp_numpy(self, x0, xr, ej, pf):
+        """The SQP iterations on the NumPy path, updating ``xbar``, ``ubar`` in place.
+
+        Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
+        the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N, 5) the
+        predicted tracking errors, None when a QP failed."""
+        n, qp = self.horizon, self.qp
+        n_nb = len(ej)
+        w_stage, w_term = self._state_weights(n_nb, pf)
+        xbar, ubar = self.xbar, self.ubar
         xs = np.empty((n, NX))
         xs[0] = x0
         lim_u, lim_w = self._lim_u, self._lim_w
@@ -639,29 +718,69 @@ class NonlinearMPC:
             total_iter += iters
             it += 1
             if dz is None or not np.isfinite(dz).all():
-                return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
+                return it, total_iter, status, step, None, None
             dx = g @ dz + c
             xbar += dx
             ubar += dz.reshape(n, NU)
             step = max(float(np.abs(dx).max()), float(np.abs(dz).max()))
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
-        tau, saturated, guarded = self._limit(x0, ubar[0].copy(), s[0])
-        e_plan = self.errors(xbar, xr)
-        plan = np.empty((PREVIEW, NX))
-        plan[0] = tracking_error(x0, rr[0])
-        plan[1:n + 1] = e_plan
-        plan[n + 1:] = e_plan[-1]
-        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
-            return self._fallback(inp, "non-finite solution", x0=x0)
-        extra = {"qp_iterations": total_iter, "qp_status": status,
-                 "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
-                 "x0": x0, "xbar": xbar.copy(), "ubar": ubar.copy()}
-        self._backup = None
-        self._prepare_next(tau)
-        return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
-                                 status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=it, saturated=saturated, extra=extra)
+        return it, total_iter, status, step, s[0][3:5, 3:5], self.errors(xbar, xr)
+
+    def _sqp_generated(self, x0, xr, ej, pf):
+        """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
+        data and the step come from C, the QP is solved by DAQP as there."""
+        gen, nu = self._gen, self.qp.nu
+        qp, up = gen.qp, gen.update
+        a = qp.arg
+        n_nb = len(ej)
+        if n_nb != self._n_nb:  # unused slots: zero errors, zero weight
+            a["mask"][:] = 0.0
+            a["mask"][:n_nb] = 1.0
+            a["ej"][n_nb:] = 0.0
+            self._n_nb = n_nb
+        if n_nb:
+            a["ej"][:n_nb] = ej
+        w_stage, w_term = self._state_weights(n_nb, pf)
+        a["wst"][:] = w_stage
+        a["wtm"][:] = w_term
+        if pf is None:
+            a["gt"][:] = self._gt_q
+            a["estar"][:] = 0.0
+        else:
+            np.multiply(pf, 2.0, out=a["gt"])
+            a["estar"][:] = self.terminal_target(ej)
+        a["x0"][:] = x0
+        a["xr"][:] = xr
+        a["uprev"][:] = self.u_prev
+        a["xbar"][:] = self.xbar
+        a["ubar"][:] = self.ubar
+        a["fresh"][0] = 1.0 if self._fresh_shift else 0.0
+        self._fresh_shift = False
+        r, o = qp.res, up.res
+        total_iter, it, step = 0, 0, math.inf
+        status = ""
+        while it < self.max_iter:
+            qp()
+            if self.qp.wheel:
+                dz, iters, status = self._solve_qp(r["h"], r["f"], r["a"], r["hi"], r["lo"])
+            else:
+                dz, iters, status = self._solve_qp(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu])
+            total_iter += iters
+            it += 1
+            if dz is None or not np.isfinite(dz).all():
+                return it, total_iter, status, step, None, None
+            up.arg["dz"][:] = dz
+            up()
+            a["xbar"][:] = o["xbar"]
+            a["ubar"][:] = o["ubar"]
+            a["fresh"][0] = 0.0
+            step = float(o["step"][0])
+            if self.tuning.sqp_converge and step < CONVERGE_TOL:
+                break
+        self.xbar = o["xbar"].copy()
+        self.ubar = o["ubar"].copy()
+        return it, total_iter, status, step, r["s0"][3:5, 3:5].copy(), o["eplan"].copy()
 
     # -- helpers -----------------------------------------------------------------------------
     def _guess(self, x0: np.ndarray) -> None:
@@ -689,19 +808,19 @@ class NonlinearMPC:
         self.ubar = self.ubar[self._shift]
         self._fresh_shift = True
 
-    def _limit(self, x0: np.ndarray, tau: np.ndarray, s0: np.ndarray):
+    def _limit(self, x0: np.ndarray, tau: np.ndarray, bw: np.ndarray):
         """Clip to the torque limits; keep the next wheel speeds within their limit on the
-        nonlinear model (Newton corrections).  Returns (tau, saturated, guard_acted)."""
+        nonlinear model (Newton corrections with ``bw`` (2, 2), the sensitivity of the first
+        wheel speeds to the first torques).  Returns (tau, saturated, guard_acted)."""
         p = self.p
         tmax, wmax = p.max_torque, p.max_wheel_speed
         tau = np.clip(tau, -tmax, tmax)
         guarded = False
         w_pred = max(abs(float(self.xbar[0, 3])), abs(float(self.xbar[0, 4])))
         if self.qp.wheel and w_pred > wmax - GUARD_MARGIN:
-            bw = s0[3:5, 3:5]  # d w_1 / d u_0 (at the linearisation point: Newton-like)
             w_aim = wmax - WHEEL_GUARD_TOL
             for _ in range(6):
-                w1 = robot.step(x0, tau, self.ts, p, substeps=PREDICTION_SUBSTEPS)[3:5]
+                w1 = self._predict(x0, tau)[3:5]
                 if np.max(np.abs(w1)) <= w_aim:
                     break
                 guarded = True

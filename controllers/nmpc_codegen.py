@@ -1,0 +1,459 @@
+"""Generated C for the NMPC's hot path, from the one model :func:`wmr.robot.eq34`.
+
+What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
+:class:`Spec` (horizon N, RK4 sub-steps), every function taking its parameters
+(robot, Ts, weights, limits) as inputs:
+
+``qp``
+    One SQP iteration's QP data of :class:`controllers.nmpc.NonlinearMPC`: the RK4
+    map of eq. 34 and its exact sensitivities (algorithmic differentiation of the
+    map) at every stage of the iterate, the defects, the cost gradient (tracking,
+    terminal and formation terms, the formation term over :data:`SLOTS` neighbour
+    slots with a 0/1 mask, headings wrapped as :func:`wmr.formation.wrap_angle`),
+    and the QP condensed onto the 2N torque steps: Hessian, gradient, the predicted
+    wheel-speed rows and all bounds, with ``[G | c]`` (``dx = G du + c``).  The
+    condensing is the O(N^2) backward recursion (``Y_k = W_k Z_k + A_k' Y_{k+1}``,
+    ``H_ij = B_i' Y_{i+1,j}``): the same Hessian as the NumPy path's ``G' W G``
+    (:class:`controllers.nmpc._CondensedQP`) in fewer operations.
+``update``
+    The step: ``x += G dz + c``, ``u += dz``, the largest step and the predicted
+    tracking errors (the published plan).
+``predict``
+    :data:`Spec.prediction_substeps` RK4 steps of eq. 34 over Ts (delay compensation
+    and the wheel-speed guard).
+``stage``
+    The RK4 map and its Jacobians A, B at one point (the terminal weight's DARE).
+
+The NumPy path (:mod:`controllers.discretisation` and :mod:`controllers.nmpc`)
+computes the same numbers; ``tests/test_nmpc_codegen.py`` checks the two against
+each other to 1e-12.  The library is named by :func:`spec_key`, a hash of the
+sources it is generated from (this module and :mod:`wmr.robot`) and of the
+spec, and so are its symbols: two builds never clash in one process.
+
+Where it comes from: ``formation build`` (:mod:`fmus.build`) compiles it into the
+NonlinearMPC FMU's resources, and the FMU loads it from there; in-process,
+:func:`load` finds it in a cache folder (:func:`cache_dir`), generating and
+compiling it there on first use.  Without CasADi or a C compiler (:func:`find_compiler`:
+``$CC``, ``cc``, ``gcc``, ``clang``, else the ``ziglang`` package's ``zig cc``)
+nothing is generated and the NMPC runs its NumPy path (:func:`load` says why).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import importlib.util
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import astuple, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from wmr import robot
+
+from .interface import MAX_NEIGHBOURS
+
+NX, NU = robot.NX, robot.NU
+#: neighbour slots of the formation term (every slot the controller interface has)
+SLOTS = MAX_NEIGHBOURS
+#: compiler flags: -O1 (the qp function of N = 10 ran 9.6 us against -O2's 8.8 us, and compiled
+#: in 3 s against 8.5 s); no -march (the FMU's library must run on any machine of its
+#: platform); no contraction into FMAs (the same rounding from every compiler)
+CFLAGS = ("-O1", "-shared", "-fPIC", "-ffp-contract=off")
+#: environment variable naming the cache folder of compiled libraries
+CACHE_ENV = "FORMATION_CODEGEN_CACHE"
+#: the sources the generated code depends on (their bytes enter :func:`spec_key`)
+_SOURCES = (Path(__file__), Path(robot.__file__))
+_SUFFIX = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
+
+
+class CodegenUnavailable(RuntimeError):
+    """The generated library cannot be had here (no CasADi, no compiler, a failed compile)."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What one generated library is specialised to (everything else is an input)."""
+
+    horizon: int  #: N
+    substeps: int  #: RK4 steps per sample of the SQP's prediction model
+    prediction_substeps: int  #: RK4 steps of ``predict``
+
+
+def spec_key(spec: Spec) -> str:
+    """Hex SHA-256 of the generating sources, the spec and :data:`CFLAGS`."""
+    digest = hashlib.sha256()
+    for path in _SOURCES:
+        digest.update(path.read_bytes())
+    digest.update(repr((astuple(spec), CFLAGS, SLOTS)).encode())
+    return digest.hexdigest()
+
+
+def library_name(spec: Spec) -> str:
+    """File name of the library of ``spec``: ``formation_nmpc_<key[:16]>.so`` (.dll, .dylib)."""
+    return f"{_prefix(spec)}{_SUFFIX}"
+
+
+def _prefix(spec: Spec) -> str:
+    return f"formation_nmpc_{spec_key(spec)[:16]}"
+
+
+# --------------------------------------------------------------------------- the functions
+#: inputs of ``qp``: name -> shape as the NumPy side holds it (row-major)
+def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
+    return {"x0": (NX,), "xbar": (n, NX), "ubar": (n, NU), "xr": (n, NX), "ej": (SLOTS, n, NX),
+            "mask": (SLOTS,), "wst": (NX,), "wtm": (NX, NX), "gq": (NX,), "gt": (NX, NX),
+            "estar": (NX,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
+            "par": (len(robot.MODEL_PARAMETERS) + 1,)}
+
+
+def qp_outputs(n: int) -> dict[str, tuple[int, ...]]:
+    nu = NU * n
+    return {"h": (nu, nu), "f": (nu,), "a": (2 * n, nu), "lo": (2 * nu,), "hi": (2 * nu,),
+            "gc": (n * NX, nu + 1), "xb": (n, NX), "s0": (NX, NX)}
+
+
+def update_inputs(n: int) -> dict[str, tuple[int, ...]]:
+    return {"dz": (NU * n,), "gc": (n * NX, NU * n + 1), "xb": (n, NX), "ubar": (n, NU), "xr": (n, NX)}
+
+
+def update_outputs(n: int) -> dict[str, tuple[int, ...]]:
+    return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n, NX), "step": (1,)}
+
+
+_SMALL = {"predict": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)}, {"x": (NX,)}),
+          "stage": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)},
+                    {"f": (NX,), "a": (NX, NX), "b": (NX, NU)})}
+
+
+def _ca():
+    try:
+        import casadi
+    except ImportError:
+        raise CodegenUnavailable("CasADi is not installed (pip install casadi)") from None
+    return casadi
+
+
+def _symbols(ca, shapes: dict) -> dict:
+    """An SX symbol per input in CasADi's layout of the row-major NumPy array: the NumPy
+    (..., c) array is the CasADi matrix (c, prod(...)) (column k = NumPy row k), so a NumPy
+    matrix arrives transposed."""
+    out = {}
+    for name, shape in shapes.items():
+        cols = shape[-1]
+        rows = int(np.prod(shape[:-1])) if len(shape) > 1 else 1
+        out[name] = ca.SX.sym(name, cols, rows) if len(shape) > 1 else ca.SX.sym(name, cols)
+    return out
+
+
+def _function(ca, name: str, ins: dict, outs: dict, in_shapes: dict, out_shapes: dict):
+    """A CasADi Function with dense outputs ``outs`` given in the layout of :func:`_symbols`
+    (a matrix transposed), flattened."""
+    res = [ca.reshape(ca.densify(outs[key]), -1, 1) for key in out_shapes]
+    return ca.Function(name, [ins[k] for k in in_shapes], res, [f"i_{k}" for k in in_shapes],
+                       [f"o_{k}" for k in out_shapes])
+
+
+def _wrap(ca, a):
+    """``wmr.formation.wrap_angle``: NumPy's remainder(a + pi, 2 pi) - pi (fmod, sign of 2 pi)."""
+    t = ca.fmod(a + math.pi, 2.0 * math.pi)
+    return ca.if_else(t < 0, t + 2.0 * math.pi, t) - math.pi
+
+
+def _rk4(ca, x, u, par, substeps: int):
+    """``substeps`` RK4 steps of eq. 34 over ``par[-1]`` seconds (symbols)."""
+    k = [par[i] for i in range(len(robot.MODEL_PARAMETERS))]
+    hs = par[len(robot.MODEL_PARAMETERS)] / substeps
+    uu = ca.vertsplit(u)
+
+    def f(z):
+        return ca.vertcat(*robot.eq34(ca.vertsplit(z), uu, k, ca))
+
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * hs * k1)
+        k3 = f(x + 0.5 * hs * k2)
+        k4 = f(x + hs * k3)
+        x = x + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def _stage_function(ca, substeps: int):
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    par = ca.SX.sym("par", len(robot.MODEL_PARAMETERS) + 1)
+    f = _rk4(ca, x, u, par, substeps)
+    return ca.Function("stage", [x, u, par], [f, ca.jacobian(f, x), ca.jacobian(f, u)])
+
+
+def _qp_function(ca, spec: Spec, name: str):
+    """The SX function ``qp`` (module docstring; the NumPy path is NonlinearMPC's SQP loop)."""
+    n, nu = spec.horizon, NU * spec.horizon
+    s = _symbols(ca, qp_inputs(n))
+    stage = _stage_function(ca, spec.substeps)
+    xs = ca.horzcat(s["x0"], s["xbar"][:, :n - 1])
+    fk, ak, bk = [], [], []
+    for k in range(n):
+        f, a, b = stage(xs[:, k], s["ubar"][:, k], s["par"])
+        fk.append(f)
+        ak.append(a)
+        bk.append(b)
+    # the shifted guess's last state is F(x_N, u_{N-1}) of the previous solution
+    xb = ca.horzcat(s["xbar"][:, :n - 1], ca.if_else(s["fresh"], fk[-1], s["xbar"][:, n - 1]))
+    e = xb - s["xr"]
+    e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
+    gx = []
+    for k in range(n):
+        g = s["gq"] * e[:, k] if k < n - 1 else ca.mtimes(s["gt"].T, e[:, k] - s["estar"])
+        form = 0
+        for j in range(SLOTS):
+            d = e[:, k] - s["ej"][:, j * n + k]
+            form = form + s["mask"][j] * ca.vertcat(d[0:2], _wrap(ca, d[2]), d[3:5])
+        gx.append(g + s["gp"] * form)
+    du = ca.horzcat(s["ubar"][:, 0] - s["uprev"], s["ubar"][:, 1:] - s["ubar"][:, :-1]) * ca.repmat(s["r2"], 1, n)
+    gu = ca.horzcat(du[:, :-1] - du[:, 1:], du[:, -1])
+    w = [ca.diag(s["wst"])] * (n - 1) + [s["wtm"].T]
+    # forward: c_k and Z_{k,j} = d x_k / d du_j (state k = 1..N, list index k - 1)
+    z = [[None] * n for _ in range(n)]
+    c = [None] * n
+    for k in range(n):
+        dk = fk[k] - xb[:, k]
+        c[k] = dk if k == 0 else ca.mtimes(ak[k], c[k - 1]) + dk
+        for j in range(k):
+            z[k][j] = ca.mtimes(ak[k], z[k - 1][j])
+        z[k][k] = bk[k]
+    # backward: Y_{k,j} = W_k Z_{k,j} + A_{k+1}' Y_{k+1,j};  H_kj = B_k' Y_{k,j},  f_k = B_k' y_k
+    hb = [[None] * n for _ in range(n)]
+    fl = [None] * n
+    y, yj = None, [None] * n
+    for k in range(n - 1, -1, -1):
+        yk = ca.mtimes(w[k], c[k]) + gx[k]
+        y = yk if k == n - 1 else yk + ca.mtimes(ak[k + 1].T, y)
+        for j in range(k + 1):
+            wz = ca.mtimes(w[k], z[k][j])
+            yj[j] = wz if k == n - 1 else wz + ca.mtimes(ak[k + 1].T, yj[j])
+        fl[k] = ca.mtimes(bk[k].T, y)
+        for j in range(k + 1):
+            hb[k][j] = ca.mtimes(bk[k].T, yj[j])
+    h = ca.SX.zeros(nu, nu)
+    for k in range(n):
+        for j in range(k + 1):
+            h[2 * k:2 * k + 2, 2 * j:2 * j + 2] = hb[k][j]
+            if j < k:
+                h[2 * j:2 * j + 2, 2 * k:2 * k + 2] = hb[k][j].T
+    diff = ca.DM.eye(nu) - ca.DM(np.eye(nu, k=-NU))  # torque increments du_k - du_{k-1}
+    h = h + ca.mtimes(diff.T, ca.mtimes(ca.diag(ca.repmat(s["r2"], n, 1)), diff))
+    gc = ca.SX.zeros(n * NX, nu + 1)
+    for k in range(n):
+        for j in range(k + 1):
+            gc[NX * k:NX * (k + 1), 2 * j:2 * j + 2] = z[k][j]
+        gc[NX * k:NX * (k + 1), nu] = c[k]
+    rows = ca.vertcat(*[gc[NX * k + 3:NX * k + 5, :nu] for k in range(n)])
+    wf = ca.vertcat(*[xb[3:5, k] + c[k][3:5] for k in range(n)])
+    uf = ca.vec(s["ubar"])
+    lim_u, lim_w = s["lim"][0], s["lim"][1]
+    outs = {"h": h.T, "f": ca.vertcat(*fl) + ca.vec(gu), "a": rows.T,
+            "lo": ca.vertcat(-lim_u - uf, -lim_w - wf), "hi": ca.vertcat(lim_u - uf, lim_w - wf),
+            "gc": gc.T, "xb": xb, "s0": ca.horzcat(ak[0][:, 2:5], bk[0]).T}
+    return _function(ca, name, s, outs, qp_inputs(n), qp_outputs(n))
+
+
+def _update_function(ca, spec: Spec, name: str):
+    n, nu = spec.horizon, NU * spec.horizon
+    s = _symbols(ca, update_inputs(n))
+    gc = s["gc"].T  # (5N, 2N + 1) from the row-major input
+    dx = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]) + gc[:, nu], NX, n)
+    xbar = s["xb"] + dx
+    e = xbar - s["xr"]
+    e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
+    step = ca.fmax(ca.mmax(ca.fabs(dx)), ca.mmax(ca.fabs(s["dz"])))
+    outs = {"xbar": xbar, "ubar": s["ubar"] + ca.reshape(s["dz"], NU, n), "eplan": e, "step": step}
+    return _function(ca, name, s, outs, update_inputs(n), update_outputs(n))
+
+
+def _small_functions(ca, spec: Spec, prefix: str) -> list:
+    ins, outs = _SMALL["predict"]
+    s = _symbols(ca, ins)
+    predict = _function(ca, f"{prefix}_predict", s, {"x": _rk4(ca, s["x"], s["u"], s["par"], spec.prediction_substeps)},
+                        ins, outs)
+    ins, outs = _SMALL["stage"]
+    s = _symbols(ca, ins)
+    f, a, b = _stage_function(ca, spec.substeps)(s["x"], s["u"], s["par"])
+    stage = _function(ca, f"{prefix}_stage", s, {"f": f, "a": a.T, "b": b.T}, ins, outs)
+    return [predict, stage]
+
+
+def functions(spec: Spec) -> list:
+    """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage`` of ``spec``."""
+    ca = _ca()
+    prefix = _prefix(spec)
+    return [_qp_function(ca, spec, f"{prefix}_qp"), _update_function(ca, spec, f"{prefix}_update")] \
+        + _small_functions(ca, spec, prefix)
+
+
+def c_source(spec: Spec) -> str:
+    """The C source of the library of ``spec`` (CasADi's code generator)."""
+    ca = _ca()
+    gen = ca.CodeGenerator(f"{_prefix(spec)}.c", {"with_header": False, "casadi_int": "long long int"})
+    for fn in functions(spec):
+        gen.add(fn)
+    with tempfile.TemporaryDirectory(prefix="formation_codegen_") as tmp:
+        gen.generate(tmp + os.sep)
+        return (Path(tmp) / f"{_prefix(spec)}.c").read_text()
+
+
+# --------------------------------------------------------------------------- compiling
+def find_compiler() -> list[str] | None:
+    """The C compiler command: ``$CC``, else the first of ``cc``, ``gcc``, ``clang`` on PATH,
+    else ``python -m ziglang cc`` when the ``ziglang`` package is installed; None if none."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        path = shutil.which(name) if name else None
+        if path:
+            return [path]
+    if importlib.util.find_spec("ziglang") is not None:
+        return [sys.executable, "-m", "ziglang", "cc"]
+    return None
+
+
+def compile_library(spec: Spec, out_dir: Path) -> Path:
+    """Generate and compile the library of ``spec`` into ``out_dir`` (atomically replaced).
+
+    Raises
+    ------
+    CodegenUnavailable
+        Without CasADi, without a compiler, or when the compiler fails (its last line).
+    """
+    compiler = find_compiler()
+    if compiler is None:
+        raise CodegenUnavailable("no C compiler found ($CC, cc, gcc, clang on PATH, or the ziglang "
+                                 "package: pip install ziglang)")
+    source = c_source(spec)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / library_name(spec)
+    with tempfile.TemporaryDirectory(prefix="formation_codegen_", dir=out_dir) as tmp:
+        src = Path(tmp) / f"{_prefix(spec)}.c"
+        src.write_text(source)
+        partial = Path(tmp) / target.name
+        cmd = [*compiler, *CFLAGS, str(src), "-o", str(partial), "-lm"]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise CodegenUnavailable(f"{' '.join(compiler)}: {exc}") from None
+        if done.returncode != 0 or not partial.is_file():
+            last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise CodegenUnavailable(f"{' '.join(compiler)} failed (status {done.returncode}): {last}")
+        os.replace(partial, target)
+    return target
+
+
+def cache_dir() -> Path:
+    """Folder of the in-process library cache: ``$FORMATION_CODEGEN_CACHE``, else
+    ``formation-fmu-codegen`` in the temporary directory (libraries are named by their key)."""
+    return Path(os.environ.get(CACHE_ENV) or Path(tempfile.gettempdir()) / "formation-fmu-codegen")
+
+
+def cached_library(spec: Spec) -> Path:
+    """The library of ``spec`` in :func:`cache_dir`, compiled there if missing
+    (:class:`CodegenUnavailable` if it cannot be)."""
+    path = cache_dir() / library_name(spec)
+    return path if path.is_file() else compile_library(spec, cache_dir())
+
+
+# --------------------------------------------------------------------------- loading
+class _Call:
+    """One generated function bound through ctypes, with preallocated buffers.
+
+    ``arg[name]`` / ``res[name]`` are NumPy views (row-major shapes of the
+    :func:`qp_inputs` kind) of the buffers the C function reads and writes; an
+    input can instead be bound to another function's buffer (:meth:`bind`).
+    """
+
+    def __init__(self, lib, name: str, ins: dict, outs: dict):
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        if work(*[ctypes.byref(v) for v in sizes]) != 0:
+            raise CodegenUnavailable(f"{name}: work size query failed")
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        self.arg = {k: np.zeros(shape) for k, shape in ins.items()}
+        self.res = {k: np.zeros(shape) for k, shape in outs.items()}
+        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self._w = np.zeros(max(n_w, 1))
+        self._argp = (ctypes.c_void_p * max(n_arg, len(ins)))(*[a.ctypes.data for a in self.arg.values()])
+        self._resp = (ctypes.c_void_p * max(n_res, len(outs)))(*[a.ctypes.data for a in self.res.values()])
+        self._names = list(ins)
+        self._fn = fn
+        self._call = (ctypes.addressof(self._argp), ctypes.addressof(self._resp), self._iw.ctypes.data,
+                      self._w.ctypes.data, 0)
+
+    def bind(self, name: str, buffer: np.ndarray) -> None:
+        """Read input ``name`` from ``buffer`` (C-contiguous float64 of its shape) instead."""
+        if buffer.shape != self.arg[name].shape or not buffer.flags.c_contiguous or buffer.dtype != np.float64:
+            raise ValueError(f"{name}: expected a C-contiguous float64 buffer of shape {self.arg[name].shape}")
+        self.arg[name] = buffer
+        self._argp[self._names.index(name)] = buffer.ctypes.data
+
+    def __call__(self) -> None:
+        if self._fn(*self._call) != 0:
+            raise FloatingPointError("generated function failed")
+
+
+class GeneratedNMPC:
+    """The four functions of one generated library (module docstring), bound through ctypes.
+
+    The buffers are shared where one function's output is the next one's input:
+    ``update`` reads ``qp``'s ``gc`` and ``xb`` outputs and its ``ubar`` and ``xr``
+    inputs in place.  Nothing is kept between calls in C: the functions are pure.
+
+    Parameters
+    ----------
+    path : Path  the library (:func:`library_name` of ``spec``)
+    spec : Spec
+    """
+
+    def __init__(self, path: Path, spec: Spec):
+        self.path = Path(path)
+        self.spec = spec
+        try:
+            lib = ctypes.CDLL(str(self.path))
+        except OSError as exc:
+            raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
+        prefix, n = _prefix(spec), spec.horizon
+        try:
+            self.qp = _Call(lib, f"{prefix}_qp", qp_inputs(n), qp_outputs(n))
+            self.update = _Call(lib, f"{prefix}_update", update_inputs(n), update_outputs(n))
+            self.predict = _Call(lib, f"{prefix}_predict", *_SMALL["predict"])
+            self.stage = _Call(lib, f"{prefix}_stage", *_SMALL["stage"])
+        except AttributeError as exc:
+            raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
+        self._lib = lib
+        for name in ("gc", "xb"):
+            self.update.bind(name, self.qp.res[name])
+        for name in ("ubar", "xr"):
+            self.update.bind(name, self.qp.arg[name])
+        self.stage.bind("par", self.qp.arg["par"])
+        self.predict.bind("par", self.qp.arg["par"])
+
+
+def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | None, str]:
+    """The generated library of ``spec``: from ``library_dir`` (e.g. an FMU's resources; never
+    compiled there), or with ``library_dir`` None from :func:`cache_dir`, generated and
+    compiled on first use.  Returns ``(library, "")``, or ``(None, reason)`` when the NumPy
+    path has to be used."""
+    try:
+        if library_dir is not None:
+            path = Path(library_dir) / library_name(spec)
+            if not path.is_file():
+                return None, f"no generated library {path.name} in {path.parent.name}/ (built without CasADi or a C compiler, or for another horizon)"
+        else:
+            path = cached_library(spec)
+        return GeneratedNMPC(path, spec), ""
+    except CodegenUnavailable as exc:
+        return None, str(exc)
