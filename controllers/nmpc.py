@@ -214,6 +214,12 @@ class NMPCTuning:
         return cls(**{f.name: getattr(cfg, f.name) for f in fields(cls)})
 
 
+def generated_spec(horizon: int, substeps: int = SQP_SUBSTEPS) -> nmpc_codegen.Spec:
+    """What the generated library of an NMPC with this horizon and these RK4 sub-steps is
+    specialised to (:mod:`controllers.nmpc_codegen`)."""
+    return nmpc_codegen.Spec(int(horizon), int(substeps), PREDICTION_SUBSTEPS)
+
+
 def _wrap_in_place(a: np.ndarray) -> None:
     """``a = wrap_angle(a)`` (:func:`wmr.formation.wrap_angle`'s operations, in place)."""
     np.add(a, np.pi, out=a)
@@ -393,8 +399,7 @@ class NonlinearMPC:
         self.backend, self.backend_note = "numpy", "code generation off"
         if isinstance(codegen, str) and codegen == "off":
             return None
-        spec = nmpc_codegen.Spec(self.horizon, int(substeps), PREDICTION_SUBSTEPS)
-        gen, note = nmpc_codegen.load(spec, None if isinstance(codegen, str) and codegen == "auto" else codegen)
+        gen, note = nmpc_codegen.load(generated_spec(self.horizon, substeps), None if isinstance(codegen, str) and codegen == "auto" else codegen)
         if gen is None:
             self.backend_note = note
             return None
@@ -407,6 +412,7 @@ class NonlinearMPC:
         a["gp"][:] = 2.0 * self.pd
         self._gt_q = np.diag(2.0 * self.qd)
         self._n_nb = 0
+        self._written = False  # the P_f (or None) whose terminal block is in the buffer
         return gen
 
     # -- state -------------------------------------------------------------------------
@@ -423,6 +429,7 @@ class NonlinearMPC:
         self.dare_count = 0  #: number of DARE solutions computed
         self._fresh_shift = False
         self._backup = None
+        self._weights = None
 
     def get_state(self) -> dict:
         """Everything that affects the next outputs (module docstring), JSON-serialisable."""
@@ -471,21 +478,28 @@ class NonlinearMPC:
 
     # -- problem data --------------------------------------------------------------------
     def neighbour_errors(self, inp: ControllerInputs) -> np.ndarray:
-        """Neighbours' predicted tracking errors at the times of x_1..x_N, shape (M, N, 5)."""
+        """Neighbours' predicted tracking errors at the times of x_1..x_N, shape (M, N, 5).
+
+        Step k uses row ``round((t_1 - nb_plan_t0) / Ts) + k - 1`` of a neighbour's plan
+        (t_1 the time of x_1), clamped to the plan: the row of ``round((t_k - nb_plan_t0) / Ts)``
+        (the same unless ``t_1 - nb_plan_t0`` is an odd multiple of Ts / 2)."""
         nb_t0 = np.asarray(inp.nb_plan_t0, float)
         m, n = len(nb_t0), self.horizon
         if m == 0:
             return np.zeros((0, n, NX))
-        tk = inp.t + self._step_times
-        r = np.rint((tk[None, :] - nb_t0[:, None]) / self.ts)
-        if not np.isfinite(r).all():
-            r = np.nan_to_num(r)
-        r = np.clip(r, 0, PREVIEW - 1, out=r).astype(np.intp)
-        ej = np.asarray(inp.nb_plan, float)[np.arange(m)[:, None], r]
-        none = nb_t0 < 0
-        if none.any():
-            now = tracking_error(np.asarray(inp.nb_state, float)[none], np.asarray(inp.nb_ref, float)[none])
-            ej[none] = now[:, None, :]
+        plans = np.asarray(inp.nb_plan, float)
+        ej = np.empty((m, n, NX))
+        t1 = inp.t + float(self._step_times[0])  # time of x_1
+        for j, t0 in enumerate(nb_t0.tolist()):
+            if t0 < 0:  # no plan yet: the current error held
+                ej[j] = tracking_error(np.asarray(inp.nb_state[j], float), np.asarray(inp.nb_ref[j], float))
+                continue
+            o = (t1 - t0) / self.ts
+            first = round(min(max(o, -PREVIEW), 2.0 * PREVIEW)) if o == o else 0  # NaN: row 0
+            if 0 <= first and first + n <= PREVIEW:
+                ej[j] = plans[j, first:first + n]
+            else:
+                ej[j] = plans[j, np.clip(np.arange(first, first + n), 0, PREVIEW - 1)]
         return ej
 
     def _terminal(self, row: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -497,15 +511,14 @@ class NonlinearMPC:
         of the plane; only Q's x/y anisotropy is not rotated).
         """
         p = self.p
-        xl = np.array(row[:NX], float)
-        ul = np.array(row[NX:NX + NU], float)
-        wr, wl = float(xl[3]), float(xl[4])
+        point = row[:NX + NU].tolist()
+        wr, wl = point[3], point[4]
         v = p.wheel_radius * (wr + wl) / 2.0
         if not v >= REST_SPEED:
             om = p.wheel_radius * (wr - wl) / (2.0 * p.half_track)
             wr, wl = (float(w) for w in robot.wheel_speeds(REST_SPEED, om, p))
-            xl[3], xl[4] = wr, wl
-        key = (float(xl[2]), wr, wl, float(ul[0]), float(ul[1]))
+            point[3], point[4] = wr, wl
+        key = (point[2], wr, wl, point[5], point[6])
         if self._term_key is not None:
             old = self._term_key.tolist()
             turn = (key[0] - old[0] + math.pi) % (2.0 * math.pi) - math.pi
@@ -524,7 +537,7 @@ class NonlinearMPC:
                 self._term_turn = turn
                 return self.terminal_weight, True
         key = np.array(key)
-        a, b = self._linearise(xl, ul)
+        a, b = self._linearise(np.array(point[:NX]), np.array(point[NX:]))
         try:
             pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight)
         except Exception:  # noqa: BLE001  (not stabilisable / detectable): keep the previous weight
@@ -541,9 +554,14 @@ class NonlinearMPC:
         """Hessian blocks of the cost in the predicted states: the stage diagonal (5,)
         for x_1..x_{N-1} and the terminal block (5, 5) for x_N (P_f, or Q without the
         terminal cost), both with the formation term of ``n_nb`` neighbours, times 2."""
+        cached = self._weights
+        if cached is not None and cached[0] == n_nb and cached[1] is pf:
+            return cached[2], cached[3]
         w_stage = 2.0 * (self.qd + n_nb * self.pd)
         w_term = pf if pf is not None and self.tuning.terminal_cost else np.diag(self.qd)
-        return w_stage, 2.0 * (w_term + n_nb * np.diag(self.pd))
+        w_term = 2.0 * (w_term + n_nb * np.diag(self.pd))
+        self._weights = (n_nb, pf, w_stage, w_term)  # (pf kept: its identity is the key)
+        return w_stage, w_term
 
     def _solve_qp(self, h: np.ndarray, f: np.ndarray, a: np.ndarray, hi: np.ndarray,
                   lo: np.ndarray) -> tuple[np.ndarray | None, int, str]:
@@ -630,7 +648,7 @@ class NonlinearMPC:
         ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
         self._guess(x0)
-        self._backup = (self.xbar.copy(), self.ubar.copy())
+        self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
         sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
         it, total_iter, status, step, bw, e_plan = sqp(x0, xr, ej, pf)
         if e_plan is None:
@@ -645,7 +663,7 @@ class NonlinearMPC:
             return self._fallback(inp, "non-finite solution", x0=x0)
         extra = {"qp_iterations": total_iter, "qp_status": status,
                  "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
-                 "x0": x0, "xbar": xbar.copy(), "ubar": ubar.copy()}
+                 "x0": x0, "xbar": xbar, "ubar": ubar}  # (replaced, never changed, by the shift)
         self._backup = None
         self._prepare_next(tau)
         return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
@@ -653,7 +671,7 @@ class NonlinearMPC:
                                  iterations=it, saturated=saturated, extra=extra)
 
     def _sqp_numpy(self, x0, xr, ej, pf):
-        """The SQP iterations on the NumPy path, updating ``xbar``, ``ubar`` in place.
+        """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on success).
 
         Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
         the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N, 5) the
@@ -661,7 +679,7 @@ class NonlinearMPC:
         n, qp = self.horizon, self.qp
         n_nb = len(ej)
         w_stage, w_term = self._state_weights(n_nb, pf)
-        xbar, ubar = self.xbar, self.ubar
+        xbar, ubar = self.xbar.copy(), self.ubar.copy()
         xs = np.empty((n, NX))
         xs[0] = x0
         lim_u, lim_w = self._lim_u, self._lim_w
@@ -725,6 +743,7 @@ class NonlinearMPC:
             step = max(float(np.abs(dx).max()), float(np.abs(dz).max()))
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
+        self.xbar, self.ubar = xbar, ubar
         return it, total_iter, status, step, s[0][3:5, 3:5], self.errors(xbar, xr)
 
     def _sqp_generated(self, x0, xr, ej, pf):
@@ -741,15 +760,16 @@ class NonlinearMPC:
             self._n_nb = n_nb
         if n_nb:
             a["ej"][:n_nb] = ej
-        w_stage, w_term = self._state_weights(n_nb, pf)
-        a["wst"][:] = w_stage
-        a["wtm"][:] = w_term
-        if pf is None:
-            a["gt"][:] = self._gt_q
-            a["estar"][:] = 0.0
-        else:
-            np.multiply(pf, 2.0, out=a["gt"])
+        if self._written is not pf:  # the terminal block (the other weights are fixed)
+            if pf is None:
+                a["gt"][:] = self._gt_q
+            else:
+                np.multiply(pf, 2.0, out=a["gt"])
+            self._written = pf
+        if pf is not None and n_nb:
             a["estar"][:] = self.terminal_target(ej)
+        else:
+            a["estar"][:] = 0.0
         a["x0"][:] = x0
         a["xr"][:] = xr
         a["uprev"][:] = self.u_prev
@@ -786,7 +806,7 @@ class NonlinearMPC:
     def _guess(self, x0: np.ndarray) -> None:
         """Initial iterate: the shifted previous solution, or a rollout of the held torque."""
         n = self.horizon
-        if self.xbar is None or not (np.isfinite(self.xbar).all() and np.isfinite(self.ubar).all()):
+        if self.xbar is None or not math.isfinite(float(self.xbar.sum()) + float(self.ubar.sum())):
             self.ubar = np.tile(self.u_prev, (n, 1))
             xs = np.empty((n, NX))
             x = x0[None]
@@ -816,7 +836,8 @@ class NonlinearMPC:
         tmax, wmax = p.max_torque, p.max_wheel_speed
         tau = np.clip(tau, -tmax, tmax)
         guarded = False
-        w_pred = max(abs(float(self.xbar[0, 3])), abs(float(self.xbar[0, 4])))
+        w_first = self.xbar[0, 3:5].tolist()
+        w_pred = max(abs(w_first[0]), abs(w_first[1]))
         if self.qp.wheel and w_pred > wmax - GUARD_MARGIN:
             w_aim = wmax - WHEEL_GUARD_TOL
             for _ in range(6):
@@ -825,7 +846,8 @@ class NonlinearMPC:
                     break
                 guarded = True
                 tau = _guard_correction(tau, w1, bw, w_aim - 0.1 * WHEEL_GUARD_TOL, tmax)
-        at_torque = max(abs(float(tau[0])), abs(float(tau[1]))) >= tmax * (1.0 - SATURATION_TOL)
+        t = tau.tolist()
+        at_torque = max(abs(t[0]), abs(t[1])) >= tmax * (1.0 - SATURATION_TOL)
         at_speed = self.qp.wheel and w_pred >= wmax - 1e-3
         return tau, bool(at_torque or at_speed or guarded), guarded
 

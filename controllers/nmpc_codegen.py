@@ -9,7 +9,8 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     map of eq. 34 and its exact sensitivities (algorithmic differentiation of the
     map) at every stage of the iterate, the defects, the cost gradient (tracking,
     terminal and formation terms, the formation term over :data:`SLOTS` neighbour
-    slots with a 0/1 mask, headings wrapped as :func:`wmr.formation.wrap_angle`),
+    slots with a 0/1 mask, headings wrapped as :func:`wmr.formation.wrap_angle`; the
+    terminal block ``gt`` is 2 P_f or 2 Q, the other weights are fixed),
     and the QP condensed onto the 2N torque steps: Hessian, gradient, the predicted
     wheel-speed rows and all bounds, with ``[G | c]`` (``dx = G du + c``).  The
     condensing is the O(N^2) backward recursion (``Y_k = W_k Z_k + A_k' Y_{k+1}``,
@@ -106,7 +107,7 @@ def _prefix(spec: Spec) -> str:
 #: inputs of ``qp``: name -> shape as the NumPy side holds it (row-major)
 def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
     return {"x0": (NX,), "xbar": (n, NX), "ubar": (n, NU), "xr": (n, NX), "ej": (SLOTS, n, NX),
-            "mask": (SLOTS,), "wst": (NX,), "wtm": (NX, NX), "gq": (NX,), "gt": (NX, NX),
+            "mask": (SLOTS,), "gq": (NX,), "gt": (NX, NX),
             "estar": (NX,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
             "par": (len(robot.MODEL_PARAMETERS) + 1,)}
 
@@ -215,7 +216,9 @@ def _qp_function(ca, spec: Spec, name: str):
         gx.append(g + s["gp"] * form)
     du = ca.horzcat(s["ubar"][:, 0] - s["uprev"], s["ubar"][:, 1:] - s["ubar"][:, :-1]) * ca.repmat(s["r2"], 1, n)
     gu = ca.horzcat(du[:, :-1] - du[:, 1:], du[:, -1])
-    w = [ca.diag(s["wst"])] * (n - 1) + [s["wtm"].T]
+    # Hessian blocks: stage 2 (Q + M P) (diagonal), terminal gt + 2 M P (M neighbours in use)
+    n_nb = ca.sum1(s["mask"])
+    w = [ca.diag(s["gq"] + s["gp"] * n_nb)] * (n - 1) + [s["gt"].T + ca.diag(s["gp"] * n_nb)]
     # forward: c_k and Z_{k,j} = d x_k / d du_j (state k = 1..N, list index k - 1)
     z = [[None] * n for _ in range(n)]
     c = [None] * n

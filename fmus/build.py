@@ -10,6 +10,13 @@ The FMU bundles copies of the packages :data:`PACKAGES` (only their ``*.py``
 files) and ``resources/source_hash.txt``, the :func:`source_hash` of exactly
 those copies, also written as the modelDescription ``version``.  An FMU whose
 stored hash differs from the current sources' is stale.
+
+Generated artefacts (:data:`ARTEFACTS`): the NonlinearMPC FMU also bundles the
+compiled library of its hot path (:mod:`controllers.nmpc_codegen`, for
+:data:`NMPC_HORIZONS`), which the FMU loads from its resources.  Where it cannot
+be made (no CasADi, no C compiler) the FMU is built without it and runs the NumPy
+path; the build says so in one line, and the FMU's ``generated_code`` output.
+The library is derived from the bundled sources, so the source hash covers it.
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ from pythonfmu.builder import FmuBuilder
 
 import fmus
 from fmus.base import SOURCE_HASH_FILE
+from wmr.config import ControllerConfig
 
 #: root of the repository (holds the packages below)
 REPO_ROOT = Path(fmus.__file__).resolve().parent.parent
@@ -36,6 +44,8 @@ FMUS_DIR = REPO_ROOT / "fmus"
 SCRIPT_GLOB = "*_fmu.py"
 #: base class every FMU class derives from, by name
 SLAVE_BASES = ("FormationSlave", "ControllerSlave")
+#: NMPC horizons whose generated library the NonlinearMPC FMU bundles (the default Np)
+NMPC_HORIZONS = (ControllerConfig().horizon,)
 #: pythonfmu model options (``FMI2_MODEL_OPTIONS`` names) every FMU is built with:
 #: fmi2Get/SetFMUstate and fmi2(De)SerializeFMUstate (fmus.base.FormationSlave)
 MODEL_OPTIONS = {"canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
@@ -98,6 +108,26 @@ def discover_scripts(directory: Path = FMUS_DIR) -> dict[str, Path]:
 FMU_SCRIPTS: dict[str, Path] = discover_scripts()
 
 
+def _nmpc_libraries(folder: Path) -> tuple[list[Path], str]:
+    """The NMPC's generated libraries for :data:`NMPC_HORIZONS`, copied into ``folder``
+    (from the in-process cache, compiled there if needed); returns (files, notice)."""
+    from controllers.nmpc import generated_spec
+    from controllers.nmpc_codegen import CodegenUnavailable, cached_library
+
+    files = []
+    try:
+        for horizon in NMPC_HORIZONS:
+            files.append(Path(shutil.copy2(cached_library(generated_spec(horizon)), folder)))
+    except CodegenUnavailable as exc:
+        return [], f"no generated code ({exc}): its NMPC runs the NumPy path"
+    return files, f"hot path as generated C for horizon {', '.join(map(str, NMPC_HORIZONS))}"
+
+
+#: generated artefacts bundled into an FMU's ``resources/``, by FMU name: a function that
+#: writes them into a folder and returns (their paths, a one-line notice for the build)
+ARTEFACTS: dict[str, Callable[[Path], tuple[list[Path], str]]] = {"NonlinearMPC": _nmpc_libraries}
+
+
 def fmu_source_hash(fmu_path: Path) -> str | None:
     """The source hash stored in an FMU, or None (no file, not a zip, no hash)."""
     try:
@@ -147,7 +177,13 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
             target = out_dir / f"{name}.fmu"
             if force or fmu_source_hash(target) != digest:
                 report(f"building {target.name}")
-                _build_one(stage / PACKAGES[-1] / FMU_SCRIPTS[name].name, stage, target)
+                extra = []
+                if name in ARTEFACTS:
+                    folder = Path(tmp) / "artefacts" / name
+                    folder.mkdir(parents=True)
+                    extra, notice = ARTEFACTS[name](folder)
+                    report(f"{target.name}: {notice}")
+                _build_one(stage / PACKAGES[-1] / FMU_SCRIPTS[name].name, stage, target, extra)
             else:
                 report(f"{target.name} is up to date")
             built[name] = target
@@ -170,8 +206,9 @@ def _stage_sources(stage: Path) -> str:
     return digest
 
 
-def _build_one(script: Path, stage: Path, target: Path) -> None:
-    """Build ``script`` from the staged sources into ``target``, replaced atomically.
+def _build_one(script: Path, stage: Path, target: Path, extra: Iterable[Path] = ()) -> None:
+    """Build ``script`` from the staged sources (and the files ``extra``, put at the top of
+    ``resources/``) into ``target``, replaced atomically.
 
     pythonfmu's builder imports the script as a top-level module with its
     directory on ``sys.path`` and leaves both behind; they are undone here so
@@ -180,7 +217,7 @@ def _build_one(script: Path, stage: Path, target: Path) -> None:
     partial = target.with_name(f".{target.stem}.partial.fmu")
     saved_path = list(sys.path)
     had_module = script.stem in sys.modules
-    project_files = [stage / p for p in PACKAGES] + [stage / SOURCE_HASH_FILE]
+    project_files = [stage / p for p in PACKAGES] + [stage / SOURCE_HASH_FILE] + list(extra)
     try:
         FmuBuilder.build_FMU(script, dest=partial, project_files=project_files, **MODEL_OPTIONS)
         os.replace(partial, target)
