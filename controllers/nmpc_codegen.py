@@ -311,13 +311,15 @@ def c_source(spec: Spec) -> str:
 # --------------------------------------------------------------------------- compiling
 def find_compiler() -> list[str] | None:
     """The C compiler command: ``$CC``, else the first of ``cc``, ``gcc``, ``clang`` on PATH,
-    else ``python -m ziglang cc`` when the ``ziglang`` package is installed; None if none."""
+    else ``python -m ziglang cc -mcpu=baseline`` when the ``ziglang`` package is installed
+    (zig cc compiles for the build machine's own CPU unless told: its FMAs and vector
+    instructions would not run everywhere); None if none."""
     for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
         path = shutil.which(name) if name else None
         if path:
             return [path]
     if importlib.util.find_spec("ziglang") is not None:
-        return [sys.executable, "-m", "ziglang", "cc"]
+        return [sys.executable, "-m", "ziglang", "cc", "-mcpu=baseline"]
     return None
 
 
