@@ -390,6 +390,7 @@ class NonlinearMPC:
         self._step_times = (self.delay + np.arange(1, n + 1)) * self.ts
         self._lim_u = np.full(NU * n, params.max_torque)
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
+        self._rotation = np.eye(NX)  # the terminal weight's rotation (workspace)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
@@ -529,11 +530,10 @@ class NonlinearMPC:
                 if turn == self._term_turn:
                     return self.terminal_weight, False
                 c, s = math.cos(turn), math.sin(turn)
-                rot = np.array([[c, -s], [s, c]])
-                pw = self._term_base.copy()  # T P T' with T = diag(rot, 1, 1, 1)
-                pw[:2] = rot @ pw[:2]
-                pw[:, :2] = pw[:, :2] @ rot.T
-                self.terminal_weight = pw
+                t = self._rotation  # T = diag(rot(turn), 1, 1, 1): P_f = T P T'
+                t[0, 0] = t[1, 1] = c
+                t[1, 0], t[0, 1] = s, -s
+                self.terminal_weight = t @ self._term_base @ t.T
                 self._term_turn = turn
                 return self.terminal_weight, True
         key = np.array(key)
@@ -644,20 +644,18 @@ class NonlinearMPC:
         if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
             return self._fallback(inp, "non-finite state or reference")
         rr = ref[self.rows]
-        xr = rr[1:, :NX]
         ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
         self._guess(x0)
         self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
         sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
-        it, total_iter, status, step, bw, e_plan = sqp(x0, xr, ej, pf)
+        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf)
         if e_plan is None:
             return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
         tau, saturated, guarded = self._limit(x0, ubar[0].copy(), bw)
         plan = np.empty((PREVIEW, NX))
-        plan[0] = tracking_error(x0, rr[0])
-        plan[1:n + 1] = e_plan
+        plan[:n + 1] = e_plan
         plan[n + 1:] = e_plan[-1]
         if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
             return self._fallback(inp, "non-finite solution", x0=x0)
@@ -670,13 +668,15 @@ class NonlinearMPC:
                                  status=Status.SATURATED if saturated else Status.OK,
                                  iterations=it, saturated=saturated, extra=extra)
 
-    def _sqp_numpy(self, x0, xr, ej, pf):
-        """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on success).
+    def _sqp_numpy(self, x0, rr, ej, pf):
+        """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on
+        success), for the reference rows ``rr`` (N + 1, 7) of x_0..x_N.
 
         Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
-        the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N, 5) the
-        predicted tracking errors, None when a QP failed."""
+        the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N + 1, 5) the
+        predicted tracking errors of x_0..x_N, None when a QP failed."""
         n, qp = self.horizon, self.qp
+        xr = rr[1:, :NX]
         n_nb = len(ej)
         w_stage, w_term = self._state_weights(n_nb, pf)
         xbar, ubar = self.xbar.copy(), self.ubar.copy()
@@ -744,9 +744,9 @@ class NonlinearMPC:
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
         self.xbar, self.ubar = xbar, ubar
-        return it, total_iter, status, step, s[0][3:5, 3:5], self.errors(xbar, xr)
+        return it, total_iter, status, step, s[0][3:5, 3:5], tracking_error(np.vstack([x0, xbar]), rr)
 
-    def _sqp_generated(self, x0, xr, ej, pf):
+    def _sqp_generated(self, x0, rr, ej, pf):
         """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
         data and the step come from C, the QP is solved by DAQP as there."""
         gen, nu = self._gen, self.qp.nu
@@ -771,7 +771,8 @@ class NonlinearMPC:
         else:
             a["estar"][:] = 0.0
         a["x0"][:] = x0
-        a["xr"][:] = xr
+        a["xr"][:] = rr[1:, :NX]
+        up.arg["r0"][:] = rr[0, :NX]
         a["uprev"][:] = self.u_prev
         a["xbar"][:] = self.xbar
         a["ubar"][:] = self.ubar

@@ -18,7 +18,7 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     (:class:`controllers.nmpc._CondensedQP`) in fewer operations.
 ``update``
     The step: ``x += G dz + c``, ``u += dz``, the largest step and the predicted
-    tracking errors (the published plan).
+    tracking errors of x_0..x_N (the published plan).
 ``predict``
     :data:`Spec.prediction_substeps` RK4 steps of eq. 34 over Ts (delay compensation
     and the wheel-speed guard).
@@ -119,11 +119,12 @@ def qp_outputs(n: int) -> dict[str, tuple[int, ...]]:
 
 
 def update_inputs(n: int) -> dict[str, tuple[int, ...]]:
-    return {"dz": (NU * n,), "gc": (n * NX, NU * n + 1), "xb": (n, NX), "ubar": (n, NU), "xr": (n, NX)}
+    return {"dz": (NU * n,), "gc": (n * NX, NU * n + 1), "xb": (n, NX), "ubar": (n, NU), "xr": (n, NX),
+            "x0": (NX,), "r0": (NX,)}
 
 
 def update_outputs(n: int) -> dict[str, tuple[int, ...]]:
-    return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n, NX), "step": (1,)}
+    return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n + 1, NX), "step": (1,)}
 
 
 _SMALL = {"predict": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)}, {"x": (NX,)}),
@@ -270,7 +271,7 @@ def _update_function(ca, spec: Spec, name: str):
     gc = s["gc"].T  # (5N, 2N + 1) from the row-major input
     dx = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]) + gc[:, nu], NX, n)
     xbar = s["xb"] + dx
-    e = xbar - s["xr"]
+    e = ca.horzcat(s["x0"], xbar) - ca.horzcat(s["r0"], s["xr"])  # x_0 and its reference first
     e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
     step = ca.fmax(ca.mmax(ca.fabs(dx)), ca.mmax(ca.fabs(s["dz"])))
     outs = {"xbar": xbar, "ubar": s["ubar"] + ca.reshape(s["dz"], NU, n), "eplan": e, "step": step}
@@ -441,7 +442,7 @@ class GeneratedNMPC:
         self._lib = lib
         for name in ("gc", "xb"):
             self.update.bind(name, self.qp.res[name])
-        for name in ("ubar", "xr"):
+        for name in ("ubar", "xr", "x0"):
             self.update.bind(name, self.qp.arg[name])
         self.stage.bind("par", self.qp.arg["par"])
         self.predict.bind("par", self.qp.arg["par"])
