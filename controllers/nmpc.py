@@ -478,18 +478,19 @@ class NonlinearMPC:
             setattr(self, name, value)
 
     # -- problem data --------------------------------------------------------------------
-    def neighbour_errors(self, inp: ControllerInputs) -> np.ndarray:
+    def neighbour_errors(self, inp: ControllerInputs, out: np.ndarray | None = None) -> np.ndarray:
         """Neighbours' predicted tracking errors at the times of x_1..x_N, shape (M, N, 5).
 
         Step k uses row ``round((t_1 - nb_plan_t0) / Ts) + k - 1`` of a neighbour's plan
         (t_1 the time of x_1), clamped to the plan: the row of ``round((t_k - nb_plan_t0) / Ts)``
-        (the same unless ``t_1 - nb_plan_t0`` is an odd multiple of Ts / 2)."""
+        (the same unless ``t_1 - nb_plan_t0`` is an odd multiple of Ts / 2).  Written into
+        ``out[:M]`` when given (an array of at least M such rows), else into a new array."""
         nb_t0 = np.asarray(inp.nb_plan_t0, float)
         m, n = len(nb_t0), self.horizon
         if m == 0:
             return np.zeros((0, n, NX))
         plans = np.asarray(inp.nb_plan, float)
-        ej = np.empty((m, n, NX))
+        ej = np.empty((m, n, NX)) if out is None or len(out) < m else out[:m]
         t1 = inp.t + float(self._step_times[0])  # time of x_1
         for j, t0 in enumerate(nb_t0.tolist()):
             if t0 < 0:  # no plan yet: the current error held
@@ -644,7 +645,8 @@ class NonlinearMPC:
         if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
             return self._fallback(inp, "non-finite state or reference")
         rr = ref[self.rows]
-        ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
+        buffer = None if self._gen is None else self._gen.qp.arg["ej"]
+        ej = self.neighbour_errors(inp, buffer) if self.formation_cost else np.zeros((0, n, NX))
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
         self._guess(x0)
         self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
@@ -758,18 +760,15 @@ class NonlinearMPC:
             a["mask"][:n_nb] = 1.0
             a["ej"][n_nb:] = 0.0
             self._n_nb = n_nb
-        if n_nb:
+        if n_nb and ej.base is not a["ej"]:
             a["ej"][:n_nb] = ej
         if self._written is not pf:  # the terminal block (the other weights are fixed)
             if pf is None:
                 a["gt"][:] = self._gt_q
             else:
                 np.multiply(pf, 2.0, out=a["gt"])
+            a["term"][0] = 0.0 if pf is None else 1.0
             self._written = pf
-        if pf is not None and n_nb:
-            a["estar"][:] = self.terminal_target(ej)
-        else:
-            a["estar"][:] = 0.0
         a["x0"][:] = x0
         a["xr"][:] = rr[1:, :NX]
         up.arg["r0"][:] = rr[0, :NX]
@@ -801,7 +800,7 @@ class NonlinearMPC:
                 break
         self.xbar = o["xbar"].copy()
         self.ubar = o["ubar"].copy()
-        return it, total_iter, status, step, r["s0"][3:5, 3:5].copy(), o["eplan"].copy()
+        return it, total_iter, status, step, r["s0"][3:5, 3:5], o["eplan"]  # (views: read before the next sample)
 
     # -- helpers -----------------------------------------------------------------------------
     def _guess(self, x0: np.ndarray) -> None:

@@ -10,7 +10,8 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     map) at every stage of the iterate, the defects, the cost gradient (tracking,
     terminal and formation terms, the formation term over :data:`SLOTS` neighbour
     slots with a 0/1 mask, headings wrapped as :func:`wmr.formation.wrap_angle`; the
-    terminal block ``gt`` is 2 P_f or 2 Q, the other weights are fixed),
+    terminal block ``gt`` is 2 P_f or 2 Q, the other weights are fixed, the terminal
+    centre ``e*`` of :meth:`controllers.nmpc.NonlinearMPC.terminal_target` when ``term`` = 1),
     and the QP condensed onto the 2N torque steps: Hessian, gradient, the predicted
     wheel-speed rows and all bounds, with ``[G | c]`` (``dx = G du + c``).  The
     condensing is the O(N^2) backward recursion (``Y_k = W_k Z_k + A_k' Y_{k+1}``,
@@ -108,7 +109,7 @@ def _prefix(spec: Spec) -> str:
 def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
     return {"x0": (NX,), "xbar": (n, NX), "ubar": (n, NU), "xr": (n, NX), "ej": (SLOTS, n, NX),
             "mask": (SLOTS,), "gq": (NX,), "gt": (NX, NX),
-            "estar": (NX,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
+            "term": (1,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
             "par": (len(robot.MODEL_PARAMETERS) + 1,)}
 
 
@@ -207,9 +208,15 @@ def _qp_function(ca, spec: Spec, name: str):
     xb = ca.horzcat(s["xbar"][:, :n - 1], ca.if_else(s["fresh"], fk[-1], s["xbar"][:, n - 1]))
     e = xb - s["xr"]
     e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
+    # centre of the terminal cost (with term = 1): e* = (Q + M P)^-1 P sum_j e_j,N
+    den = 0.5 * (s["gq"] + s["gp"] * ca.sum1(s["mask"]))
+    last = 0
+    for j in range(SLOTS):
+        last = last + s["mask"][j] * s["ej"][:, j * n + n - 1]
+    e_star = s["term"] * ca.if_else(den > 0, 0.5 * s["gp"] * last / den, 0)
     gx = []
     for k in range(n):
-        g = s["gq"] * e[:, k] if k < n - 1 else ca.mtimes(s["gt"].T, e[:, k] - s["estar"])
+        g = s["gq"] * e[:, k] if k < n - 1 else ca.mtimes(s["gt"].T, e[:, k] - e_star)
         form = 0
         for j in range(SLOTS):
             d = e[:, k] - s["ej"][:, j * n + k]
