@@ -50,6 +50,14 @@ in position and 7e-5 rad/s in wheel speed (DAQP's solutions are the exact ones,
 OSQP's within its tolerance); the linear MPCs,
 whose QPs stay fixed in structure and are updated only, keep OSQP.
 
+Two implementations of one SQP iteration: the generated C library of
+:mod:`controllers.nmpc_codegen` (RK4 map and sensitivities, gradient, condensed QP
+data, step, delay prediction and terminal linearisation, all from the one model
+:func:`wmr.robot.eq34`; a different but equivalent condensing recursion) and the
+NumPy path below (:meth:`NonlinearMPC._sqp_numpy`, the fallback where the library
+cannot be had).  They give the same results to rounding (1e-12, tested);
+:attr:`NonlinearMPC.backend` says which runs.
+
 Hidden state (:meth:`NonlinearMPC.get_state`, for FMU get/set state): the
 torque being applied, the shifted previous solution (states, torques), and
 the DARE cache (terminal weight, its linearisation point and rotation, the
@@ -834,7 +842,7 @@ class NonlinearMPC:
         wheel speeds to the first torques).  Returns (tau, saturated, guard_acted)."""
         p = self.p
         tmax, wmax = p.max_torque, p.max_wheel_speed
-        tau = np.clip(tau, -tmax, tmax)
+        tau = np.array([min(max(t, -tmax), tmax) for t in tau.tolist()])  # np.clip, without its dispatch
         guarded = False
         w_first = self.xbar[0, 3:5].tolist()
         w_pred = max(abs(w_first[0]), abs(w_first[1]))

@@ -105,8 +105,15 @@ def _prefix(spec: Spec) -> str:
 
 
 # --------------------------------------------------------------------------- the functions
-#: inputs of ``qp``: name -> shape as the NumPy side holds it (row-major)
 def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Inputs of ``qp`` for horizon ``n``: name -> shape of the NumPy array (row-major).
+
+    ``x0`` the initial state, ``xbar`` (x_1..x_N), ``ubar`` (u_0..u_{N-1}) the iterate,
+    ``xr`` the reference of x_1..x_N, ``ej`` the neighbours' predicted errors per slot and
+    ``mask`` 1 for a slot in use, ``gq`` = 2 q, ``gp`` = 2 p, ``r2`` = 2 r, ``gt`` the terminal
+    block (2 P_f or 2 Q), ``term`` 1 with the terminal cost, ``uprev`` the torque being
+    applied, ``lim`` (max torque, max wheel speed), ``fresh`` 1 on a freshly shifted guess,
+    ``par`` the :data:`wmr.robot.MODEL_PARAMETERS` and Ts."""
     return {"x0": (NX,), "xbar": (n, NX), "ubar": (n, NU), "xr": (n, NX), "ej": (SLOTS, n, NX),
             "mask": (SLOTS,), "gq": (NX,), "gt": (NX, NX),
             "term": (1,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
@@ -114,17 +121,25 @@ def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
 
 
 def qp_outputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Outputs of ``qp``: the condensed QP ``min 1/2 dz'h dz + f'dz``, ``lo <= (dz, a dz) <= hi``
+    (torque bounds, then the wheel-speed rows ``a``), ``gc`` = [G | c] (``dx = G dz + c``,
+    rows (k, state)), ``xb`` the iterate's states after the fresh shift, ``s0`` the first
+    stage's sensitivities d x_1 / d(phi, wR, wL, tauR, tauL)."""
     nu = NU * n
     return {"h": (nu, nu), "f": (nu,), "a": (2 * n, nu), "lo": (2 * nu,), "hi": (2 * nu,),
             "gc": (n * NX, nu + 1), "xb": (n, NX), "s0": (NX, NX)}
 
 
 def update_inputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Inputs of ``update``: the QP's solution ``dz``, ``qp``'s ``gc`` and ``xb``, the iterate's
+    torques, the references of x_1..x_N (``xr``) and of x_0 (``r0``), and x_0."""
     return {"dz": (NU * n,), "gc": (n * NX, NU * n + 1), "xb": (n, NX), "ubar": (n, NU), "xr": (n, NX),
             "x0": (NX,), "r0": (NX,)}
 
 
 def update_outputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Outputs of ``update``: the new iterate, the predicted tracking errors of x_0..x_N
+    (headings wrapped) and the step's largest component."""
     return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n + 1, NX), "step": (1,)}
 
 
