@@ -68,8 +68,9 @@ SLOTS = MAX_NEIGHBOURS
 CFLAGS = ("-O1", "-shared", "-fPIC", "-ffp-contract=off")
 #: environment variable naming the cache folder of compiled libraries
 CACHE_ENV = "FORMATION_CODEGEN_CACHE"
-#: the sources the generated code depends on (their bytes enter :func:`spec_key`)
-_SOURCES = (Path(__file__), Path(robot.__file__))
+#: SHA-256 of the sources the generated code depends on (this module and :mod:`wmr.robot`),
+#: read once at import: the key names the code that runs, even if the files change later
+_SOURCE_DIGEST = hashlib.sha256(b"".join(Path(m).read_bytes() for m in (__file__, robot.__file__))).hexdigest()
 _SUFFIX = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
 
 
@@ -87,10 +88,8 @@ class Spec:
 
 
 def spec_key(spec: Spec) -> str:
-    """Hex SHA-256 of the generating sources, the spec and :data:`CFLAGS`."""
-    digest = hashlib.sha256()
-    for path in _SOURCES:
-        digest.update(path.read_bytes())
+    """Hex SHA-256 of the generating sources (as imported), the spec and :data:`CFLAGS`."""
+    digest = hashlib.sha256(_SOURCE_DIGEST.encode())
     digest.update(repr((astuple(spec), CFLAGS, SLOTS)).encode())
     return digest.hexdigest()
 
@@ -386,9 +385,14 @@ def cache_dir() -> Path:
 
 def cached_library(spec: Spec) -> Path:
     """The library of ``spec`` in :func:`cache_dir`, compiled there if missing
-    (:class:`CodegenUnavailable` if it cannot be)."""
+    (:class:`CodegenUnavailable` if it cannot be, also when the folder cannot be written)."""
     path = cache_dir() / library_name(spec)
-    return path if path.is_file() else compile_library(spec, cache_dir())
+    if path.is_file():
+        return path
+    try:
+        return compile_library(spec, cache_dir())
+    except OSError as exc:
+        raise CodegenUnavailable(f"cache folder {cache_dir()}: {exc.strerror or exc}") from None
 
 
 # --------------------------------------------------------------------------- loading

@@ -132,6 +132,15 @@ def test_without_a_compiler_the_numpy_path_runs_and_says_why(monkeypatch, tmp_pa
     assert out.status in (Status.OK, Status.SATURATED)
 
 
+@needs_compiler
+def test_an_unwritable_cache_gives_the_numpy_path(monkeypatch, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(nmpc_codegen.CACHE_ENV, str(blocker / "cache"))
+    ctrl = NonlinearMPC(P, TS, horizon=6)
+    assert ctrl.backend == "numpy" and ctrl.backend_note.startswith(f"cache folder {blocker / 'cache'}: ")
+
+
 def test_a_folder_without_the_library_gives_the_numpy_path(tmp_path):
     ctrl = NonlinearMPC(P, TS, codegen=tmp_path)
     assert ctrl.backend == "numpy" and nmpc_codegen.library_name(generated_spec(10)) in ctrl.backend_note
