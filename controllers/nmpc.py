@@ -406,9 +406,11 @@ class NonlinearMPC:
     def _load_generated(self, codegen, substeps: int):
         """The bound generated library (sets :attr:`backend` and :attr:`backend_note`), or None."""
         self.backend, self.backend_note = "numpy", "code generation off"
-        if isinstance(codegen, str) and codegen == "off":
-            return None
-        gen, note = nmpc_codegen.load(generated_spec(self.horizon, substeps), None if isinstance(codegen, str) and codegen == "auto" else codegen)
+        if isinstance(codegen, str) and codegen in ("off", "auto"):
+            if codegen == "off":
+                return None
+            codegen = None  # the in-process cache
+        gen, note = nmpc_codegen.load(generated_spec(self.horizon, substeps), codegen)
         if gen is None:
             self.backend_note = note
             return None

@@ -483,7 +483,8 @@ def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | N
         if library_dir is not None:
             path = Path(library_dir) / library_name(spec)
             if not path.is_file():
-                return None, f"no generated library {path.name} in {path.parent.name}/ (built without CasADi or a C compiler, or for another horizon)"
+                return None, (f"no generated library {path.name} in {path.parent.name}/ (built without "
+                              "CasADi or a C compiler, or for another horizon)")
         else:
             path = cached_library(spec)
         return GeneratedNMPC(path, spec), ""
