@@ -161,11 +161,11 @@ def test_compiler_search_order(monkeypatch):
     import shutil
 
     monkeypatch.delenv("CC", raising=False)
-    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/gcc" if name == "gcc" else None)
-    assert nmpc_codegen.find_compiler() == ["/usr/bin/gcc"]
+    monkeypatch.setattr(shutil, "which", lambda name: "found-gcc" if name == "gcc" else None)
+    assert nmpc_codegen.find_compiler() == ["found-gcc"]
     monkeypatch.setenv("CC", "mycc")
-    monkeypatch.setattr(shutil, "which", lambda name: f"/opt/{name}" if name == "mycc" else None)
-    assert nmpc_codegen.find_compiler() == ["/opt/mycc"]
+    monkeypatch.setattr(shutil, "which", lambda name: f"found-{name}" if name == "mycc" else None)
+    assert nmpc_codegen.find_compiler() == ["found-mycc"]
     monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setattr(nmpc_codegen.importlib.util, "find_spec", lambda name: object() if name == "ziglang" else None)
     assert nmpc_codegen.find_compiler()[1:] == ["-m", "ziglang", "cc", "-mcpu=baseline"]
