@@ -287,6 +287,6 @@ class FeedbackLinearization:
 
 
 def feedback_linearization(params: RobotParams, step_size: float, settings: FLGains, *, horizon: int,
-                           formation_cost: bool, delay_steps: int) -> FeedbackLinearization:
+                           formation_cost: bool, delay_steps: int, resources: str | None = None) -> FeedbackLinearization:
     """The ``fl`` kind's factory (:mod:`controllers.registry`)."""
     return FeedbackLinearization(params, step_size, settings, formation_cost, delay_steps, horizon)

@@ -62,6 +62,6 @@ class HoldTorque:
 
 
 def hold_torque(params: RobotParams, step_size: float, settings: HoldSettings, *, horizon: int,
-                formation_cost: bool, delay_steps: int) -> HoldTorque:
+                formation_cost: bool, delay_steps: int, resources: str | None = None) -> HoldTorque:
     """Factory of the HoldTorque FMU (the formation term does not apply)."""
     return HoldTorque(params, step_size, (settings.hold_tauR, settings.hold_tauL), delay_steps, horizon)

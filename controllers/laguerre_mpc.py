@@ -95,7 +95,7 @@ class LaguerreMPC(IncrementalMPC):
 
 
 def laguerre_mpc(params: RobotParams, step_size: float, settings: LaguerreSettings, *, horizon: int,
-                 formation_cost: bool, delay_steps: int) -> LaguerreMPC:
+                 formation_cost: bool, delay_steps: int, resources: str | None = None) -> LaguerreMPC:
     """The ``laguerre`` kind's factory (:mod:`controllers.registry`)."""
     return LaguerreMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                        pole=settings.laguerre_pole, terms=settings.laguerre_terms, formation_cost=formation_cost,

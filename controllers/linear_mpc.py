@@ -72,7 +72,7 @@ class LinearMPC(IncrementalMPC):
 
 
 def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSettings, *, horizon: int,
-               formation_cost: bool, delay_steps: int) -> LinearMPC:
+               formation_cost: bool, delay_steps: int, resources: str | None = None) -> LinearMPC:
     """The ``mpc`` kind's factory (:mod:`controllers.registry`)."""
     return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                      control_horizon=settings.control_horizon, formation_cost=formation_cost,

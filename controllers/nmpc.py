@@ -50,6 +50,14 @@ in position and 7e-5 rad/s in wheel speed (DAQP's solutions are the exact ones,
 OSQP's within its tolerance); the linear MPCs,
 whose QPs stay fixed in structure and are updated only, keep OSQP.
 
+Two implementations of one SQP iteration: the generated C library of
+:mod:`controllers.nmpc_codegen` (RK4 map and sensitivities, gradient, condensed QP
+data, step, delay prediction and terminal linearisation, all from the one model
+:func:`wmr.robot.eq34`; a different but equivalent condensing recursion) and the
+NumPy path below (:meth:`NonlinearMPC._sqp_numpy`, the fallback where the library
+cannot be had).  They give the same results to rounding (1e-12, tested);
+:attr:`NonlinearMPC.backend` says which runs.
+
 Hidden state (:meth:`NonlinearMPC.get_state`, for FMU get/set state): the
 torque being applied, the shifted previous solution (states, torques), and
 the DARE cache (terminal weight, its linearisation point and rotation, the
@@ -139,6 +147,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import daqp
 import numpy as np
@@ -149,6 +158,7 @@ from wmr.config import ConfigError
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
+from . import nmpc_codegen
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
@@ -159,6 +169,8 @@ CONVERGE_TOL = 1e-8
 CONVERGE_MAX_ITER = 50
 #: RK4 sub-steps per sample of the SQP prediction model
 SQP_SUBSTEPS = 1
+#: :attr:`NonlinearMPC.backend` of the two implementations
+GENERATED_BACKEND, NUMPY_BACKEND = "generated C", "numpy"
 #: RK4 sub-steps of the one-sample delay prediction and of the wheel-speed guard
 PREDICTION_SUBSTEPS = 4
 #: below this reference speed [m/s] the terminal linearisation is taken at this speed
@@ -208,6 +220,12 @@ class NMPCTuning(MPCSettings):
         if not all(a > 0 for a in self.r):
             raise ConfigError("r", "a list of 2 numbers > 0 for the nmpc controller (its QP must be strictly "
                                    "convex in the torques)", self.r)
+
+
+def generated_spec(horizon: int, substeps: int = SQP_SUBSTEPS) -> nmpc_codegen.Spec:
+    """What the generated library of an NMPC with this horizon and these RK4 sub-steps is
+    specialised to (:mod:`controllers.nmpc_codegen`)."""
+    return nmpc_codegen.Spec(int(horizon), int(substeps), PREDICTION_SUBSTEPS)
 
 
 def _wrap_in_place(a: np.ndarray) -> None:
@@ -349,11 +367,18 @@ class NonlinearMPC:
     delay_steps : int  0 (Gauss-Seidel) or 1 (Jacobi: command applies one sample later)
     horizon : int  Np, 1..PREVIEW-1
     substeps : int  RK4 steps per sample of the prediction model
+    codegen : "auto", "off" or a folder
+        Where the generated C library of the hot path comes from
+        (:mod:`controllers.nmpc_codegen`): "auto" its cache (generated and compiled on
+        first use), a folder (e.g. an FMU's resources: only loaded from there), "off" none.
+        Without it the NumPy path runs; :attr:`backend` says which one runs and
+        :attr:`backend_note` why not the generated one.  Both give the same results to
+        rounding (1e-12).
     """
 
     def __init__(self, params: RobotParams, step_size: float, tuning: NMPCTuning = NMPCTuning(),
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
-                 substeps: int = SQP_SUBSTEPS):
+                 substeps: int = SQP_SUBSTEPS, codegen="auto"):
         check_common_arguments(step_size, horizon, delay_steps)
         tuning.check_selected(horizon)
         self.p = params
@@ -374,8 +399,33 @@ class NonlinearMPC:
         self._step_times = (self.delay + np.arange(1, n + 1)) * self.ts
         self._lim_u = np.full(NU * n, params.max_torque)
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
+        self._rotation = np.eye(NX)  # the terminal weight's rotation (workspace)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
+        self._gen = self._load_generated(codegen, substeps)
         self.reset()
+
+    def _load_generated(self, codegen, substeps: int):
+        """The bound generated library (sets :attr:`backend` and :attr:`backend_note`), or None."""
+        self.backend, self.backend_note = NUMPY_BACKEND, "code generation off"
+        if isinstance(codegen, str) and codegen in ("off", "auto"):
+            if codegen == "off":
+                return None
+            codegen = None  # the in-process cache
+        gen, note = nmpc_codegen.load(generated_spec(self.horizon, substeps), codegen)
+        if gen is None:
+            self.backend_note = note
+            return None
+        self.backend, self.backend_note = GENERATED_BACKEND, ""
+        a = gen.qp.arg
+        a["par"][:] = robot.model_parameters(self.p) + (self.ts,)
+        a["lim"][:] = (self.p.max_torque, self.p.max_wheel_speed)
+        a["r2"][:] = 2.0 * self.rd
+        a["gq"][:] = 2.0 * self.qd
+        a["gp"][:] = 2.0 * self.pd
+        self._gt_q = np.diag(2.0 * self.qd)
+        self._n_nb = 0
+        self._written = False  # the P_f (or None) whose terminal block is in the buffer
+        return gen
 
     # -- state -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -391,6 +441,7 @@ class NonlinearMPC:
         self.dare_count = 0  #: number of DARE solutions computed
         self._fresh_shift = False
         self._backup = None
+        self._weights = None
 
     def get_state(self) -> dict:
         """Everything that affects the next outputs (module docstring), JSON-serialisable."""
@@ -438,22 +489,30 @@ class NonlinearMPC:
             setattr(self, name, value)
 
     # -- problem data --------------------------------------------------------------------
-    def neighbour_errors(self, inp: ControllerInputs) -> np.ndarray:
-        """Neighbours' predicted tracking errors at the times of x_1..x_N, shape (M, N, 5)."""
+    def neighbour_errors(self, inp: ControllerInputs, out: np.ndarray | None = None) -> np.ndarray:
+        """Neighbours' predicted tracking errors at the times of x_1..x_N, shape (M, N, 5).
+
+        Step k uses row ``round((t_1 - nb_plan_t0) / Ts) + k - 1`` of a neighbour's plan
+        (t_1 the time of x_1), clamped to the plan: the row of ``round((t_k - nb_plan_t0) / Ts)``
+        (the same unless ``t_1 - nb_plan_t0`` is an odd multiple of Ts / 2).  Written into
+        ``out[:M]`` when given (an array of at least M such rows), else into a new array."""
         nb_t0 = np.asarray(inp.nb_plan_t0, float)
         m, n = len(nb_t0), self.horizon
         if m == 0:
             return np.zeros((0, n, NX))
-        tk = inp.t + self._step_times
-        r = np.rint((tk[None, :] - nb_t0[:, None]) / self.ts)
-        if not np.isfinite(r).all():
-            r = np.nan_to_num(r)
-        r = np.clip(r, 0, PREVIEW - 1, out=r).astype(np.intp)
-        ej = np.asarray(inp.nb_plan, float)[np.arange(m)[:, None], r]
-        none = nb_t0 < 0
-        if none.any():
-            now = tracking_error(np.asarray(inp.nb_state, float)[none], np.asarray(inp.nb_ref, float)[none])
-            ej[none] = now[:, None, :]
+        plans = np.asarray(inp.nb_plan, float)
+        ej = np.empty((m, n, NX)) if out is None or len(out) < m else out[:m]
+        t1 = inp.t + float(self._step_times[0])  # time of x_1
+        for j, t0 in enumerate(nb_t0.tolist()):
+            if t0 < 0:  # no plan yet: the current error held
+                ej[j] = tracking_error(np.asarray(inp.nb_state[j], float), np.asarray(inp.nb_ref[j], float))
+                continue
+            o = (t1 - t0) / self.ts
+            first = round(min(max(o, -PREVIEW), 2.0 * PREVIEW)) if o == o else 0  # NaN: row 0
+            if 0 <= first and first + n <= PREVIEW:
+                ej[j] = plans[j, first:first + n]
+            else:
+                ej[j] = plans[j, np.clip(np.arange(first, first + n), 0, PREVIEW - 1)]
         return ej
 
     def _terminal(self, row: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -465,15 +524,14 @@ class NonlinearMPC:
         of the plane; only Q's x/y anisotropy is not rotated).
         """
         p = self.p
-        xl = np.array(row[:NX], float)
-        ul = np.array(row[NX:NX + NU], float)
-        wr, wl = float(xl[3]), float(xl[4])
+        point = row[:NX + NU].tolist()
+        wr, wl = point[3], point[4]
         v = p.wheel_radius * (wr + wl) / 2.0
         if not v >= REST_SPEED:
             om = p.wheel_radius * (wr - wl) / (2.0 * p.half_track)
             wr, wl = (float(w) for w in robot.wheel_speeds(REST_SPEED, om, p))
-            xl[3], xl[4] = wr, wl
-        key = (float(xl[2]), wr, wl, float(ul[0]), float(ul[1]))
+            point[3], point[4] = wr, wl
+        key = (point[2], wr, wl, point[5], point[6])
         if self._term_key is not None:
             old = self._term_key.tolist()
             turn = (key[0] - old[0] + math.pi) % (2.0 * math.pi) - math.pi
@@ -484,15 +542,14 @@ class NonlinearMPC:
                 if turn == self._term_turn:
                     return self.terminal_weight, False
                 c, s = math.cos(turn), math.sin(turn)
-                rot = np.array([[c, -s], [s, c]])
-                pw = self._term_base.copy()  # T P T' with T = diag(rot, 1, 1, 1)
-                pw[:2] = rot @ pw[:2]
-                pw[:, :2] = pw[:, :2] @ rot.T
-                self.terminal_weight = pw
+                t = self._rotation  # T = diag(rot(turn), 1, 1, 1): P_f = T P T'
+                t[0, 0] = t[1, 1] = c
+                t[1, 0], t[0, 1] = s, -s
+                self.terminal_weight = t @ self._term_base @ t.T
                 self._term_turn = turn
                 return self.terminal_weight, True
         key = np.array(key)
-        _, a, b = self.map.linearise(xl, ul)
+        a, b = self._linearise(np.array(point[:NX]), np.array(point[NX:]))
         try:
             pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight)
         except Exception:  # noqa: BLE001  (not stabilisable / detectable): keep the previous weight
@@ -509,9 +566,14 @@ class NonlinearMPC:
         """Hessian blocks of the cost in the predicted states: the stage diagonal (5,)
         for x_1..x_{N-1} and the terminal block (5, 5) for x_N (P_f, or Q without the
         terminal cost), both with the formation term of ``n_nb`` neighbours, times 2."""
+        cached = self._weights
+        if cached is not None and cached[0] == n_nb and cached[1] is pf:
+            return cached[2], cached[3]
         w_stage = 2.0 * (self.qd + n_nb * self.pd)
         w_term = pf if pf is not None and self.tuning.terminal_cost else np.diag(self.qd)
-        return w_stage, 2.0 * (w_term + n_nb * np.diag(self.pd))
+        w_term = 2.0 * (w_term + n_nb * np.diag(self.pd))
+        self._weights = (n_nb, pf, w_stage, w_term)  # (pf kept: its identity is the key)
+        return w_stage, w_term
 
     def _solve_qp(self, h: np.ndarray, f: np.ndarray, a: np.ndarray, hi: np.ndarray,
                   lo: np.ndarray) -> tuple[np.ndarray | None, int, str]:
@@ -563,24 +625,74 @@ class NonlinearMPC:
     def _x0(self, inp: ControllerInputs) -> np.ndarray:
         x = np.asarray(inp.state, float)
         if self.delay:
-            x = robot.step(x, self.u_prev, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
+            x = self._predict(x, self.u_prev)
         return x
 
+    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The state one sample after ``x`` under the torques ``u`` (PREDICTION_SUBSTEPS RK4 steps)."""
+        if self._gen is None:
+            return robot.step(x, u, self.ts, self.p, substeps=PREDICTION_SUBSTEPS)
+        fn = self._gen.predict
+        fn.arg["x"][:] = x
+        fn.arg["u"][:] = u
+        fn()
+        return fn.res["x"].copy()
+
+    def _linearise(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians A (5, 5) and B (5, 2) of the prediction model's RK4 map at ``(x, u)``."""
+        if self._gen is None:
+            _, a, b = self.map.linearise(x, u)
+            return a, b
+        fn = self._gen.stage
+        fn.arg["x"][:] = x
+        fn.arg["u"][:] = u
+        fn()
+        return fn.res["a"].copy(), fn.res["b"].copy()
+
     def _compute(self, inp: ControllerInputs) -> ControllerOutputs:
-        n, qp = self.horizon, self.qp
+        n = self.horizon
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
         if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
             return self._fallback(inp, "non-finite state or reference")
         rr = ref[self.rows]
-        xr = rr[1:, :NX]
-        ej = self.neighbour_errors(inp) if self.formation_cost else np.zeros((0, n, NX))
-        n_nb = len(ej)
+        buffer = None if self._gen is None else self._gen.qp.arg["ej"]
+        ej = self.neighbour_errors(inp, buffer) if self.formation_cost else np.zeros((0, n, NX))
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
-        w_stage, w_term = self._state_weights(n_nb, pf)
         self._guess(x0)
+        self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
+        sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
+        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf)
+        if e_plan is None:
+            return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
-        self._backup = (xbar.copy(), ubar.copy())
+        tau, saturated, guarded = self._limit(x0, ubar[0].copy(), bw)
+        plan = np.empty((PREVIEW, NX))
+        plan[:n + 1] = e_plan
+        plan[n + 1:] = e_plan[-1]
+        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
+            return self._fallback(inp, "non-finite solution", x0=x0)
+        extra = {"qp_iterations": total_iter, "qp_status": status,
+                 "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
+                 "x0": x0, "xbar": xbar, "ubar": ubar}  # (replaced, never changed, by the shift)
+        self._backup = None
+        self._prepare_next(tau)
+        return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
+                                 status=Status.SATURATED if saturated else Status.OK,
+                                 iterations=it, saturated=saturated, extra=extra)
+
+    def _sqp_numpy(self, x0, rr, ej, pf):
+        """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on
+        success), for the reference rows ``rr`` (N + 1, 7) of x_0..x_N.
+
+        Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
+        the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N + 1, 5) the
+        predicted tracking errors of x_0..x_N, None when a QP failed."""
+        n, qp = self.horizon, self.qp
+        xr = rr[1:, :NX]
+        n_nb = len(ej)
+        w_stage, w_term = self._state_weights(n_nb, pf)
+        xbar, ubar = self.xbar.copy(), self.ubar.copy()
         xs = np.empty((n, NX))
         xs[0] = x0
         lim_u, lim_w = self._lim_u, self._lim_w
@@ -637,35 +749,75 @@ class NonlinearMPC:
             total_iter += iters
             it += 1
             if dz is None or not np.isfinite(dz).all():
-                return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
+                return it, total_iter, status, step, None, None
             dx = g @ dz + c
             xbar += dx
             ubar += dz.reshape(n, NU)
             step = max(float(np.abs(dx).max()), float(np.abs(dz).max()))
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
-        tau, saturated, guarded = self._limit(x0, ubar[0].copy(), s[0])
-        e_plan = self.errors(xbar, xr)
-        plan = np.empty((PREVIEW, NX))
-        plan[0] = tracking_error(x0, rr[0])
-        plan[1:n + 1] = e_plan
-        plan[n + 1:] = e_plan[-1]
-        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
-            return self._fallback(inp, "non-finite solution", x0=x0)
-        extra = {"qp_iterations": total_iter, "qp_status": status,
-                 "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
-                 "x0": x0, "xbar": xbar.copy(), "ubar": ubar.copy()}
-        self._backup = None
-        self._prepare_next(tau)
-        return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
-                                 status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=it, saturated=saturated, extra=extra)
+        self.xbar, self.ubar = xbar, ubar
+        return it, total_iter, status, step, s[0][3:5, 3:5], tracking_error(np.vstack([x0, xbar]), rr)
+
+    def _sqp_generated(self, x0, rr, ej, pf):
+        """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
+        data and the step come from C, the QP is solved by DAQP as there."""
+        gen, nu = self._gen, self.qp.nu
+        qp, up = gen.qp, gen.update
+        a = qp.arg
+        n_nb = len(ej)
+        if n_nb != self._n_nb:  # unused slots: zero errors, zero weight
+            a["mask"][:] = 0.0
+            a["mask"][:n_nb] = 1.0
+            a["ej"][n_nb:] = 0.0
+            self._n_nb = n_nb
+        if n_nb and ej.base is not a["ej"]:
+            a["ej"][:n_nb] = ej
+        if self._written is not pf:  # the terminal block (the other weights are fixed)
+            if pf is None:
+                a["gt"][:] = self._gt_q
+            else:
+                np.multiply(pf, 2.0, out=a["gt"])
+            a["term"][0] = 0.0 if pf is None else 1.0
+            self._written = pf
+        a["x0"][:] = x0
+        a["xr"][:] = rr[1:, :NX]
+        up.arg["r0"][:] = rr[0, :NX]
+        a["uprev"][:] = self.u_prev
+        a["xbar"][:] = self.xbar
+        a["ubar"][:] = self.ubar
+        a["fresh"][0] = 1.0 if self._fresh_shift else 0.0
+        self._fresh_shift = False
+        r, o = qp.res, up.res
+        total_iter, it, step = 0, 0, math.inf
+        status = ""
+        while it < self.max_iter:
+            qp()
+            if self.qp.wheel:
+                dz, iters, status = self._solve_qp(r["h"], r["f"], r["a"], r["hi"], r["lo"])
+            else:
+                dz, iters, status = self._solve_qp(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu])
+            total_iter += iters
+            it += 1
+            if dz is None or not np.isfinite(dz).all():
+                return it, total_iter, status, step, None, None
+            up.arg["dz"][:] = dz
+            up()
+            a["xbar"][:] = o["xbar"]
+            a["ubar"][:] = o["ubar"]
+            a["fresh"][0] = 0.0
+            step = float(o["step"][0])
+            if self.tuning.sqp_converge and step < CONVERGE_TOL:
+                break
+        self.xbar = o["xbar"].copy()
+        self.ubar = o["ubar"].copy()
+        return it, total_iter, status, step, r["s0"][3:5, 3:5], o["eplan"]  # (views: read before the next sample)
 
     # -- helpers -----------------------------------------------------------------------------
     def _guess(self, x0: np.ndarray) -> None:
         """Initial iterate: the shifted previous solution, or a rollout of the held torque."""
         n = self.horizon
-        if self.xbar is None or not (np.isfinite(self.xbar).all() and np.isfinite(self.ubar).all()):
+        if self.xbar is None or not math.isfinite(float(self.xbar.sum()) + float(self.ubar.sum())):
             self.ubar = np.tile(self.u_prev, (n, 1))
             xs = np.empty((n, NX))
             x = x0[None]
@@ -687,24 +839,26 @@ class NonlinearMPC:
         self.ubar = self.ubar[self._shift]
         self._fresh_shift = True
 
-    def _limit(self, x0: np.ndarray, tau: np.ndarray, s0: np.ndarray):
+    def _limit(self, x0: np.ndarray, tau: np.ndarray, bw: np.ndarray):
         """Clip to the torque limits; keep the next wheel speeds within their limit on the
-        nonlinear model (Newton corrections).  Returns (tau, saturated, guard_acted)."""
+        nonlinear model (Newton corrections with ``bw`` (2, 2), the sensitivity of the first
+        wheel speeds to the first torques).  Returns (tau, saturated, guard_acted)."""
         p = self.p
         tmax, wmax = p.max_torque, p.max_wheel_speed
-        tau = np.clip(tau, -tmax, tmax)
+        tau = np.array([min(max(t, -tmax), tmax) for t in tau.tolist()])  # np.clip, without its dispatch
         guarded = False
-        w_pred = max(abs(float(self.xbar[0, 3])), abs(float(self.xbar[0, 4])))
+        w_first = self.xbar[0, 3:5].tolist()
+        w_pred = max(abs(w_first[0]), abs(w_first[1]))
         if self.qp.wheel and w_pred > wmax - GUARD_MARGIN:
-            bw = s0[3:5, 3:5]  # d w_1 / d u_0 (at the linearisation point: Newton-like)
             w_aim = wmax - WHEEL_GUARD_TOL
             for _ in range(6):
-                w1 = robot.step(x0, tau, self.ts, p, substeps=PREDICTION_SUBSTEPS)[3:5]
+                w1 = self._predict(x0, tau)[3:5]
                 if np.max(np.abs(w1)) <= w_aim:
                     break
                 guarded = True
                 tau = _guard_correction(tau, w1, bw, w_aim - 0.1 * WHEEL_GUARD_TOL, tmax)
-        at_torque = max(abs(float(tau[0])), abs(float(tau[1]))) >= tmax * (1.0 - SATURATION_TOL)
+        t = tau.tolist()
+        at_torque = max(abs(t[0]), abs(t[1])) >= tmax * (1.0 - SATURATION_TOL)
         at_speed = self.qp.wheel and w_pred >= wmax - 1e-3
         return tau, bool(at_torque or at_speed or guarded), guarded
 
@@ -747,6 +901,8 @@ class NonlinearMPC:
 
 
 def nonlinear_mpc(params: RobotParams, step_size: float, settings: NMPCTuning, *, horizon: int,
-                  formation_cost: bool, delay_steps: int) -> NonlinearMPC:
-    """The ``nmpc`` kind's factory (:mod:`controllers.registry`)."""
-    return NonlinearMPC(params, step_size, settings, formation_cost, delay_steps, horizon)
+                  formation_cost: bool, delay_steps: int, resources: str | None = None) -> NonlinearMPC:
+    """The ``nmpc`` kind's factory (:mod:`controllers.registry`): in an FMU (``resources`` its
+    resources folder) the generated library bundled there, in-process the cached one."""
+    codegen = "auto" if resources is None else Path(resources)
+    return NonlinearMPC(params, step_size, settings, formation_cost, delay_steps, horizon, codegen=codegen)

@@ -50,8 +50,9 @@ class ControllerKind:
     settings : type
         Frozen dataclass of its tuning, every field made with :func:`controllers.settings.setting`.
     factory : callable
-        ``factory(params, step_size, settings, *, horizon, formation_cost, delay_steps)`` -> the
-        algorithm (``compute(ControllerInputs) -> ControllerOutputs``, ``get_state``, ``set_state``).
+        ``factory(params, step_size, settings, *, horizon, formation_cost, delay_steps, resources)``
+        -> the algorithm (``compute(ControllerInputs) -> ControllerOutputs``, ``get_state``,
+        ``set_state``); ``resources`` is the FMU's resources folder (None in-process).
     cost : float
         Relative wall time of one run (``fl`` = 1): batch runs start with the dearest.
     fmu_script : Path or None

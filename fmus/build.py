@@ -14,6 +14,13 @@ stored hash differs from the current sources' is stale.
 A controller kind registered with an FMU script outside ``fmus/``
 (:attr:`controllers.registry.ControllerKind.fmu_script`) is built too, with its
 ``bundle`` files copied beside the packages (and covered by its hash).
+
+Generated artefacts (:data:`ARTEFACTS`): the NonlinearMPC FMU also bundles the
+compiled library of its hot path (:mod:`controllers.nmpc_codegen`, for
+:data:`NMPC_HORIZONS`), which the FMU loads from its resources.  Where it cannot
+be made (no CasADi, no C compiler) the FMU is built without it and runs the NumPy
+path; the build says so in one line, and the FMU's ``generated_code`` output.
+The library is derived from the bundled sources, so the source hash covers it.
 """
 from __future__ import annotations
 
@@ -41,6 +48,8 @@ FMUS_DIR = REPO_ROOT / "fmus"
 SCRIPT_GLOB = "*_fmu.py"
 #: base class every FMU class derives from, by name
 SLAVE_BASES = ("FormationSlave", "ControllerSlave")
+#: NMPC horizons whose generated library the NonlinearMPC FMU bundles (the default Np)
+NMPC_HORIZONS = (registry.ControllerConfig().horizon,)
 #: pythonfmu model options (``FMI2_MODEL_OPTIONS`` names) every FMU is built with:
 #: fmi2Get/SetFMUstate and fmi2(De)SerializeFMUstate (fmus.base.FormationSlave)
 MODEL_OPTIONS = {"canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
@@ -131,6 +140,26 @@ def _extra_hash(digest: str, extra: Sequence[Path]) -> str:
     return h.hexdigest()
 
 
+def _nmpc_libraries(folder: Path) -> tuple[list[Path], str]:
+    """The NMPC's generated libraries for :data:`NMPC_HORIZONS`, copied into ``folder``
+    (from the in-process cache, compiled there if needed); returns (files, notice)."""
+    from controllers.nmpc import generated_spec
+    from controllers.nmpc_codegen import CodegenUnavailable, cached_library
+
+    files = []
+    try:
+        for horizon in NMPC_HORIZONS:
+            files.append(Path(shutil.copy2(cached_library(generated_spec(horizon)), folder)))
+    except CodegenUnavailable as exc:
+        return [], f"no generated code ({exc}): its NMPC runs the NumPy path"
+    return files, f"hot path as generated C for horizon {', '.join(map(str, NMPC_HORIZONS))}"
+
+
+#: generated artefacts bundled into an FMU's ``resources/``, by FMU name: a function that
+#: writes them into a folder and returns (their paths, a one-line notice for the build)
+ARTEFACTS: dict[str, Callable[[Path], tuple[list[Path], str]]] = {"NonlinearMPC": _nmpc_libraries}
+
+
 def fmu_source_hash(fmu_path: Path) -> str | None:
     """The source hash stored in an FMU, or None (no file, not a zip, no hash)."""
     try:
@@ -183,9 +212,15 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
             wanted = _extra_hash(digest, extra)
             if force or fmu_source_hash(target) != wanted:
                 report(f"building {target.name}")
+                artefacts = []
+                if name in ARTEFACTS:
+                    folder = Path(tmp) / "artefacts" / name
+                    folder.mkdir(parents=True)
+                    artefacts, notice = ARTEFACTS[name](folder)
+                    report(f"{target.name}: {notice}")
                 script = scripts[name]
                 staged = stage / PACKAGES[-1] / script.name if script.parent == FMUS_DIR else script
-                _build_one(staged, stage, target, extra, wanted)
+                _build_one(staged, stage, target, tuple(extra) + tuple(artefacts), wanted)
             else:
                 report(f"{target.name} is up to date")
             built[name] = target
@@ -210,7 +245,8 @@ def _stage_sources(stage: Path) -> str:
 
 def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = (),
                digest: str | None = None) -> None:
-    """Build ``script`` from the staged sources (and ``extra`` files) into ``target``, replaced
+    """Build ``script`` from the staged sources (and ``extra`` files: a kind's bundle, generated artefacts, put at the top of
+    ``resources/``) into ``target``, replaced
     atomically; ``digest`` is the hash written into it (default: the staged sources').
 
     pythonfmu's builder imports the script as a top-level module with its
