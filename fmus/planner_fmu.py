@@ -1,4 +1,4 @@
-"""Planner FMU: the virtual centre's APF path and every robot's reference (see docs/design.md).
+"""Planner FMU: the virtual centre's path and every robot's reference (see docs/design.md).
 
 A thin adapter on :func:`wmr.planner.plan_cached`.  The plan is computed once,
 at the end of initialisation, from the parameters; each communication point
@@ -28,17 +28,18 @@ _GAINS = (
     ("saturation_distance", "m", "Distance d beyond which the attraction saturates (eq. 49)"),
     ("influence", "m", "Influence range rho_0 of each obstacle beyond its clearance disc"),
     ("margin", "m", "Clearance every robot's reference keeps from every obstacle"),
-    ("vortex", "1", "Gain of the tangential field that leaves local minima"),
+    ("lookahead", "m", "Distance of the APF's sub-goal ahead of the virtual centre along the route"),
     ("cruise_speed", "m/s", "Top speed of the virtual centre"),
     ("ramp_time", "s", "Duration of the smooth start and stop"),
 )
 _POSE = (("x", "m", "x position"), ("y", "m", "y position"), ("phi", "rad", "heading"))
 
 class Planner(FormationSlave):
-    """Virtual-centre planner (APF with vortex escape) and virtual-structure references."""
+    """Virtual-centre planner (shortest disc route followed in the APF) and virtual-structure references."""
 
-    description = ("Virtual-centre path from the artificial potential field (eqs. 47-53) with a "
-                   "vortex local-minimum escape; per-robot references by eq. 42 and flatness")
+    description = ("Virtual-centre path: the shortest route of the formation's disc among the obstacles, "
+                   "followed in the artificial potential field (eqs. 47-53); per-robot references by eq. 42 "
+                   "and flatness")
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)

@@ -1,4 +1,4 @@
-"""Potential field (eqs. 47-53), the local-minimum escape and the virtual-structure reference."""
+"""Potential field (eqs. 47-53), the planner on the paper's layout and the virtual-structure reference."""
 import numpy as np
 import pytest
 
@@ -66,21 +66,23 @@ def _fields():
     yield apf.Field.build((0.5, 0.5), [[0.0, 0.0], [3.0, 1.0]], [0.8, 0.5], [2.0, 0.7], 0.7, 1.3, 1.5, 0.6)
 
 
-@pytest.mark.parametrize("vortex", [0.0, 2.0])
-@pytest.mark.parametrize("sense", [1, -1])
-def test_scalar_formation_force_equals_the_vectorised_one(vortex, sense):
-    """The planner's float fast path computes formation_force to 1e-12 at random points,
-    including points inside clearance discs (clamped rho_ob), beyond every influence and at the goal."""
+def test_scalar_formation_force_equals_the_vectorised_one():
+    """The planner's float fast path computes formation_force, for any goal, to 1e-12 at random
+    points, including points inside clearance discs (clamped rho_ob), beyond every influence and
+    at the goal."""
+    import dataclasses
+
     rng = np.random.default_rng(7)
     for fld in _fields():
         offsets = OFFSETS if len(fld.centers) != 2 else np.array([(0.3, 0.0), (-0.2, 0.4)])
-        force = apf.formation_force_function(offsets, fld, vortex, sense)
+        force = apf.formation_force_function(offsets, fld)
         points = np.vstack([rng.uniform([-5.0, -4.0], [6.0, 7.0], (400, 2)),
                             fld.centers + rng.uniform(-0.5, 0.5, fld.centers.shape), fld.goal[None]])
-        for q in points:
+        for k, q in enumerate(points):
             phi = rng.uniform(-4.0, 4.0)
-            ref = apf.formation_force(q, phi, offsets, fld, vortex, sense)
-            got = np.array(force(float(q[0]), float(q[1]), phi))
+            goal = fld.goal if k % 3 == 0 else q + rng.uniform(-1.5, 1.5, 2)  # the sub-goal moves
+            ref = apf.formation_force(q, phi, offsets, dataclasses.replace(fld, goal=np.asarray(goal, float)))
+            got = np.array(force(float(q[0]), float(q[1]), phi, float(goal[0]), float(goal[1])))
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(ref)))))
 
 
@@ -144,16 +146,20 @@ def paper_plan():
     return planner.plan(PlannerConfig(), CENTERS, RADII, OFFSETS, P)
 
 
-def test_escape_reaches_the_goal_with_every_robot_clear(paper_plan):
+def test_paper_plan_reaches_the_goal_round_the_right_of_obstacle_3_with_every_robot_clear(paper_plan):
+    """The route goes round the right of the wall of obstacles 1-3 (NOTES section 3: the shorter
+    way), the path is much shorter than the 15.9 m of the earlier vortex planner, and every
+    robot's reference body keeps the margin from every obstacle."""
     traj = paper_plan.trajectory
     end = traj.pose(traj.arrival_time + 1.0)
     assert np.hypot(end["x"] - 2.2, end["y"] - 4.8) < 0.01
     t = np.arange(0.0, traj.arrival_time + 1.0, 0.01)
     clear = planner.reference_clearances(traj, OFFSETS, P, CENTERS, RADII, t)
     assert np.min(clear) >= PlannerConfig().margin - 1e-9
-    # the shorter way, round the right of obstacle 3 (counter-clockwise circulation)
-    assert traj.path.sense == 1
-    assert np.max(traj.path.x) > 1.6 + 1.5
+    assert 2 in paper_plan.route.obstacles  # it goes round obstacle 3 (0-based 2) ...
+    assert np.max(traj.path.x) > 1.6 + 1.5  # ... on its right
+    assert traj.path.length < 0.8 * 15.9
+    assert traj.path.length <= 1.05 * paper_plan.route.length
 
 
 def test_reference_respects_the_limits_it_was_timed_for(paper_plan):
@@ -215,10 +221,11 @@ def test_no_obstacles_straight_line():
     np.testing.assert_allclose(ref[:, 1], 0.0, atol=1e-9)
 
 
-def test_unreachable_goal_raises():
+def test_unreachable_goal_raises_naming_the_ring():
     cfg = PlannerConfig(start=(0.0, 0.0, 0.0), goal=(5.0, 0.0))
     ring = np.array([[5 + 1.3 * np.cos(a), 1.3 * np.sin(a)] for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
-    with pytest.raises(path.PlanningError):
+    with pytest.raises(path.PlanningError, match="the goal is enclosed by " + ", ".join(
+            rf"obstacles\[{k}\]" for k in range(1, 13))):
         planner.plan(cfg, ring, np.full(12, 0.5), [(0.0, 0.0)], P)
 
 

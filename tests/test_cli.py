@@ -60,6 +60,7 @@ def test_unreachable_goal_is_reported_as_bad_input(tmp_path, capsys):
     f.write_text(GOOD + ring)
     code, err = run(["run", "--scenario", str(f), "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and "planner" in err and len(err.strip().splitlines()) == 1
+    assert "the goal is enclosed by " + ", ".join(f"obstacles[{k}]" for k in range(1, 9)) in err
 
 
 def test_an_unexpected_error_is_one_line_not_a_traceback(monkeypatch, capsys):

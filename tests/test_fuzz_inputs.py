@@ -203,11 +203,11 @@ LEAVES = _leaf_paths()
 POSITIVE = {("simulation", "step_size"), ("simulation", "bounding_box_margin"), ("simulation", "max_fallback_time"),
             ("simulation", "stop_time"), *(("robot", f) for f in ("mass", "inertia", "half_track", "wheel_radius",
                                                                   "max_torque", "max_wheel_speed", "body_radius")),
-            *(("planner", f) for f in ("xi", "eta", "n", "saturation_distance", "influence", "cruise_speed",
-                                       "ramp_time")),
+            *(("planner", f) for f in ("xi", "eta", "n", "saturation_distance", "influence", "lookahead",
+                                       "cruise_speed", "ramp_time")),
             ("controller", "kp"), ("controller", "kd"), ("obstacles", "radius")}
 #: keys that must be >= 0 (negative is bad)
-NON_NEGATIVE = {("simulation", "settle_time"), ("robot", "com_offset"), ("planner", "margin"), ("planner", "vortex"),
+NON_NEGATIVE = {("simulation", "settle_time"), ("robot", "com_offset"), ("planner", "margin"),
                 ("noise", "position_std"), ("noise", "heading_std"), ("noise", "wheel_speed_std"),
                 ("controller", "kf"), ("controller", "kfd"), ("disturbances", "start")}
 

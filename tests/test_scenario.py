@@ -105,7 +105,7 @@ def test_paper_scenario_has_the_papers_numbers():
 def test_paper_file_leaves_unpublished_gains_to_the_dataclasses():
     s = load_scenario("paper")
     defaults = PlannerConfig()
-    for name in ("xi", "eta", "n", "saturation_distance", "influence", "margin", "vortex", "cruise_speed",
+    for name in ("xi", "eta", "n", "saturation_distance", "influence", "margin", "lookahead", "cruise_speed",
                  "ramp_time"):
         assert getattr(s.planner, name) == getattr(defaults, name)
     text = (BUILTIN_DIR / "paper.toml").read_text()

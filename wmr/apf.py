@@ -19,7 +19,10 @@ obstacle's *clearance disc* of radius ``a_k``.  Two readings are supported:
   slot ``p_i = q + Rot(phi) o_i`` with ``a_k = r_obs + body_radius + margin``,
   so ``rho_ob`` is the free distance between robot i's body and the obstacle
   and ``rho_0`` an influence range beyond it.  ``rho_g`` is always the virtual
-  centre's goal distance, so the whole field vanishes at the goal.
+  centre's distance to the field's goal, so the whole field vanishes at the goal.
+  The planner (:mod:`wmr.planner`) moves that goal: it is a sub-goal that runs
+  along the shortest route of the formation's disc (:mod:`wmr.route`) ahead of
+  the centre, and the final goal once the sub-goal reaches it.
 
 Positions are in metres; points may be shape (2,) or (..., 2).
 
@@ -152,11 +155,6 @@ def gradient(q, f: Field) -> np.ndarray:
     return g
 
 
-def rotate90(v: np.ndarray) -> np.ndarray:
-    """Rotate vectors (..., 2) by +90 degrees."""
-    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
-
-
 def slot_points(q, phi: float, offsets) -> np.ndarray:
     """Slot positions ``q + Rot(phi) o_i`` (eq. 42), shape (N, 2)."""
     c, s = np.cos(phi), np.sin(phi)
@@ -172,45 +170,28 @@ def formation_potential(q, phi: float, offsets, f: Field) -> float:
     return float(attractive_potential(q, f) + np.sum(repulsive_potential(pts, f, q=np.asarray(q, float))))
 
 
-def formation_force(q, phi: float, offsets, f: Field, vortex: float = 0.0, sense: float = 1.0) -> np.ndarray:
-    """Force on the virtual centre: ``-grad`` of :func:`formation_potential` (heading held)
-    plus the repulsive force turned by ``sense`` * 90 degrees (counter-clockwise
-    round the obstacles for sense = +1) and scaled by :func:`vortex_gain`, shape (2,)."""
+def formation_force(q, phi: float, offsets, f: Field) -> np.ndarray:
+    """Force on the virtual centre, shape (2,): ``-grad`` of :func:`formation_potential`
+    under a translation of the structure (heading ``phi`` and the goal ``f.goal`` held)."""
     q = np.asarray(q, float)
     force = -attractive_gradient(q, f)
     if len(f.centers):
         pts = slot_points(q, phi, offsets)
-        rep = -repulsive_gradients(pts, f, q=q)  # (K, N, 2)
-        total = np.sum(rep, axis=(0, 1))
-        force = force + total
-        if vortex:
-            force = force + vortex_gain(force - total, total, vortex) * sense * rotate90(total)
+        force = force - np.sum(repulsive_gradients(pts, f, q=q), axis=(0, 1))  # (K, N, 2) summed
     return force
 
 
-def vortex_gain(attraction: np.ndarray, repulsion: np.ndarray, vortex: float) -> float:
-    """Strength of the tangential field: ``vortex`` times how much the repulsion
-    opposes the attraction (cosine of their angle, clipped at 0).  The circulation
-    acts only while an obstacle stands between the formation and its goal, and
-    fades once the formation is past it, so it never pushes the formation round
-    and round the goal."""
-    na, nr = np.linalg.norm(attraction), np.linalg.norm(repulsion)
-    if na == 0.0 or nr == 0.0:
-        return 0.0
-    return vortex * max(0.0, -float(attraction @ repulsion) / (na * nr))
+def formation_force_function(offsets, f: Field):
+    """:func:`formation_force` at one point in plain floats, for any goal:
+    returns ``force(x, y, phi, gx, gy) -> (Fx, Fy)``, the force of the field ``f``
+    with its goal moved to ``(gx, gy)`` (the planner's sub-goal on the route).
 
-
-def formation_force_function(offsets, f: Field, vortex: float = 0.0, sense: float = 1.0):
-    """:func:`formation_force` at one point in plain floats: returns ``force(x, y, phi) -> (Fx, Fy)``.
-
-    The operations of :func:`attractive_gradient`, :func:`repulsive_gradients`
-    and :func:`vortex_gain`, in the same order, on Python floats with the
-    constants bound once; terms that are exactly zero (a slot beyond an
-    obstacle's influence, or the centre too far from it for any slot to be
-    within) are skipped.  The result equals :func:`formation_force` to
-    rounding (NumPy's norm and dot may round differently).
+    The operations of :func:`attractive_gradient` and :func:`repulsive_gradients`,
+    in the same order, on Python floats with the constants bound once; terms that
+    are exactly zero (a slot beyond an obstacle's influence, or the centre too far
+    from it for any slot to be within) are skipped.  The result equals
+    :func:`formation_force` of ``dataclasses.replace(f, goal=(gx, gy))`` to rounding.
     """
-    gx0, gy0 = (float(v) for v in f.goal)
     xi, eta, n, d = f.xi, f.eta, f.n, f.saturation_distance
     slots = tuple((float(ox), float(oy)) for ox, oy in np.asarray(offsets, float).reshape(-1, 2))
     # a slot is within |o_i| <= reach of the centre: obstacles whose influence
@@ -219,11 +200,10 @@ def formation_force_function(offsets, f: Field, vortex: float = 0.0, sense: floa
     obstacles = tuple((cx, cy, a, rho0, 1.0 / rho0, (a + rho0 + reach + 1e-6) ** 2)
                       for cx, cy, a, rho0 in zip(f.centers[:, 0].tolist(), f.centers[:, 1].tolist(),
                                                  f.clearance.tolist(), f.rho0.tolist()))
-    vortex, sense = float(vortex), float(sense)
     d_xi, neg_eta, half_n_eta, n1 = d * xi, -eta, 0.5 * n * eta, n - 1.0
     sqrt, cos, sin = math.sqrt, math.cos, math.sin
 
-    def force(x, y, phi):
+    def force(x, y, phi, gx0, gy0):
         # attraction, eq. 49: -grad U_att
         gx, gy = x - gx0, y - gy0
         rho_g = sqrt(gx * gx + gy * gy)
@@ -232,7 +212,6 @@ def formation_force_function(offsets, f: Field, vortex: float = 0.0, sense: floa
         if not obstacles:
             return fx, fy
         # repulsion of every obstacle on every slot, eq. 52 (repulsive_gradients)
-        tx = ty = 0.0
         pts = None
         for cx, cy, a, rho0, inv_rho0, far2 in obstacles:
             ex, ey = x - cx, y - cy
@@ -256,16 +235,8 @@ def formation_force_function(offsets, f: Field, vortex: float = 0.0, sense: floa
                 sd = dist if dist > 1e-300 else 1e-300
                 t1 = neg_eta * w / (rho_c * rho_c) * pow_g
                 t2 = half_n_eta * w * w * pow_g1
-                tx -= t1 * (dx / sd) + t2 * dgx
-                ty -= t1 * (dy / sd) + t2 * dgy
-        fx, fy = fx + tx, fy + ty
-        if vortex:
-            # vortex_gain(force - total, total, vortex) * sense * rotate90(total)
-            ax, ay = fx - tx, fy - ty
-            na, nr = sqrt(ax * ax + ay * ay), sqrt(tx * tx + ty * ty)
-            if na != 0.0 and nr != 0.0:
-                gs = vortex * max(0.0, -(ax * tx + ay * ty) / (na * nr)) * sense
-                fx, fy = fx + gs * -ty, fy + gs * tx
+                fx -= t1 * (dx / sd) + t2 * dgx
+                fy -= t1 * (dy / sd) + t2 * dgy
         return fx, fy
 
     return force

@@ -36,7 +36,7 @@ def check_vector(key: str, value, n: int) -> None:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Virtual-centre planner: APF of eqs. 47-53, local-minimum escape and timing.
+    """Virtual-centre planner: route of the formation's disc, APF of eqs. 47-53 and timing.
 
     Every field the paper leaves open has a documented default (docs/choices.md).
     """
@@ -47,18 +47,18 @@ class PlannerConfig:
     """Virtual-centre goal [x m, y m] (paper: [2.2, 4.8])."""
     xi: float = 1.0
     """Attractive scaling xi of eq. 49 [1/s]."""
-    eta: float = 1.0
-    """Repulsive scaling eta of eq. 52 [m^(4-n)/s]."""
+    eta: float = 0.002
+    """Repulsive scaling eta of eq. 52 [m^(4-n)/s] (a slot's repulsion equals the pull about 0.1 m outside its margin)."""
     n: float = 2.0
     """Exponent n of the rho_g^n factor in eq. 52 (goal is the global minimum for n > 0)."""
     saturation_distance: float = 1.0
     """Distance d [m] beyond which the attraction of eq. 49 is saturated."""
-    influence: float = 1.0
+    influence: float = 0.3
     """Influence range rho_0 [m] of each obstacle, measured outside its clearance disc."""
     margin: float = 0.1
     """Extra clearance [m] added to formation radius + body radius when inflating obstacles."""
-    vortex: float = 2.0
-    """Gain of the tangential (vortex) field relative to the repulsion (local-minimum escape)."""
+    lookahead: float = 1.0
+    """Distance [m] along the route from the virtual centre's projection on it to the sub-goal the APF pulls towards."""
     cruise_speed: float = 0.25
     """Top speed of the virtual centre along the path [m/s] (reduced if a robot would exceed 80 % of its wheel-speed limit)."""
     ramp_time: float = 3.0
@@ -67,8 +67,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         check_vector("start", self.start, 3)
         check_vector("goal", self.goal, 2)
-        for name in ("xi", "eta", "n", "saturation_distance", "influence", "vortex", "cruise_speed", "ramp_time"):
-            check_positive(name, getattr(self, name), allow_zero=name in ("vortex",))
+        for name in ("xi", "eta", "n", "saturation_distance", "influence", "lookahead", "cruise_speed", "ramp_time"):
+            check_positive(name, getattr(self, name))
         check_positive("margin", self.margin, allow_zero=True)
         object.__setattr__(self, "start", tuple(float(v) for v in self.start))
         object.__setattr__(self, "goal", tuple(float(v) for v in self.goal))

@@ -1,9 +1,9 @@
 """Path and timing of the virtual centre.
 
 The virtual centre is a unicycle (eq. 41).  Its heading is steered towards the
-direction of the artificial force of eq. 53, ``-grad U_total`` plus a
-tangential (vortex) field that leaves the local minima of the plain field
-(see :mod:`wmr.apf` and docs/choices.md).  Geometry and timing are separate:
+direction of the artificial force of eq. 53, ``-grad U_total`` (:mod:`wmr.apf`;
+the planner moves the field's goal along a route, see :mod:`wmr.planner` and
+docs/choices.md).  Geometry and timing are separate:
 
 * **geometry** -- integrated in arc length ``s``: ``x' = cos phi``,
   ``y' = sin phi``, ``phi' = kappa`` where the curvature ``kappa`` follows the
@@ -14,9 +14,6 @@ tangential (vortex) field that leaves the local minima of the plain field
   formation, so every slot keeps moving forwards.
 * **timing** -- a smooth rest-to-rest law ``s(t)``: the speed rises as a
   quintic smoothstep over ``ramp_time``, cruises, and falls the same way.
-
-Both senses of circulation (all obstacles clockwise / all counter-clockwise)
-are integrated; the shorter path that reaches the goal is kept.
 """
 from __future__ import annotations
 
@@ -45,8 +42,9 @@ class SteeringParams:
     heading_gain: float = 4.0  #: k_h, curvature command per rad of heading error [1/m]
     lag: float = 0.05  #: length of each curvature lag [m]
     goal_tolerance: float = 0.005  #: integration stops this close to the goal [m]
-    max_length_factor: float = 4.0  #: give up after this many straight-line distances
-    stall_length: float = 12.0  #: give up when the goal distance has not improved over this arc [m]
+    pass_tolerance: float = 0.02  #: or when it passes the goal (progress complete) this close [m]
+    max_length_factor: float = 4.0  #: give up after this many route lengths (straight-line distances)
+    stall_length: float = 12.0  #: give up when the progress has not grown over this arc [m]
 
 
 @dataclass(frozen=True)
@@ -64,7 +62,6 @@ class GeometricPath:
     kappa: np.ndarray
     dkappa: np.ndarray
     ddkappa: np.ndarray
-    sense: int
 
     @property
     def length(self) -> float:
@@ -92,7 +89,8 @@ class GeometricPath:
 
 
 def steer_path(force, start, goal, kappa_max: float,
-               sp: SteeringParams = SteeringParams(), sense: int = 0) -> GeometricPath:
+               sp: SteeringParams = SteeringParams(), progress=None,
+               reference_length: float | None = None) -> GeometricPath:
     """Integrate the steered unicycle from ``start = (x, y, phi)`` until it reaches ``goal``.
 
     ``force(x, y, phi) -> (Fx, Fy)`` (floats) is the artificial force whose
@@ -100,11 +98,21 @@ def steer_path(force, start, goal, kappa_max: float,
     The state ``(x, y, phi, kappa, lag 2, lag 3)`` is integrated by classical
     RK4 with step ``sp.ds`` in plain floats (one call of ``force`` per stage).
 
+    ``progress(x, y) -> float`` [m], called once after every step, says how far the
+    centre has come (the planner: arc length of its projection on the route; it may
+    update the force's state); default: minus the distance to the goal.
+    ``reference_length`` [m] is the length the path is expected to have (the
+    planner: its route's; default: the straight-line distance).  The integration
+    ends ``goal_tolerance`` from the goal, or once the progress reaches
+    ``reference_length`` (the centre is level with the goal) ``pass_tolerance`` from it.
+
     Raises
     ------
     PlanningError
-        If the goal is not reached within ``max_length_factor`` times the
-        straight-line distance (trapped or circling).
+        If the goal is not reached within ``max_length_factor`` times
+        ``reference_length`` (at least 1 m), the progress has not grown by
+        5 cm over ``stall_length`` of path (trapped or circling), or the centre
+        passes the goal farther than ``pass_tolerance``.
     """
     lam, kh, ds = sp.lag, sp.heading_gain, sp.ds
     goal = np.asarray(goal, float)
@@ -120,18 +128,28 @@ def steer_path(force, start, goal, kappa_max: float,
         return cos(phi), sin(phi), k0, (k1 - k0) / lam, (k2 - k1) / lam, (kcmd - k2) / lam
 
     z = (float(start[0]), float(start[1]), float(start[2]), 0.0, 0.0, 0.0)
-    dist0 = float(np.hypot(*(np.asarray(start[:2], float) - goal)))
-    n_max = int(sp.max_length_factor * max(dist0, 1.0) / ds) + 1
+    if reference_length is None:
+        reference_length = float(np.hypot(*(np.asarray(start[:2], float) - goal)))
+    if progress is None:
+        def progress(x, y):
+            return -math.hypot(x - gx, y - gy)
+    n_max = int(sp.max_length_factor * max(reference_length, 1.0) / ds) + 1
     rows = [z]
-    best, best_at = math.inf, 0
+    best, best_at = -math.inf, 0
     n_stall = int(sp.stall_length / ds)
     half, sixth = 0.5 * ds, ds / 6.0
     for k in range(n_max):
-        dist = math.hypot(z[0] - gx, z[1] - gy)
-        if dist <= sp.goal_tolerance:
+        miss = math.hypot(z[0] - gx, z[1] - gy)
+        if miss <= sp.goal_tolerance:
             break
-        if dist < best - 0.05:
-            best, best_at = dist, k
+        done = progress(z[0], z[1])
+        if done >= reference_length:  # level with the goal
+            if miss <= sp.pass_tolerance:
+                break
+            raise PlanningError(f"virtual centre passed the goal {miss:.3f} m from it (at ({z[0]:.2f}, {z[1]:.2f}) m)",
+                                np.array(rows)[:, :2])
+        if done > best + 0.05:
+            best, best_at = done, k
         elif k - best_at > n_stall:
             raise PlanningError(
                 f"virtual centre did not reach the goal (trapped near ({z[0]:.2f}, {z[1]:.2f}) m: no "
@@ -155,7 +173,7 @@ def steer_path(force, start, goal, kappa_max: float,
     dk = (k1 - k0) / lam
     ddk = ((k2 - k1) / lam - dk) / lam
     s = ds * np.arange(len(a))
-    return GeometricPath(s, a[:, 0], a[:, 1], a[:, 2], k0, dk, ddk, int(sense))
+    return GeometricPath(s, a[:, 0], a[:, 1], a[:, 2], k0, dk, ddk)
 
 
 @dataclass(frozen=True)

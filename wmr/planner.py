@@ -1,27 +1,40 @@
-"""The virtual-centre planner: APF path with local-minimum escape, timing, references.
+"""The virtual-centre planner: a shortest disc route, an APF that follows it, timing, references.
 
 :func:`plan` is the one entry point used by the Planner FMU, the orchestrator
-and the tests.  It builds the formation field (:mod:`wmr.apf`), integrates the
-steered virtual centre for both senses of circulation (:mod:`wmr.path`),
-rejects paths on which any robot's reference body would touch an obstacle,
-keeps the shortest remaining one, and chooses the cruise speed so that every
-robot's reference wheel speed stays within ``SPEED_FRACTION`` of its limit and
-its feedforward torque within ``TORQUE_FRACTION`` of its limit.
+and the tests.  It chooses the way globally and shapes the motion locally:
+
+1. the shortest route of the formation's enclosing disc (radius R of eq. 55 +
+   body_radius, grown by the margin where it fits) among the obstacles
+   (:mod:`wmr.route`), or a PlanningError naming the obstacles that close the way;
+2. the steered virtual centre (:mod:`wmr.path`) in the APF of eqs. 47-53
+   (:mod:`wmr.apf`) whose goal is a sub-goal running along that route ahead of
+   the centre, the repulsion acting on every robot's slot (:class:`RouteGuide`);
+3. the check that every robot's reference body keeps the margin from every
+   obstacle (obstacles it comes too close to are grown and the path planned
+   again), and the cruise speed such that every robot's reference wheel speed
+   stays within ``SPEED_FRACTION`` of its limit and its feedforward torque
+   within ``TORQUE_FRACTION`` of its limit.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import apf, path, virtual_structure as vs
+from . import apf, path, route, virtual_structure as vs
 from .config import PlannerConfig
 from .params import RobotParams
 
 SPEED_FRACTION = 0.8  #: reference wheel speeds stay below this fraction of the limit
 TORQUE_FRACTION = 0.6  #: feedforward torques stay below this fraction of the limit
 KAPPA_FRACTION = 0.8  #: turning radius >= formation radius / KAPPA_FRACTION
+#: the route's start turn has this fraction of the path's largest curvature (room to follow it)
+START_TURN_FRACTION = 0.8
+#: a path or start-heading route longer than this many shortest routes (leaving the start in
+#: any direction) makes the planner try the other start model (:func:`plan`)
+FREE_START_FACTOR = 1.15
 CHECK_DT = 0.02  #: time grid [s] for the clearance and limit checks
 #: longest arrival time a plan may have [s] (a run is at most 200 000 steps; 10 000 s at Ts = 0.05 s)
 MAX_ARRIVAL_TIME = 10_000.0
@@ -37,7 +50,9 @@ class Plan:
     offsets : (N, 2) array  formation offsets [m]
     params : RobotParams
     min_clearance : float  smallest reference clearance body-to-obstacle over robots and time [m]
-    candidates : dict  sense -> path length [m] or the reason the sense was rejected
+    candidates : dict  the start models tried (:data:`START_MODELS`): ``"start heading"`` and,
+        if needed, ``"free start"``, each -> its path length [m] or why it failed
+    route : wmr.route.Route  the disc route the virtual centre followed
     """
 
     trajectory: vs.CentreTrajectory
@@ -45,6 +60,7 @@ class Plan:
     params: RobotParams
     min_clearance: float
     candidates: dict
+    route: route.Route
 
     @property
     def arrival_time(self) -> float:
@@ -121,34 +137,163 @@ def _timing(geo: path.GeometricPath, offsets, p: RobotParams, cfg: PlannerConfig
 INFLATION_ROUNDS = 6
 
 
-def _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering):
-    """Plan for one sense of circulation.  Where a robot's reference body comes
-    closer to obstacle k than ``cfg.margin`` (the structure swings its tail
-    while turning away from an obstacle, which a field acting on translations
-    does not see), obstacle k's clearance disc grows by the shortfall and the
-    path is planned again, for at most INFLATION_ROUNDS rounds."""
+class RouteGuide:
+    """The APF of eqs. 47-53 (:mod:`wmr.apf`) with its goal on the route.
+
+    The field's goal is a sub-goal ``lookahead`` metres ahead of the virtual
+    centre's projection on the route, along the route's tangent ``lead``
+    metres further on: eq. 49 then pulls the centre along the route and back
+    onto it (a centre ``e`` metres beside the route heads ``atan(e /
+    lookahead)`` towards it, never backwards, so it does not circle however far
+    off it starts).  ``lead = 1 / heading_gain`` (:class:`wmr.path.SteeringParams`)
+    is the heading error that makes the steering turn at the curvature of an arc
+    of the route, over that curvature: taking the tangent that far ahead, the
+    centre runs on the route's arcs as on its lines, without offset (the
+    curvature lags delay only the changes of curvature, by a few centimetres).  Eq. 52 pushes every robot's slot away from the obstacles,
+    and the rho_g^n factor, taken to the sub-goal, keeps the repulsion in
+    proportion to the pull.  From two ``lookahead`` before the goal to one, the
+    sub-goal slides onto the goal itself, so that the centre ends on it (it
+    homes in on a point as on a line, and is on the line by then).  The
+    projection is searched forward from the piece of the last accepted step
+    (:meth:`progress`), so it moves along the route.
+    """
+
+    def __init__(self, rt: route.Route, offsets, fld: apf.Field, lookahead: float,
+                 steering: path.SteeringParams = path.SteeringParams()):
+        self.route = rt
+        self.lookahead = float(lookahead)
+        self.lead = 1.0 / steering.heading_gain
+        self.piece = 0
+        self._field = apf.formation_force_function(offsets, fld)
+        self._goal = rt.point(rt.length)
+
+    def sub_goal(self, x: float, y: float) -> tuple[float, float]:
+        """The field's goal (x, y) [m] for the centre at (x, y)."""
+        rt, ell = self.route, self.lookahead
+        sigma, _ = rt.project(x, y, self.piece)
+        px, py = rt.point(sigma)
+        ux, uy = rt.tangent(sigma + self.lead)
+        w = min(max((sigma + 2.0 * ell - rt.length) / ell, 0.0), 1.0)
+        return ((1.0 - w) * (px + ell * ux) + w * self._goal[0],
+                (1.0 - w) * (py + ell * uy) + w * self._goal[1])
+
+    def force(self, x: float, y: float, phi: float) -> tuple[float, float]:
+        """The force of eq. 53 on the centre at (x, y) with heading ``phi``."""
+        return self._field(x, y, phi, *self.sub_goal(x, y))
+
+    def progress(self, x: float, y: float) -> float:
+        """Arc length [m] of the centre's projection on the route; advances the search."""
+        sigma, self.piece = self.route.project(x, y, self.piece)
+        return sigma
+
+
+def start_turn_radius(offsets, p: RobotParams) -> float:
+    """Radius [m] of the turn on which a heading-aware route leaves the start: the path's
+    smallest turning radius over :data:`START_TURN_FRACTION`."""
+    return max(formation_radius(offsets), p.body_radius) / (START_TURN_FRACTION * KAPPA_FRACTION)
+
+
+def disc_radius(offsets, p: RobotParams) -> float:
+    """Radius [m] of the disc that holds every robot's body whatever the formation's heading:
+    R of eq. 55 + body_radius."""
+    return formation_radius(offsets) + p.body_radius
+
+
+def find_route(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, turn_radius: float | None = None,
+               extra=0.0) -> route.Route:
+    """The shortest route of the formation's disc (:func:`disc_radius`) from the start to the goal.
+
+    Obstacle k is grown by the disc plus ``cfg.margin + extra_k`` where that fits
+    (:func:`wmr.route.inflated_radii`: never closing a gap the bare disc passes, never
+    swallowing the start or the goal) or, if no route exists so (three grown circles
+    closing a hole), by the bare disc.  With ``turn_radius`` [m] the route leaves the start
+    along its heading, turning on an arc of that radius as long as every robot's reference
+    body keeps the same margin from every obstacle (:class:`wmr.route.StartTurn`); without,
+    it leaves the start in any direction.
+
+    Raises
+    ------
+    route.RouteBlocked
+        If even the bare disc has no route; the message names the obstacles that enclose
+        the start (the formation cannot leave it) or the goal, 1-based as ``obstacles[k]``.
+    """
+    disc = disc_radius(offsets, p)
+    for want in (cfg.margin + np.asarray(extra, float), 0.0):
+        a = route.inflated_radii(centers, radii, disc, want, cfg.start, cfg.goal)
+        turn = None if turn_radius is None else route.StartTurn(turn_radius, offsets, p.com_offset, centers,
+                                                               radii + p.body_radius + want)
+        try:
+            return route.shortest_route(cfg.start, cfg.goal, centers, a, turn)
+        except route.RouteBlocked as exc:
+            blocked = exc
+    what = "leaving the start along its heading " if turn_radius is not None else ""
+    raise route.RouteBlocked(
+        f"no route {what}for the formation's enclosing disc (radius {disc:.3g} m = R {formation_radius(offsets):.3g} m "
+        f"of eq. 55 + body_radius {p.body_radius:g} m) from the start {_point(cfg.start)} to the goal "
+        f"{_point(cfg.goal)}: {blocked}",
+        blocked.start_wall, blocked.goal_wall)
+
+
+def _point(v) -> str:
+    return "(" + ", ".join(f"{float(c):g}" for c in v[:2]) + ")"
+
+
+def _check_endpoints(cfg: PlannerConfig, centers, radii) -> None:
+    """The start and the goal must lie outside every obstacle."""
+    for name in ("start", "goal"):
+        d = np.hypot(*(centers - np.asarray(getattr(cfg, name)[:2])).T)
+        inside = np.flatnonzero(d <= radii)
+        if len(inside):
+            raise path.PlanningError(f"the {name} {_point(getattr(cfg, name))} lies inside obstacles[{inside[0] + 1}]")
+
+
+def _follow(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, steering: path.SteeringParams,
+            turn_radius: float | None) -> Plan:
+    """Plan along the route of :func:`find_route` (start model ``turn_radius``), growing the
+    obstacles a robot's reference comes too close to, for at most INFLATION_ROUNDS rounds."""
+    kappa_max = KAPPA_FRACTION / max(formation_radius(offsets), p.body_radius)
     extra = np.zeros(len(centers))
     for _ in range(INFLATION_ROUNDS):
-        fld = build_field(cfg, centers, radii, p, extra)
-
-        force = apf.formation_force_function(offsets, fld, cfg.vortex, sense)
-        geo = path.steer_path(force, cfg.start, cfg.goal, kappa_max, steering, sense)
+        rt = find_route(cfg, centers, radii, offsets, p, turn_radius, extra)
+        guide = RouteGuide(rt, offsets, build_field(cfg, centers, radii, p, extra), cfg.lookahead, steering)
+        geo = path.steer_path(guide.force, cfg.start, cfg.goal, kappa_max, steering, guide.progress, rt.length)
         law = _timing(geo, offsets, p, cfg)
         traj = vs.CentreTrajectory(geo, law)
         t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
         clear = reference_clearances(traj, offsets, p, centers, radii, t)
         short = cfg.margin - clear
         if len(clear) == 0 or np.all(short <= 0.0):
-            return traj, float(np.min(clear, initial=np.inf))
+            return Plan(traj, offsets, p, float(np.min(clear, initial=np.inf)), {}, rt)
         extra = extra + np.where(short > 0.0, short + 0.05, 0.0)
+    worst = int(np.argmin(clear))
     raise path.PlanningError(
-        f"a robot's reference comes within {float(np.min(clear)):.3f} m of an obstacle "
-        f"after {INFLATION_ROUNDS} rounds of inflation")
+        f"a robot's reference comes within {float(clear[worst]):.3f} m of obstacles[{worst + 1}] (less than the "
+        f"margin {cfg.margin:g} m) after {INFLATION_ROUNDS} rounds of inflation")
+
+
+#: start models of :func:`plan`: name -> whether the route leaves along the start heading
+START_MODELS = {"start heading": True, "free start": False}
 
 
 def plan(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams,
          steering: path.SteeringParams = path.SteeringParams()) -> Plan:
     """Plan the virtual centre's trajectory and every robot's reference.
+
+    The route (:func:`find_route`) decides the way round the obstacles; the
+    virtual centre, starting with the heading ``cfg.start[2]``, follows it in
+    the APF (:class:`RouteGuide`) with the curvature lags and bound of
+    :func:`wmr.path.steer_path`.  Where a robot's reference body comes closer
+    to obstacle k than ``cfg.margin`` (the structure swings its tail while
+    turning, which a field acting on translations does not see), obstacle k's
+    margin grows by the shortfall plus 5 cm, in the route and in the field, and
+    the path is planned again, for at most INFLATION_ROUNDS rounds.
+
+    Two routes are tried (:data:`START_MODELS`): the one that leaves the start
+    along its heading (the centre can follow it from the first metre) and the
+    one that leaves it in any direction (the shortest; the centre turns onto it
+    as it can).  The first is tried first unless it is longer than
+    :data:`FREE_START_FACTOR` times the second; the other is tried too when the
+    first fails or its path is longer than that; the shorter path wins.
 
     Parameters
     ----------
@@ -156,33 +301,42 @@ def plan(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams,
     centers : (K, 2) obstacle centres [m];  radii : (K,) obstacle radii [m]
     offsets : (N, 2) formation offsets (Table 2) [m]
     p : RobotParams
+    steering : path.SteeringParams
 
     Raises
     ------
     path.PlanningError
-        If neither sense of circulation gives a path to the goal on which every
-        robot's reference body keeps ``cfg.margin`` from every obstacle.
+        If the start or goal lies inside an obstacle; if no route exists for the
+        formation's disc (:class:`wmr.route.RouteBlocked`, naming the obstacles that
+        enclose the start or the goal); if on neither route the centre reaches the goal
+        with every robot's reference keeping ``cfg.margin`` from every obstacle.
     """
     centers = np.asarray(centers, float).reshape(-1, 2)
     radii = np.asarray(radii, float).reshape(-1)
     offsets = np.asarray(offsets, float).reshape(-1, 2)
-    kappa_max = KAPPA_FRACTION / max(formation_radius(offsets), p.body_radius)
-    senses = (1, -1) if len(centers) and cfg.vortex > 0 else (1,)
+    _check_endpoints(cfg, centers, radii)
+    shortest = find_route(cfg, centers, radii, offsets, p)  # raises RouteBlocked: no route at all
+    turn_radius = start_turn_radius(offsets, p)
+    try:
+        heading_first = find_route(cfg, centers, radii, offsets, p, turn_radius).length <= FREE_START_FACTOR * shortest.length
+    except route.RouteBlocked:
+        heading_first = False
     candidates: dict = {}
     best = None
-    for sense in senses:
+    for name in sorted(START_MODELS, key=lambda m: START_MODELS[m] != heading_first):
         try:
-            traj, clearance = _plan_sense(cfg, centers, radii, offsets, p, sense, kappa_max, steering)
+            result = _follow(cfg, centers, radii, offsets, p, steering, turn_radius if START_MODELS[name] else None)
         except path.PlanningError as exc:
-            candidates[sense] = str(exc)
+            candidates[name] = str(exc)
             continue
-        candidates[sense] = traj.path.length
-        if best is None or traj.path.length < best[0].path.length:
-            best = (traj, clearance)
+        candidates[name] = result.trajectory.path.length
+        if best is None or result.trajectory.path.length < best.trajectory.path.length:
+            best = result
+        if best.trajectory.path.length <= FREE_START_FACTOR * shortest.length:
+            break
     if best is None:
-        reasons = "; ".join(f"{'counter-clockwise' if s > 0 else 'clockwise'}: {r}" for s, r in candidates.items())
-        raise path.PlanningError(f"no collision-free path to the goal ({reasons})")
-    return Plan(best[0], offsets, p, best[1], candidates)
+        raise path.PlanningError("; ".join(f"{name}: {reason}" for name, reason in candidates.items()))
+    return dataclasses.replace(best, candidates=candidates)
 
 
 @functools.lru_cache(maxsize=8)
