@@ -94,6 +94,7 @@ def _parser() -> argparse.ArgumentParser:
 _PLUGIN_COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("bench", "measure solve times, master overhead and real-time factors; print a table, write JSON"),
     "sweep": ("sweep", "run a batch study (Cartesian axes or Monte Carlo) on a Dask cluster"),
+    "scenario": ("scenario_cmd", "write scenario files: a random obstacle layout, or a built-in scenario"),
 }
 
 

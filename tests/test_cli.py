@@ -28,6 +28,7 @@ def run(argv, capsys):
     (GOOD + "[controller]\nkind = \"pid\"\n", "controller.kind"),              # unknown controller
     (GOOD + "[[obstacles]]\ncenter = [0.1, 0.0]\nradius = 0.5\n", "robots[1].initial_pose"),  # inside an obstacle
     (GOOD + "[simulation]\nstep_size = nan\n", "simulation.step_size"),
+    (GOOD + "vortex = 2.0\n", "planner.vortex"),                            # removed key (docs/choices.md)
 ])
 def test_bad_scenario_exits_2_with_one_line(tmp_path, capsys, text, key):
     f = tmp_path / "bad.toml"
