@@ -170,9 +170,8 @@ class RouteGuide:
     def sub_goal(self, x: float, y: float) -> tuple[float, float]:
         """The field's goal (x, y) [m] for the centre at (x, y)."""
         rt, ell = self.route, self.lookahead
-        sigma, _ = rt.project(x, y, self.piece)
-        px, py = rt.point(sigma)
-        ux, uy = rt.tangent(sigma + self.lead)
+        sigma, j, px, py = rt.project(x, y, self.piece)
+        ux, uy = rt.tangent(sigma + self.lead, j)
         w = min(max((sigma + 2.0 * ell - rt.length) / ell, 0.0), 1.0)
         return ((1.0 - w) * (px + ell * ux) + w * self._goal[0],
                 (1.0 - w) * (py + ell * uy) + w * self._goal[1])
@@ -183,7 +182,7 @@ class RouteGuide:
 
     def progress(self, x: float, y: float) -> float:
         """Arc length [m] of the centre's projection on the route; advances the search."""
-        sigma, self.piece = self.route.project(x, y, self.piece)
+        sigma, self.piece, _, _ = self.route.project(x, y, self.piece)
         return sigma
 
 

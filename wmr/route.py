@@ -107,10 +107,13 @@ class Route:
         j = max(bisect.bisect_right(self.starts, sigma) - 1, 0)
         return _piece_point(self.pieces[j], sigma - self.starts[j])
 
-    def tangent(self, sigma: float) -> tuple[float, float]:
-        """Unit tangent (ux, uy) at arc length ``sigma`` (clipped to the route)."""
+    def tangent(self, sigma: float, j: int = 0) -> tuple[float, float]:
+        """Unit tangent (ux, uy) at arc length ``sigma`` (clipped to the route); the piece is
+        searched forward from piece ``j``, which must begin at or before ``sigma``."""
         sigma = min(max(sigma, 0.0), self.length)
-        j = max(bisect.bisect_right(self.starts, sigma) - 1, 0)
+        starts, last = self.starts, len(self.starts) - 1
+        while j < last and starts[j + 1] <= sigma:
+            j += 1
         piece = self.pieces[j]
         if piece[0] == "line":
             return piece[3], piece[4]
@@ -118,19 +121,19 @@ class Route:
         th = theta0 + sign * (sigma - self.starts[j]) / a
         return -sign * math.sin(th), sign * math.cos(th)
 
-    def project(self, x: float, y: float, j: int, window: int = 3) -> tuple[float, int]:
-        """Arc length of the route's point nearest to (x, y) among pieces j .. j + window - 1.
+    def project(self, x: float, y: float, j: int, window: int = 2) -> tuple[float, int, float, float]:
+        """The route's point nearest to (x, y) among pieces j .. j + window - 1.
 
-        Returns (sigma [m], index of the piece it lies on).  Searching forward from
-        the piece of the previous projection keeps the projection moving along the
-        route where the route passes near itself.
+        Returns (its arc length sigma [m], the index of its piece, its x, y [m]).
+        Searching forward from the piece of the previous projection keeps the
+        projection moving along the route where the route passes near itself.
         """
-        best = (math.inf, 0.0, j)
+        best = (math.inf, 0.0, j, x, y)
         for k in range(j, min(j + window, len(self.pieces))):
-            d2, t = _piece_project(self.pieces[k], x, y)
+            d2, t, px, py = _piece_project(self.pieces[k], x, y)
             if d2 < best[0]:
-                best = (d2, t, k)
-        return self.starts[best[2]] + best[1], best[2]
+                best = (d2, t, k, px, py)
+        return self.starts[best[2]] + best[1], best[2], best[3], best[4]
 
     def sample(self, ds: float = 0.01) -> np.ndarray:
         """Points (N, 2) [m] every ``ds`` metres of arc length, both ends included."""
@@ -147,8 +150,8 @@ def _piece_point(piece, t: float) -> tuple[float, float]:
     return cx + a * math.cos(th), cy + a * math.sin(th)
 
 
-def _piece_project(piece, x: float, y: float) -> tuple[float, float]:
-    """(squared distance, arc length along the piece) of the piece's point nearest to (x, y)."""
+def _piece_project(piece, x: float, y: float) -> tuple[float, float, float, float]:
+    """(squared distance, arc length along the piece, x, y) of the piece's point nearest to (x, y)."""
     length = piece[-1]
     if piece[0] == "line":
         _, x0, y0, ux, uy, _ = piece
@@ -160,7 +163,7 @@ def _piece_project(piece, x: float, y: float) -> tuple[float, float]:
         rel = (rel + math.pi) % TWO_PI - math.pi + half
         t = min(max(rel * a, 0.0), length)
     px, py = _piece_point(piece, t)
-    return (x - px) ** 2 + (y - py) ** 2, t
+    return (x - px) ** 2 + (y - py) ** 2, t, px, py
 
 
 # --------------------------------------------------------------------------- the disc's circles
