@@ -7,8 +7,9 @@ obstacles) and the layout goes through :data:`LAYOUT_STEPS`, each of which adds
 fields to the layout's record:
 
 ``reference``
-    the shortest route of the formation's enclosing disc (radius R of eq. 55 +
-    body_radius, no margin) from :mod:`orchestrator.route_reference`, computed
+    the shortest route of the formation's enclosing disc
+    (:func:`wmr.planner.disc_radius`: R of eq. 55 + body_radius for the paper's
+    formation; no margin) from :mod:`orchestrator.route_reference`, computed
     apart from the planner: ``reference_length`` [m], or None when it finds none;
 ``plan``
     :func:`wmr.planner.plan` (no cache), timed: ``status`` (``planned``; ``refused``
@@ -45,12 +46,12 @@ WORST = 5
 
 def reference_step(s, record: dict) -> None:
     """The independent shortest disc route (``reference_length`` [m] or None)."""
-    import numpy as np
+    from wmr.planner import disc_radius
 
     from . import route_reference
 
     _, centers, radii, offsets, robot = s.planner_arguments()
-    disc = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1]))) + robot.body_radius
+    disc = disc_radius(offsets, robot)  # the problem's disc; the method is the reference's own
     circles = route_reference.disc_circles(centers, radii, disc, s.planner.start, s.planner.goal)
     found = route_reference.shortest_disc_route(s.planner.start, s.planner.goal, centers, circles)
     record["reference_length"] = None if found is None else found[0]

@@ -16,9 +16,9 @@ obstacle's *clearance disc* of radius ``a_k``.  Two readings are supported:
 * the paper's literal one, ``p = q`` and ``a_k = 0`` (distance to the centre)
   with ``rho_0 = R + r_obs`` (eq. 54);
 * the one the planner uses (docs/choices.md): the field acts on every robot's
-  slot ``p_i = q + Rot(phi) o_i`` with ``a_k = r_obs + body_radius + margin``,
-  so ``rho_ob`` is the free distance between robot i's body and the obstacle
-  and ``rho_0`` an influence range beyond it.  ``rho_g`` is always the virtual
+  slot ``p_i = q + Rot(phi) o_i`` with ``a_k = r_obs + body_radius``, so
+  ``rho_ob`` is the free distance between robot i's body and the obstacle
+  and ``rho_0`` an influence range beyond contact.  ``rho_g`` is always the virtual
   centre's distance to the field's goal, so the whole field vanishes at the goal.
   The planner (:mod:`wmr.planner`) moves that goal: it is a sub-goal that runs
   along the shortest route of the formation's disc (:mod:`wmr.route`) ahead of

@@ -47,14 +47,14 @@ class PlannerConfig:
     """Virtual-centre goal [x m, y m] (paper: [2.2, 4.8])."""
     xi: float = 1.0
     """Attractive scaling xi of eq. 49 [1/s]."""
-    eta: float = 0.002
-    """Repulsive scaling eta of eq. 52 [m^(4-n)/s] (a slot's repulsion equals the pull about 0.1 m outside its margin)."""
+    eta: float = 0.003
+    """Repulsive scaling eta of eq. 52 [m^(4-n)/s] (a robot's repulsion equals the sub-goal's pull 0.12 m from contact)."""
     n: float = 2.0
     """Exponent n of the rho_g^n factor in eq. 52 (goal is the global minimum for n > 0)."""
     saturation_distance: float = 1.0
     """Distance d [m] beyond which the attraction of eq. 49 is saturated."""
     influence: float = 0.3
-    """Influence range rho_0 [m] of each obstacle, measured outside its clearance disc."""
+    """Influence range rho_0 [m] of each obstacle, measured from contact with a robot's body."""
     margin: float = 0.1
     """Extra clearance [m] added to formation radius + body radius when inflating obstacles."""
     lookahead: float = 1.0

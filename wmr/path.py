@@ -27,11 +27,13 @@ from scipy.interpolate import CubicHermiteSpline
 
 
 class PlanningError(RuntimeError):
-    """The planner found no path to the goal; ``points`` (N, 2) holds the path tried."""
+    """The planner found no path to the goal; ``points`` (N, 2) holds the path tried and,
+    when the path passed the goal, ``miss`` (2,) [m] where it passed it, relative to the goal."""
 
-    def __init__(self, message: str, points: np.ndarray | None = None):
+    def __init__(self, message: str, points: np.ndarray | None = None, miss=None):
         super().__init__(message)
         self.points = points
+        self.miss = miss
 
 
 @dataclass(frozen=True)
@@ -147,7 +149,7 @@ def steer_path(force, start, goal, kappa_max: float,
             if miss <= sp.pass_tolerance:
                 break
             raise PlanningError(f"virtual centre passed the goal {miss:.3f} m from it (at ({z[0]:.2f}, {z[1]:.2f}) m)",
-                                np.array(rows)[:, :2])
+                                np.array(rows)[:, :2], (z[0] - gx, z[1] - gy))
         if done > best + 0.05:
             best, best_at = done, k
         elif k - best_at > n_stall:

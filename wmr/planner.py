@@ -89,10 +89,11 @@ def formation_radius(offsets) -> float:
 
 
 def build_field(cfg: PlannerConfig, centers, radii, p: RobotParams, extra=0.0) -> apf.Field:
-    """Formation field; obstacle k's clearance disc is r_k + body_radius + margin + extra_k."""
+    """Formation field; obstacle k's clearance disc is r_k + body_radius + extra_k: rho_ob is the
+    free distance between a robot's body and the obstacle (see docs/choices.md)."""
     radii = np.asarray(radii, float).reshape(-1)
-    return apf.Field.build(cfg.goal, centers, radii + p.body_radius + cfg.margin + extra, cfg.influence,
-                           cfg.xi, cfg.eta, cfg.n, cfg.saturation_distance)
+    return apf.Field.build(cfg.goal, centers, radii + p.body_radius + extra,
+                           cfg.influence, cfg.xi, cfg.eta, cfg.n, cfg.saturation_distance)
 
 
 def reference_clearances(traj: vs.CentreTrajectory, offsets, p: RobotParams, centers, radii,
@@ -153,19 +154,22 @@ class RouteGuide:
     and the rho_g^n factor, taken to the sub-goal, keeps the repulsion in
     proportion to the pull.  From two ``lookahead`` before the goal to one, the
     sub-goal slides onto the goal itself, so that the centre ends on it (it
-    homes in on a point as on a line, and is on the line by then).  The
+    homes in on a point as on a line, and is on the line by then); ``aim``
+    [m] moves that last point (:func:`steer_to_goal` corrects the aim where
+    a repulsion near the goal deflects the homing).  The
     projection is searched forward from the piece of the last accepted step
     (:meth:`progress`), so it moves along the route.
     """
 
     def __init__(self, rt: route.Route, offsets, fld: apf.Field, lookahead: float,
-                 steering: path.SteeringParams = path.SteeringParams()):
+                 steering: path.SteeringParams = path.SteeringParams(), aim=(0.0, 0.0)):
         self.route = rt
         self.lookahead = float(lookahead)
         self.lead = 1.0 / steering.heading_gain
         self.piece = 0
         self._field = apf.formation_force_function(offsets, fld)
-        self._goal = rt.point(rt.length)
+        gx, gy = rt.point(rt.length)
+        self._goal = (gx + float(aim[0]), gy + float(aim[1]))
 
     def sub_goal(self, x: float, y: float) -> tuple[float, float]:
         """The field's goal (x, y) [m] for the centre at (x, y)."""
@@ -193,22 +197,27 @@ def start_turn_radius(offsets, p: RobotParams) -> float:
 
 
 def disc_radius(offsets, p: RobotParams) -> float:
-    """Radius [m] of the disc that holds every robot's body whatever the formation's heading:
-    R of eq. 55 + body_radius."""
-    return formation_radius(offsets) + p.body_radius
+    """Radius [m] of the disc round the virtual centre that holds every robot's body whatever
+    the formation's heading: R of eq. 55, or the farthest reference centre of mass (``com_offset``
+    ahead of its slot) while the formation goes straight if that is farther (a lone robot on the
+    centre), plus body_radius.  For the paper's formation, R + body_radius."""
+    o = np.asarray(offsets, float).reshape(-1, 2)
+    reach = float(np.max(np.hypot(o[:, 0] + p.com_offset, o[:, 1]))) if len(o) else 0.0
+    return max(formation_radius(o), reach) + p.body_radius
 
 
 def find_route(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, turn_radius: float | None = None,
                extra=0.0) -> route.Route:
     """The shortest route of the formation's disc (:func:`disc_radius`) from the start to the goal.
 
-    Obstacle k is grown by the disc plus ``cfg.margin + extra_k`` where that fits
-    (:func:`wmr.route.inflated_radii`: never closing a gap the bare disc passes, never
-    swallowing the start or the goal) or, if no route exists so (three grown circles
-    closing a hole), by the bare disc.  With ``turn_radius`` [m] the route leaves the start
-    along its heading, turning on an arc of that radius as long as every robot's reference
-    body keeps the same margin from every obstacle (:class:`wmr.route.StartTurn`); without,
-    it leaves the start in any direction.
+    Obstacle k is grown by the disc, by ``cfg.margin`` where that fits and by ``extra_k``
+    (:func:`wmr.route.inflated_radii`: the margin never closes a gap the bare disc passes;
+    no growth swallows the start or the goal) or, if no route exists so (grown circles
+    closing a hole, or the extra growth closing a gap), by the bare disc.  With
+    ``turn_radius`` [m] the route leaves the start along its heading, turning on an arc of
+    that radius as long as every robot's reference body keeps the margin (and extra) from
+    every obstacle (:class:`wmr.route.StartTurn`); without, it leaves the start in any
+    direction.
 
     Raises
     ------
@@ -217,10 +226,10 @@ def find_route(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, turn
         the start (the formation cannot leave it) or the goal, 1-based as ``obstacles[k]``.
     """
     disc = disc_radius(offsets, p)
-    for want in (cfg.margin + np.asarray(extra, float), 0.0):
-        a = route.inflated_radii(centers, radii, disc, want, cfg.start, cfg.goal)
+    for margin, grow in ((cfg.margin, np.broadcast_to(np.asarray(extra, float), radii.shape)), (0.0, 0.0)):
+        a = route.inflated_radii(centers, radii, disc, margin, cfg.start, cfg.goal, grow)
         turn = None if turn_radius is None else route.StartTurn(turn_radius, offsets, p.com_offset, centers,
-                                                               radii + p.body_radius + want)
+                                                               radii + p.body_radius + margin + grow)
         try:
             return route.shortest_route(cfg.start, cfg.goal, centers, a, turn)
         except route.RouteBlocked as exc:
@@ -246,6 +255,46 @@ def _check_endpoints(cfg: PlannerConfig, centers, radii) -> None:
             raise path.PlanningError(f"the {name} {_point(getattr(cfg, name))} lies inside obstacles[{inside[0] + 1}]")
 
 
+#: most integrations of the path by :func:`steer_to_goal`
+AIM_ROUNDS = 4
+
+
+def steer_to_goal(cfg: PlannerConfig, rt: route.Route, offsets, fld: apf.Field, kappa_max: float,
+                  steering: path.SteeringParams) -> path.GeometricPath:
+    """The steered path along ``rt`` in the field ``fld`` (:class:`RouteGuide`), ending on the goal.
+
+    Where a slot's repulsion near the goal deflects the homing, so that the centre passes
+    the goal farther than ``steering.goal_tolerance``, the point the sub-goal homes on is
+    moved by minus the miss and the path integrated again (a shooting on the end point), at
+    most :data:`AIM_ROUNDS` times; a path that passes within ``steering.pass_tolerance`` is
+    kept if no round does better.
+
+    Raises
+    ------
+    path.PlanningError
+        As :func:`wmr.path.steer_path`, from the last round.
+    """
+    aim, best, error = np.zeros(2), None, None
+    for _ in range(AIM_ROUNDS):
+        guide = RouteGuide(rt, offsets, fld, cfg.lookahead, steering, aim)
+        try:
+            geo = path.steer_path(guide.force, cfg.start, cfg.goal, kappa_max, steering, guide.progress, rt.length)
+        except path.PlanningError as exc:
+            if exc.miss is None:
+                raise
+            error, miss = exc, np.asarray(exc.miss)
+        else:
+            miss = np.array([geo.x[-1] - cfg.goal[0], geo.y[-1] - cfg.goal[1]])
+            if best is None or np.hypot(*miss) < np.hypot(best.x[-1] - cfg.goal[0], best.y[-1] - cfg.goal[1]):
+                best = geo
+            if np.hypot(*miss) <= steering.goal_tolerance:
+                break
+        aim = aim - miss
+    if best is None:
+        raise error
+    return best
+
+
 def _follow(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, steering: path.SteeringParams,
             turn_radius: float | None) -> Plan:
     """Plan along the route of :func:`find_route` (start model ``turn_radius``), growing the
@@ -254,8 +303,7 @@ def _follow(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, steerin
     extra = np.zeros(len(centers))
     for _ in range(INFLATION_ROUNDS):
         rt = find_route(cfg, centers, radii, offsets, p, turn_radius, extra)
-        guide = RouteGuide(rt, offsets, build_field(cfg, centers, radii, p, extra), cfg.lookahead, steering)
-        geo = path.steer_path(guide.force, cfg.start, cfg.goal, kappa_max, steering, guide.progress, rt.length)
+        geo = steer_to_goal(cfg, rt, offsets, build_field(cfg, centers, radii, p, extra), kappa_max, steering)
         law = _timing(geo, offsets, p, cfg)
         traj = vs.CentreTrajectory(geo, law)
         t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)

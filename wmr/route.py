@@ -167,22 +167,25 @@ def _piece_project(piece, x: float, y: float) -> tuple[float, float, float, floa
 
 
 # --------------------------------------------------------------------------- the disc's circles
-def inflated_radii(centers, radii, disc: float, want, start, goal) -> np.ndarray:
-    """Radii ``a_k`` of the obstacles grown by the disc and, where it fits, by ``want``.
+def inflated_radii(centers, radii, disc: float, margin, start, goal, extra=0.0) -> np.ndarray:
+    """Radii ``a_k`` of the obstacles grown by the disc, by ``margin`` where it fits and by ``extra``.
 
-    ``a_k = r_k + disc + m_k`` with ``m_k = min(want_k, g/2 - ENDPOINT_CLEARANCE)`` over every
-    neighbour j whose gap ``g = |c_k - c_j| - (r_k + disc) - (r_j + disc)`` the bare disc passes
-    (``g >= 2 ENDPOINT_CLEARANCE``): the margin never closes a gap the disc fits through, it
-    shrinks to what the gap leaves.  Then, so that the route can begin and end, ``a_k`` is at
-    most the distance from c_k to the start and to the goal, less ``ENDPOINT_CLEARANCE``
-    (an endpoint inside a grown circle shrinks that circle to what the endpoint leaves).
+    ``a_k = r_k + disc + m_k + extra_k`` with ``m_k = min(margin, g/2 - ENDPOINT_CLEARANCE)`` over
+    every neighbour j whose gap ``g = |c_k - c_j| - (r_k + disc) - (r_j + disc)`` the bare disc
+    passes (``g >= 2 ENDPOINT_CLEARANCE``): the margin never closes a gap the disc fits through,
+    it shrinks to what the gap leaves.  ``extra`` (the planner's growth where a robot came too
+    close, which the disc does not see) is added whether it fits or not.  Then, so that the
+    route can begin and end, ``a_k`` is at most the distance from c_k to the start and to the
+    goal, less ``ENDPOINT_CLEARANCE`` (an endpoint inside a grown circle shrinks that circle to
+    what the endpoint leaves).
 
     Parameters
     ----------
     centers : (K, 2) obstacle centres [m];  radii : (K,) obstacle radii [m]
     disc : float  radius of the formation's enclosing disc, R + body_radius [m]
-    want : float or (K,)  clearance wanted beyond the disc (the planner's margin) [m]
+    margin : float  clearance wanted beyond the disc where it fits (the planner's margin) [m]
     start, goal : (2,) the route's endpoints [m]
+    extra : float or (K,)  further growth [m]
 
     Returns
     -------
@@ -190,14 +193,14 @@ def inflated_radii(centers, radii, disc: float, want, start, goal) -> np.ndarray
     """
     centers = np.asarray(centers, float).reshape(-1, 2)
     base = np.asarray(radii, float).reshape(-1) + disc
-    m = np.broadcast_to(np.asarray(want, float), base.shape).copy()
+    m = np.full(base.shape, float(margin))
     if len(base) > 1:
         dist = np.hypot(*(centers[:, None, :] - centers[None, :, :]).transpose(2, 0, 1))
         gap = dist - base[:, None] - base[None, :]
         np.fill_diagonal(gap, -np.inf)
         cap = np.where(gap >= 2.0 * ENDPOINT_CLEARANCE, 0.5 * gap - ENDPOINT_CLEARANCE, np.inf)
         m = np.minimum(m, np.min(cap, axis=1))
-    a = base + m
+    a = base + m + np.broadcast_to(np.asarray(extra, float), base.shape)
     for point in (start, goal):
         d = np.hypot(*(centers - np.asarray(point, float)[:2]).T)
         a = np.minimum(a, d - ENDPOINT_CLEARANCE)
