@@ -1,7 +1,7 @@
 """Cross-master agreement: the paper scenario exported as SSP runs in DNV's libcosim (libcosimpy)
 and in ecos (ecospy's library and its ``ecos`` command-line tool) as in our Jacobi master.
 
-Stop time 14 s (280 steps of 0.05 s) instead of the full 71.4 s: it covers the start-up
+Stop time 14 s (280 steps of 0.05 s) instead of the full 52.8 s: it covers the start-up
 transient (robots converging from off-slot poses, torques at their limits) and the torque
 disturbance on robot1 (10-12 s) with 2 s of recovery, and keeps this file at about a minute on
 the 2-core machine; full runs of all four controllers in two masters would take over 3 minutes.
@@ -99,7 +99,7 @@ def test_ecos_command_line_tool_matches_our_master(paper, tmp_path):
     host: libpython preloaded, our interpreter first on PATH (interop.host_environment).
 
     The tool adds up the step (0.05 * 280 summed is 14.000000000000064 > 14), so for 14 s its
-    CSV ends at t = 13.95 s; for the paper's 71.4 s it ends at the stop time."""
+    CSV ends at t = 13.95 s; for the paper's 52.8 s (1056 steps summed: 52.79999999999914) it ends at the stop time."""
     ssp, variables, ours = paper("fl")
     theirs = interop.run_ecos_cli(ssp, variables, STEP, STOP, tmp_path)
     n = int(round(STOP / STEP))
