@@ -14,6 +14,11 @@ and the tests.  It chooses the way globally and shapes the motion locally:
    again), and the cruise speed such that every robot's reference wheel speed
    stays within ``SPEED_FRACTION`` of its limit and its feedforward torque
    within ``TORQUE_FRACTION`` of its limit.
+
+The route is a pure function of a start pose and obstacle circles and takes
+milliseconds, and :class:`RouteGuide` takes its field as an argument: a reactive
+planner can find the route again from the centre's current pose and build the
+field on the obstacles' predicted positions.
 """
 from __future__ import annotations
 
@@ -235,10 +240,11 @@ def find_route(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, turn
         except route.RouteBlocked as exc:
             blocked = exc
     what = "leaving the start along its heading " if turn_radius is not None else ""
+    reach = disc - p.body_radius
+    held = f"R {reach:.3g} m of eq. 55" if reach == formation_radius(offsets) else f"{reach:.3g} m to the farthest centre of mass"
     raise route.RouteBlocked(
-        f"no route {what}for the formation's enclosing disc (radius {disc:.3g} m = R {formation_radius(offsets):.3g} m "
-        f"of eq. 55 + body_radius {p.body_radius:g} m) from the start {_point(cfg.start)} to the goal "
-        f"{_point(cfg.goal)}: {blocked}",
+        f"no route {what}for the formation's enclosing disc (radius {disc:.3g} m = {held} + body_radius "
+        f"{p.body_radius:g} m) from the start {_point(cfg.start)} to the goal {_point(cfg.goal)}: {blocked}",
         blocked.start_wall, blocked.goal_wall)
 
 
