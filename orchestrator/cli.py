@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep`` and ``bench``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench`` and ``scenario``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -23,10 +23,11 @@ from controllers.registry import kind_names as controller_kinds
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
 from .cosim.ssp import check_exportable, write_scenario_ssp
-from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, UsageError, one_line
+from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, OneLineParser, UsageError, one_line
+from .layouts import random_text
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
-from .scenario import ScenarioError, load_scenario
+from .scenario import BUILTIN_DIR, MAX_OBSTACLES, MAX_ROBOTS, ScenarioError, builtin_scenarios, load_scenario
 from .studies.report.report import make_report
 from .studies.report.study import STUDY_KINDS
 from .studies.sweep.run import connect, run_sweep
@@ -70,13 +71,6 @@ def _address(text: str) -> str:
     if not _ADDRESS.match(text):
         raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://HOST:PORT, got {text!r}")
     return text
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with bad arguments reported on one line (exit status 2), like bad scenario files."""
-
-    def error(self, message: str):
-        raise UsageError(f"{self.prog}: {message} (see --help)")
 
 
 def _scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -126,9 +120,38 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
+def _count(lo: int, hi: int | None):
+    """argparse type: an integer from ``lo`` to ``hi`` (no upper bound for None)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            span = f">= {lo}" if hi is None else f"from {lo} to {hi}"
+            raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
+        return value
+    return parse
+
+
+def _scenario_command_arguments(parser: argparse.ArgumentParser) -> None:
+    """``formation scenario random|show`` and their options."""
+    sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="{random,show}",
+                                parser_class=OneLineParser)
+    rand = sub.add_parser("random", help="a random obstacle layout as a scenario file (TOML)")
+    rand.add_argument("--seed", type=_count(0, None), required=True, help="seed of the layout (integer >= 0)")
+    rand.add_argument("--robots", type=_count(1, MAX_ROBOTS), default=3,
+                      help=f"number of robots, 1 to {MAX_ROBOTS} (default 3: the paper's formation)")
+    rand.add_argument("--obstacles", type=_count(0, MAX_OBSTACLES),
+                      help=f"number of obstacles, 0 to {MAX_OBSTACLES} (default: 2 to 6, drawn)")
+    rand.add_argument("--out", type=Path, metavar="FILE.toml", help="write here instead of stdout")
+    show = sub.add_parser("show", help="print a built-in scenario file (TOML)")
+    show.add_argument("name", help="built-in scenario: " + ", ".join(builtin_scenarios()))
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="formation", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    ap = OneLineParser(prog="formation", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     run = sub.add_parser("run", help="simulate a scenario (or an SSP file) as a co-simulation of FMUs")
     _scenario_arguments(run)
     run.add_argument("--system", type=Path, metavar="FILE.ssp",
@@ -151,6 +174,8 @@ def _parser() -> argparse.ArgumentParser:
                                                   "print a table, write JSON"))
     _sweep_arguments(sub.add_parser("sweep", help="run a batch study (Cartesian axes or Monte Carlo) on a Dask "
                                                   "cluster"))
+    _scenario_command_arguments(sub.add_parser("scenario", help="write scenario files: a random obstacle layout, "
+                                                                "or a built-in scenario"))
     return ap
 
 
@@ -302,10 +327,32 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_scenario(args) -> int:
+    """``formation scenario show NAME`` prints a built-in scenario file; ``random`` writes a random layout
+    (:func:`orchestrator.layouts.random_scenario`) to stdout or ``--out``."""
+    if args.scenario_command == "show":
+        if args.name not in builtin_scenarios():
+            raise UsageError(f"formation scenario show: unknown scenario {args.name!r} "
+                             f"(built-in: {', '.join(builtin_scenarios())})")
+        sys.stdout.write((BUILTIN_DIR / f"{args.name}.toml").read_text(encoding="utf-8"))
+        return 0
+    text = random_text(args.seed, args.robots, args.obstacles)
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    try:
+        args.out.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"formation scenario random: --out {args.out}: expected a file that can be written "
+                         f"({exc.strerror or exc})") from None
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
 def _commands() -> dict:
     """Command name -> its function (looked up when called)."""
     return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
-            "sweep": cmd_sweep, "bench": cmd_bench}
+            "sweep": cmd_sweep, "bench": cmd_bench, "scenario": cmd_scenario}
 
 
 def main(argv=None) -> int:

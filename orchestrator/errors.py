@@ -9,6 +9,8 @@ raise :class:`UsageError`.
 """
 from __future__ import annotations
 
+import argparse
+
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -27,3 +29,11 @@ def shorten(text: object, limit: int) -> str:
     """:func:`one_line` of ``text`` (``"no message"`` when empty), cut to ``limit`` characters with ``...``."""
     text = one_line(text or "no message")
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with bad arguments reported on one line (:class:`UsageError`, exit status 2), like bad
+    scenario files."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message} (see --help)")
