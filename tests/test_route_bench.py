@@ -1,6 +1,8 @@
 """The route benchmark's record and summary (a measurement script: nothing here times anything)."""
 import json
 
+import pytest
+
 from orchestrator.bench import route_bench
 
 
@@ -57,3 +59,17 @@ def test_bad_options_exit_2(capsys):
     assert route_bench.main(["--seeds", "x-3"]) == 2
     assert "--seeds" in capsys.readouterr().err
     assert route_bench.main(["--robots", "9"]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_simulate_runs_every_planned_layout_in_closed_loop(built_fmus, tmp_path):
+    """Two generated layouts through the run pipeline with fl: each run's safety verdicts land in its record."""
+    records = [route_bench.evaluate(seed, 3) for seed in (3, 4)]
+    route_bench.simulate(records, "fl", tmp_path, built_fmus, workers=2)
+    for r in records:
+        assert r["run_status"] == "ok" and r["goal_reached"] and r["collision_free"], r
+        assert (tmp_path / f"seed_{r['seed']}" / "metrics.json").is_file()
+        assert r["min_obstacle_clearance"] > 0 and r["min_robot_gap"] > 0
+    text = "\n".join(route_bench.summary(records))
+    assert "closed loop: 2 of 2 planned layouts ran to their stop time; goal reached in 2, collision-free in 2" in text
