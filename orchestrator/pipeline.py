@@ -35,8 +35,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from tqdm import tqdm
-
 from fmus.build import fmu_source_hash, source_hash
 
 from .cosim.master import Bound, Master, MasterError, RunResult, Streak
@@ -44,6 +42,7 @@ from .cosim.recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
 from .cosim.ssp import SCENARIO_RESOURCE, SspSystem, mismatch, read_ssp, recorded_outputs, scenario_of
 from .cosim.system import build_system, controller_name
 from .planning import plan_scenario, stop_time_for
+from .progress import progress_bar
 from .results.metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
 from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
 
@@ -105,8 +104,8 @@ class Outcome:
 
 
 def _progress_bar(n_steps: int, h: float):
-    bar = tqdm(total=n_steps, unit="step", desc="simulating", dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} steps [{elapsed}<{remaining}] {postfix}")
+    bar = progress_bar(n_steps, unit="step", desc="simulating",
+                       bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} steps [{elapsed}<{remaining}] {postfix}")
 
     def update(k: int, n: int) -> None:
         bar.update(k - bar.n)

@@ -34,12 +34,12 @@ from typing import Iterable, Sequence
 
 import markdown
 import numpy as np
-from tqdm import tqdm
 
 from wmr.formation import pair_position_errors
 
 from ...errors import shorten
 from ...planning import stop_time_for
+from ...progress import progress_bar
 from ...results.metrics import LIMIT_RTOL, RunTable, safety_problems, within_limit
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
@@ -833,7 +833,7 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
     runs_dir = Path(out_dir) / "runs"
     results: dict[str, dict] = {}
     jobs = []
-    bar = tqdm(total=len(runs), unit="run", desc="study", dynamic_ncols=True, disable=not progress)
+    bar = progress_bar(len(runs), unit="run", desc="study", disable=not progress)
 
     def done(job: Job, result: dict) -> None:
         results[job.key] = result

@@ -15,10 +15,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tqdm import tqdm
-
 from ...cosim.build import DEFAULT_FMU_DIR, build
 from ...errors import shorten
+from ...progress import progress_bar
 from ..executor import Job, by_cost
 from ..run_folder import FAILED, OK
 from .results import ResultsFile, is_safe, write_summary
@@ -177,7 +176,7 @@ def _execute(client, runs: list[SweepRun], out_dir: Path, fmus: dict, results, p
     by_id = {r.run_id: r for r in runs}
     jobs = by_cost(Job(r.run_id, out_dir / "runs" / r.run_id, r.scenario, {"run_id": r.run_id, "params": r.params})
                    for r in runs)
-    bar = tqdm(total=len(jobs), unit="run", desc="sweep", dynamic_ncols=True, disable=not progress)
+    bar = progress_bar(len(jobs), unit="run", desc="sweep", disable=not progress)
     counts = {OK: 0, FAILED: 0}
 
     def done(job: Job, outcome: dict) -> None:
@@ -186,8 +185,8 @@ def _execute(client, runs: list[SweepRun], out_dir: Path, fmus: dict, results, p
         counts[OK if outcome["status"] == OK else FAILED] += 1
         if outcome["status"] != OK and progress:
             bar.write(f"  {run.run_id} {_describe(run.params)}: FAILED: {shorten(outcome.get('error'), 160)}")
-        bar.set_postfix_str(f"ok={counts[OK]} failed={counts[FAILED]}")
-        bar.update()
+        bar.set_postfix_str(f"ok={counts[OK]} failed={counts[FAILED]}", refresh=False)
+        bar.update()  # the counts and the bar's n change together: ok + failed == n on every line
 
     try:
         return run_on_dask(client, jobs, fmus, done)
