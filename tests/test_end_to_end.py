@@ -50,7 +50,7 @@ def test_paper_scenario_reaches_the_goal_safely(paper_run):
     assert straight < m["path_length"] < 3 * straight
     assert set(m["robots"]) == {"robot1", "robot2", "robot3"}
     for r in m["robots"].values():
-        assert len(r["control_effort"]) == 2 and len(r["tracking_iae"]) == 3
+        assert set(r["control_effort"]) == {"tauR", "tauL"} and set(r["tracking_iae"]) == {"x", "y", "phi"}
 
 
 @pytest.mark.slow

@@ -158,8 +158,8 @@ def test_constant_torque_effort(scenario):
     tau = np.full(41, 0.1)
     tau[-1] = 5.0  # the last sample is never applied: left-rectangle rule
     m = metrics_of(make_table(scenario, robot1_controller__tauR=tau, robot1_controller__tauL=-0.1), scenario)
-    assert m["robots"]["robot1"]["control_effort"] == pytest.approx([0.02, 0.02])
-    assert m["robots"]["robot2"]["control_effort"] == [0.0, 0.0]
+    assert m["robots"]["robot1"]["control_effort"] == pytest.approx({"tauR": 0.02, "tauL": 0.02})
+    assert m["robots"]["robot2"]["control_effort"] == {"tauR": 0.0, "tauL": 0.0}
     assert m["max_abs_torque"] == pytest.approx(5.0)
 
 
@@ -174,9 +174,9 @@ def test_max_abs_wheel_speed(scenario):
 def test_constant_offset_from_the_reference(scenario):
     m = metrics_of(make_table(scenario, robot1__x=0.3, robot1__y=-0.4), scenario)
     r1 = m["robots"]["robot1"]
-    assert r1["tracking_iae"] == pytest.approx([0.3 * T_END, 0.4 * T_END, 0.0])
+    assert r1["tracking_iae"] == pytest.approx({"x": 0.3 * T_END, "y": 0.4 * T_END, "phi": 0.0})
     assert r1["max_tracking_error"] == pytest.approx(0.5)
-    assert m["robots"]["robot2"]["tracking_iae"] == pytest.approx([0.0, 0.0, 0.0])
+    assert m["robots"]["robot2"]["tracking_iae"] == pytest.approx({"x": 0.0, "y": 0.0, "phi": 0.0})
     assert m["formation_error_rms"] == pytest.approx(0.5)
     assert m["formation_error_max"] == pytest.approx(0.5)
     assert m["final_slot_error"] == pytest.approx(0.5)
@@ -186,12 +186,62 @@ def test_equal_offsets_keep_the_formation(scenario):
     m = metrics_of(make_table(scenario, robot1__x=0.3, robot1__y=-0.4, robot2__x=1.3, robot2__y=-0.4), scenario)
     assert m["formation_error_rms"] == pytest.approx(0.0, abs=1e-12)
     assert m["formation_error_max"] == pytest.approx(0.0, abs=1e-12)
-    assert m["robots"]["robot2"]["tracking_iae"] == pytest.approx([0.3 * T_END, 0.4 * T_END, 0.0])
+    assert m["robots"]["robot2"]["tracking_iae"] == pytest.approx({"x": 0.3 * T_END, "y": 0.4 * T_END, "phi": 0.0})
 
 
 def test_heading_error_is_wrapped(scenario):
     m = metrics_of(make_table(scenario, robot1__phi=2.0 * math.pi - 0.1), scenario)
-    assert m["robots"]["robot1"]["tracking_iae"] == pytest.approx([0.0, 0.0, 0.1 * T_END])
+    assert m["robots"]["robot1"]["tracking_iae"] == pytest.approx({"x": 0.0, "y": 0.0, "phi": 0.1 * T_END})
+
+
+def disturbed(scenario, windows=((1.0, 1.5),)):
+    """``scenario`` with a disturbance on robot1 over each (start, stop) of ``windows``."""
+    return scenario_from_dict({
+        "simulation": {"step_size": H, "stop_time": T_END},
+        "robot": {"body_radius": 0.15, "max_torque": 0.25, "max_wheel_speed": 12.0},
+        "robots": [{"name": r.name, "offset": list(r.offset), "initial_pose": list(r.initial_pose)}
+                   for r in scenario.robots],
+        "planner": {"start": [0.5, 0.0, 0.0], "goal": [3.0, 0.0]},
+        "obstacles": [{"center": list(o.center), "radius": o.radius} for o in scenario.obstacles],
+        "disturbances": [{"robot": "robot1", "start": a, "stop": b, "torque": [0.1, -0.1]} for a, b in windows],
+    }, "synthetic")
+
+
+def test_windowed_metrics_from_the_disturbance_on(scenario):
+    s = disturbed(scenario, ((1.0, 1.5), (1.6, 1.8)))
+    time = np.linspace(0.0, T_END, round(T_END / H) + 1)
+    # robot1 0.3 m off in x before t = 1 s (the start-up transient), 0.1 m off after; torque 0.2 N.m after
+    x = np.where(time < 1.0 - 1e-9, 0.3, 0.1)
+    tau = np.where(time < 1.0 - 1e-9, 0.0, 0.2)
+    m = metrics_of(make_table(s, robot1__x=x, robot1_controller__tauR=tau), s)
+    late = m["from_disturbance"]
+    assert late["start"] == 1.0 and late["stop"] == pytest.approx(T_END)
+    assert late["formation_error_rms"] == pytest.approx(0.1) and late["formation_error_max"] == pytest.approx(0.1)
+    assert m["formation_error_rms"] > 0.2  # the whole run is dominated by the first second
+    r1 = late["robots"]["robot1"]
+    assert r1["tracking_iae"] == pytest.approx({"x": 0.1 * (T_END - 1.0), "y": 0.0, "phi": 0.0})
+    assert r1["control_effort"] == pytest.approx({"tauR": 0.04 * (T_END - 1.0), "tauL": 0.0})
+    assert late["robots"]["robot2"]["tracking_iae"] == pytest.approx({"x": 0.0, "y": 0.0, "phi": 0.0})
+    first, second = m["disturbance_windows"]
+    assert (first["robot"], first["start"], first["stop"]) == ("robot1", 1.0, 1.5)
+    assert first["robots"]["robot1"]["tracking_iae"]["x"] == pytest.approx(0.1 * 0.5)
+    assert second["robots"]["robot1"]["control_effort"]["tauR"] == pytest.approx(0.04 * 0.2)
+    # the whole-run figures are unchanged by the windows
+    assert m["robots"]["robot1"]["tracking_iae"]["x"] == pytest.approx(
+        np.trapezoid(np.abs(x), time))
+
+
+def test_windows_without_a_disturbance_or_before_it_are_null(scenario):
+    m = metrics_of(make_table(scenario, robot1__x=0.3), scenario)
+    assert m["from_disturbance"]["start"] is None and m["from_disturbance"]["formation_error_rms"] is None
+    assert m["disturbance_windows"] == []
+    late = disturbed(scenario, ((5.0, 6.0),))  # after the end of the 2 s recording
+    m = metrics_of(make_table(late), late)
+    assert m["from_disturbance"]["start"] == 5.0 and m["from_disturbance"]["formation_error_rms"] is None
+    assert m["disturbance_windows"][0]["robots"]["robot1"]["tracking_iae"]["x"] is None
+    json.dumps(to_json_value(m), allow_nan=False)
+    assert any("from the disturbance on" in line for line in summary_lines(metrics_of(
+        make_table(disturbed(scenario)), disturbed(scenario))))
 
 
 def test_one_robot_has_no_pairs():
@@ -275,7 +325,7 @@ def test_json_round_trip_without_obstacles(tmp_path):
     back = json.loads(path.read_text(encoding="utf-8"))
     assert back == to_json_value(m) == json.loads(json.dumps(m))
     assert back["min_obstacle_clearance"] is None
-    assert back["robots"]["robot1"]["tracking_iae"] == pytest.approx([0.6, 0.0, 0.0])
+    assert back["robots"]["robot1"]["tracking_iae"] == pytest.approx({"x": 0.6, "y": 0.0, "phi": 0.0})
 
 
 def test_write_metrics_turns_inf_and_nan_into_null(tmp_path):

@@ -145,8 +145,8 @@ def test_report_holds_table5_claims_and_figures(study):
         assert ("| yes |" in row) == run["safe"] and ("| **NO**: " in row) == (not run["safe"]), row
     # the Table 5 analogue holds the numbers of metrics.json
     m = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
-    u1 = m["robots"]["robot1"]["control_effort"][0]
-    e3 = m["robots"]["robot1"]["tracking_iae"][2]
+    u1 = m["robots"]["robot1"]["control_effort"]["tauR"]
+    e3 = m["robots"]["robot1"]["tracking_iae"]["phi"]
     assert f"| FL | robot1 | {u1:.4f} |" in md and f"{e3:.4f}" in md
 
 
@@ -159,9 +159,12 @@ def test_claims_follow_the_metrics(study, tmp_path):
         {k: c.verdict for k, c in claims.items()}
     on = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
     off = json.loads((out / "runs" / "fl_no_formation" / "metrics.json").read_text())
-    expected = REPRODUCED if on["formation_error_rms"] < off["formation_error_rms"] else NOT_REPRODUCED
-    assert claims["a.fl"].verdict == expected
-    assert f"{on['formation_error_rms']:.4g}" in claims["a.fl"].evidence
+    late_on, late_off = on["from_disturbance"], off["from_disturbance"]
+    expected = REPRODUCED if late_on["formation_error_rms"] < late_off["formation_error_rms"] else NOT_REPRODUCED
+    assert claims["a.fl"].verdict == expected  # decided from the disturbance on
+    assert f"decided from the disturbance's start (t = {late_on['start']:g} s) on" in claims["a.fl"].evidence
+    assert f"{late_on['formation_error_rms']:.4g}" in claims["a.fl"].evidence
+    assert f"{on['formation_error_rms']:.4g}" in claims["a.fl"].evidence  # the whole run is shown too
     for kind in ("mpc", "laguerre", "nmpc"):
         assert claims[f"a.{kind}"].verdict == NOT_RUN
     assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
@@ -171,11 +174,12 @@ def test_claims_follow_the_metrics(study, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     # the formation term now makes things worse, and one torque exceeds its limit
-    edited = dict(on, formation_error_rms=10 * off["formation_error_rms"], max_abs_torque=1.0)
+    worse = 10 * late_off["formation_error_rms"]
+    edited = dict(on, from_disturbance=dict(late_on, formation_error_rms=worse), max_abs_torque=1.0)
     (copy / "runs" / "fl_formation" / "metrics.json").write_text(json.dumps(edited))
     changed = {c.id: c for c in claims_from_runs(copy)}
     assert changed["a.fl"].verdict == NOT_REPRODUCED
-    assert f"{10 * off['formation_error_rms']:.4g}" in changed["a.fl"].evidence
+    assert f"{worse:.4g}" in changed["a.fl"].evidence
     assert changed["b"].verdict == NOT_REPRODUCED and "fl_formation" in changed["b"].evidence
     # and the regenerated report says so
     built = build_report(copy, load_scenario("paper"))

@@ -327,7 +327,8 @@ def test_results_file_streams_rows_resumes_and_locks(tmp_path):
     out.mkdir()
     first, second, third = sweep.runs
     metrics = {"controller": "fl", "formation_error_rms": 0.125, "goal_reached": False, "limits": {"max_torque": 0.25},
-               "robots": {"robot1": {"tracking_iae": [1.0, 2.0, 0.1], "control_effort": [0.5, 0.25]}}}
+               "robots": {"robot1": {"tracking_iae": {"x": 1.0, "y": 2.0, "phi": 0.1},
+                                      "control_effort": {"tauR": 0.5, "tauL": 0.25}}}}
     with ResultsFile(out, sweep) as results:
         assert results.finished_ids() == set()
         results.append(first, {"status": "ok", "metrics": metrics, "task_wall_s": 1.5, "worker": "h:1"})

@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.interface import STATE_SIGNALS, TORQUES
 from orchestrator.results.contact import chord_approach, chords
 from orchestrator.scenario import Scenario
 from wmr.formation import pair_position_errors, tracking_error
 
 __all__ = [
-    "GOAL_TOLERANCE", "SLOT_TOLERANCE", "FALLBACK_STATUS", "LIMIT_RTOL", "FIRST_COLLISION_FIELDS", "RunTable",
+    "GOAL_TOLERANCE", "SLOT_TOLERANCE", "EFFORT_COMPONENTS", "TRACKING_COMPONENTS", "FALLBACK_STATUS", "LIMIT_RTOL", "FIRST_COLLISION_FIELDS", "RunTable",
     "compute_metrics", "within_limit", "write_metrics", "summary_lines", "safety_problems", "to_json_value",
 ]
 
@@ -380,8 +381,13 @@ def _formation_errors(sig: _Signals) -> tuple[float, float]:
     return float(np.sqrt(np.mean(errors**2))), float(np.max(errors))
 
 
-def _control_effort(time: np.ndarray, torque: np.ndarray) -> list[float]:
-    """[sum tauR^2 h, sum tauL^2 h] with each sample held until the next one [N^2.m^2.s].
+#: names of the control-effort components (the controllers' torque outputs) and of the tracking-IAE components
+EFFORT_COMPONENTS = TORQUES
+TRACKING_COMPONENTS = STATE_SIGNALS[:3]
+
+
+def _control_effort(time: np.ndarray, torque: np.ndarray) -> dict[str, float]:
+    """``{tauR: sum tauR^2 h, tauL: sum tauL^2 h}`` with each sample held until the next one [N^2.m^2.s].
 
     Parameters
     ----------
@@ -389,11 +395,11 @@ def _control_effort(time: np.ndarray, torque: np.ndarray) -> list[float]:
     torque : (T, 2) array [N.m]
     """
     h = np.diff(time)
-    return [float(np.sum(torque[:-1, k] ** 2 * h)) for k in range(2)]
+    return {name: float(np.sum(torque[:-1, k] ** 2 * h)) for k, name in enumerate(EFFORT_COMPONENTS)}
 
 
-def _tracking_iae(time: np.ndarray, pose: np.ndarray, ref: np.ndarray) -> list[float]:
-    """[int |e_x| dt, int |e_y| dt, int |e_phi| dt] by the trapezoid rule [m.s, m.s, rad.s].
+def _tracking_iae(time: np.ndarray, pose: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    """``{x: int |e_x| dt, y: int |e_y| dt, phi: int |e_phi| dt}`` by the trapezoid rule [m.s, m.s, rad.s].
 
     Parameters
     ----------
@@ -401,7 +407,7 @@ def _tracking_iae(time: np.ndarray, pose: np.ndarray, ref: np.ndarray) -> list[f
     pose, ref : (T, 3) arrays of x [m], y [m], phi [rad]
     """
     e = np.abs(tracking_error(pose, ref))
-    return [float(np.trapezoid(e[:, k], time)) for k in range(3)]
+    return {name: float(np.trapezoid(e[:, k], time)) for k, name in enumerate(TRACKING_COMPONENTS)}
 
 
 def _robot_metrics(sig: _Signals, n: int) -> dict:
@@ -412,6 +418,45 @@ def _robot_metrics(sig: _Signals, n: int) -> dict:
         "tracking_iae": _tracking_iae(sig.time, sig.pose[:, n], sig.ref[:, n]),
         "max_tracking_error": _float(np.max(position_error)),
     }
+
+
+def _window_robot(time: np.ndarray, pose: np.ndarray, ref: np.ndarray, torque: np.ndarray) -> dict:
+    """``tracking_iae`` and ``control_effort`` of one robot over the samples given, shapes (T,), (T, 3), (T, 3), (T, 2)."""
+    return {"tracking_iae": _tracking_iae(time, pose, ref), "control_effort": _control_effort(time, torque)}
+
+
+def _window_metrics(sig: _Signals | None, start: float | None, stop: float | None, names: tuple[str, ...]) -> dict:
+    """The formation error and every robot's tracking IAE and control effort over ``start <= t <= stop``.
+
+    ``stop`` None: to the last sample.  Values are None when there is no window (``start``
+    None), no recording, or fewer than two samples in it (the run ended before the window).
+    """
+    empty = {"start": start, "stop": stop, "formation_error_rms": None, "formation_error_max": None,
+             "robots": {name: {"tracking_iae": dict.fromkeys(TRACKING_COMPONENTS),
+                               "control_effort": dict.fromkeys(EFFORT_COMPONENTS)} for name in names}}
+    if sig is None or start is None:
+        return empty
+    keep = (sig.time >= start - 1e-9) & (sig.time <= (np.inf if stop is None else stop + 1e-9))
+    if np.count_nonzero(keep) < 2:
+        return empty
+    window = _Signals(sig.names, sig.time[keep], sig.pose[keep], sig.ref[keep], sig.wheel_speed[keep],
+                      sig.torque[keep], sig.status[keep], sig.solve_time[keep], sig.vc[keep])
+    rms, peak = _formation_errors(window)
+    return {"start": start, "stop": float(window.time[-1]) if stop is None else stop,
+            "formation_error_rms": rms, "formation_error_max": peak,
+            "robots": {name: _window_robot(window.time, window.pose[:, n], window.ref[:, n], window.torque[:, n])
+                       for n, name in enumerate(sig.names)}}
+
+
+def _disturbance_metrics(sig: _Signals | None, scenario: Scenario) -> dict:
+    """``from_disturbance`` (from the first disturbance's start to the end) and
+    ``disturbance_windows`` (each ``[[disturbances]]`` entry's [start, stop]), see :func:`compute_metrics`."""
+    names = tuple(spec.name for spec in scenario.robots)
+    first = min((d.start for d in scenario.disturbances), default=None)
+    windows = []
+    for d in scenario.disturbances:
+        windows.append({"robot": d.robot, **_window_metrics(sig, d.start, d.stop, names)})
+    return {"from_disturbance": _window_metrics(sig, first, None, names), "disturbance_windows": windows}
 
 
 def _step_times_ms(solve_time: np.ndarray) -> dict:
@@ -494,8 +539,19 @@ def compute_metrics(table: RunTable, scenario: Scenario, *, wall_time_s: float, 
         - ``formation_error_rms``, ``formation_error_max`` [m]: over time and
           robot pairs of |(p_i - p_j) - (p_di - p_dj)| (0 for one robot);
         - ``solver_failures`` (int): controller samples with status 2, summed over controllers;
-        - ``robots``: name -> ``control_effort`` [N^2.m^2.s] (tauR, tauL),
-          ``tracking_iae`` [m.s, m.s, rad.s] (x, y, phi), ``max_tracking_error`` [m];
+        - ``robots``: name -> ``control_effort`` ``{tauR, tauL}`` [N^2.m^2.s] (integral of
+          the commanded torque squared, each sample held until the next), ``tracking_iae``
+          ``{x, y, phi}`` [m.s, m.s, rad.s] (integral of |pose - reference| by the trapezoid
+          rule), ``max_tracking_error`` [m] (peak distance from the reference), all over the whole run;
+        - ``from_disturbance``: the same from the first ``[[disturbances]]`` entry's start to
+          the end of the run, after the start-up transient: ``start`` [s] (None without a
+          disturbance), ``stop`` [s] (the last sample), ``formation_error_rms``,
+          ``formation_error_max`` [m], ``robots``: name -> ``tracking_iae`` ``{x, y, phi}``
+          [m.s, m.s, rad.s] and ``control_effort`` ``{tauR, tauL}`` [N^2.m^2.s]; values None
+          without a disturbance or when the run ended before it started;
+        - ``disturbance_windows``: one entry per ``[[disturbances]]`` entry, in the scenario's
+          order: ``robot`` (the disturbed one), ``start``, ``stop`` [s] (its interval) and the
+          keys of ``from_disturbance`` over ``start <= t <= stop``;
         - ``wall_time_s`` [s], ``real_time_factor`` (simulated / wall time);
         - ``controller_step_ms``: ``median`` and ``p95`` of the controllers'
           solve times after their first sample [ms];
@@ -518,7 +574,7 @@ def compute_metrics(table: RunTable, scenario: Scenario, *, wall_time_s: float, 
     if len(table):
         result.update(_run_metrics(_gather(table, scenario), scenario))
     else:
-        result.update(_empty_metrics(tuple(spec.name for spec in scenario.robots)))
+        result.update(_empty_metrics(scenario))
     result["real_time_factor"] = _real_time_factor(table.time, wall_time_s)
     result["final_time"] = float(table.time[-1]) if len(table) else None
     return result
@@ -563,12 +619,14 @@ def _run_metrics(sig: _Signals, scenario: Scenario) -> dict:
         "formation_error_max": peak,
         "solver_failures": int(np.count_nonzero(np.round(sig.status) == FALLBACK_STATUS)),
         "robots": {name: _robot_metrics(sig, n) for n, name in enumerate(sig.names)},
+        **_disturbance_metrics(sig, scenario),
         "controller_step_ms": _step_times_ms(sig.solve_time),
     }
 
 
-def _empty_metrics(names: tuple[str, ...]) -> dict:
+def _empty_metrics(scenario: Scenario) -> dict:
     """The metrics of a run that recorded no row (it failed before the first point)."""
+    names = tuple(spec.name for spec in scenario.robots)
     return {
         "goal_reached": False, "goal_error": None, "final_slot_error": None, "time_to_goal": None,
         "safe": False, "collision_free": None, "first_collision": None,
@@ -577,8 +635,10 @@ def _empty_metrics(names: tuple[str, ...]) -> dict:
         "limits_respected": {"torque": None, "wheel_speed": None}, "path_length": None,
         "formation_error_rms": None, "formation_error_max": None,
         "solver_failures": 0,
-        "robots": {name: {"control_effort": [0.0, 0.0], "tracking_iae": [0.0, 0.0, 0.0],
+        "robots": {name: {"control_effort": dict.fromkeys(EFFORT_COMPONENTS, 0.0),
+                          "tracking_iae": dict.fromkeys(TRACKING_COMPONENTS, 0.0),
                           "max_tracking_error": None} for name in names},
+        **_disturbance_metrics(None, scenario),
         "controller_step_ms": {"median": None, "p95": None},
     }
 
@@ -743,9 +803,18 @@ def _timing_line(m: dict) -> str:
 
 
 def _robot_line(name: str, r: dict) -> str:
-    effort = ", ".join(f"{v:.4f}" for v in r["control_effort"])
+    effort = ", ".join(f"{k} {v:.4f}" for k, v in r["control_effort"].items())
     return (f"  {name}: max tracking error {_fmt(r.get('max_tracking_error'), 'm')}, "
-            f"effort [{effort}] N^2.m^2.s")
+            f"effort {effort} N^2.m^2.s")
+
+
+def _disturbance_line(m: dict) -> str | None:
+    """The formation error from the first disturbance on, or None without one."""
+    late = m.get("from_disturbance") or {}
+    if late.get("start") is None:
+        return None
+    return (f"  from the disturbance on (t >= {late['start']:g} s): rms {_fmt(late.get('formation_error_rms'), 'm')}, "
+            f"max {_fmt(late.get('formation_error_max'), 'm')}")
 
 
 def summary_lines(metrics: dict) -> list[str]:
@@ -785,6 +854,7 @@ def summary_lines(metrics: dict) -> list[str]:
                                                    "rad/s", 2),
         f"formation error:       rms {_fmt(m.get('formation_error_rms'), 'm')}, "
         f"max {_fmt(m.get('formation_error_max'), 'm')}",
+        *filter(None, [_disturbance_line(m)]),
         f"solver failures:       {m.get('solver_failures')}",
         _timing_line(m),
         "robots:",

@@ -370,14 +370,14 @@ def tracking_total(metrics: Mapping | None) -> float | None:
     """Sum over robots of the tracking IAE of x, y [m.s] and phi [rad.s] (Table 5's E1 + E2 + E3)."""
     if not metrics or not metrics.get("robots") or metrics.get("final_time") is None:
         return None
-    return float(sum(sum(r["tracking_iae"]) for r in metrics["robots"].values()))
+    return float(sum(sum(r["tracking_iae"].values()) for r in metrics["robots"].values()))
 
 
 def effort_total(metrics: Mapping | None) -> float | None:
     """Sum over robots and wheels of the control effort [N^2.m^2.s] (Table 5's U1 + U2)."""
     if not metrics or not metrics.get("robots") or metrics.get("final_time") is None:
         return None
-    return float(sum(sum(r["control_effort"]) for r in metrics["robots"].values()))
+    return float(sum(sum(r["control_effort"].values()) for r in metrics["robots"].values()))
 
 
 def plot_comparison(groups: Mapping[str, Mapping[str, Mapping | None]], path: str | PathLike,

@@ -33,14 +33,12 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import markdown
-import numpy as np
-
-from wmr.formation import pair_position_errors
 
 from ...errors import shorten
 from ...planning import stop_time_for
 from ...progress import progress_bar
-from ...results.metrics import LIMIT_RTOL, RunTable, safety_problems, within_limit
+from ...results.metrics import (EFFORT_COMPONENTS, LIMIT_RTOL, TRACKING_COMPONENTS, RunTable, safety_problems,
+                                within_limit)
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
 from ..run_folder import OK, RUNNING, fresh_folder
@@ -137,58 +135,50 @@ def _missing(records: Sequence[RunRecord], needed: dict[str, RunRecord | None]) 
 
 
 def _tracking(m: dict) -> tuple[float, float, float]:
-    """(total, position part, heading part) of the tracking IAE summed over robots."""
-    pos = sum(r["tracking_iae"][0] + r["tracking_iae"][1] for r in m["robots"].values())
-    head = sum(r["tracking_iae"][2] for r in m["robots"].values())
+    """(total, position part [m.s], heading part [rad.s]) of the tracking IAE summed over robots."""
+    pos = sum(r["tracking_iae"]["x"] + r["tracking_iae"]["y"] for r in m["robots"].values())
+    head = sum(r["tracking_iae"]["phi"] for r in m["robots"].values())
     return pos + head, pos, head
+
+
+def _decisive_rms(m: dict) -> tuple[float | None, str]:
+    """The formation error RMS claim (a) is decided on [m], and which window it is.
+
+    From the first disturbance's start on (``from_disturbance``): the paper's claim is about
+    the response to the disturbance ("when the first robot has disturbance, the other two robot
+    try to compensate"), and the whole-run RMS is dominated by the start-up transient from the
+    off-slot initial poses.  Without a disturbance: the whole run.
+    """
+    late = m.get("from_disturbance") or {}
+    if late.get("start") is not None and late.get("formation_error_rms") is not None:
+        return late["formation_error_rms"], f"from the disturbance's start (t = {late['start']:g} s) on"
+    return m.get("formation_error_rms"), "over the whole run (the scenario has no disturbance)"
 
 
 def _claim_formation(records, kind: str) -> Claim:
     on, off = _find(records, ROLE_NOMINAL, kind, True), _find(records, ROLE_NOMINAL, kind, False)
     label = KIND_LABELS.get(kind, kind)
-    base = dict(id=f"a.{kind}", claim=f"{label}: the formation term reduces the formation error "
-                                      "(formation_error_rms with < without)",
-                paper="Figs. 6 and 11: the formation error \"is reduced in comparison with case (a)\"")
+    base = dict(id=f"a.{kind}", claim=f"{label}: the formation term reduces the formation error from the "
+                                      "disturbance on (from_disturbance.formation_error_rms with < without; "
+                                      "whole run without a disturbance)",
+                paper="Figs. 6 and 11: the formation error \"is reduced in comparison with case (a)\"; "
+                      "the disturbed robot's neighbours \"try to compensate the formation error\"")
     why = _missing(records, {f"{kind} with formation term": on, f"{kind} without formation term": off})
     if why:
         return Claim(**base, verdict=NOT_RUN, evidence=why)
-    with_, without = on.metrics["formation_error_rms"], off.metrics["formation_error_rms"]
+    (with_, window), (without, _) = _decisive_rms(on.metrics), _decisive_rms(off.metrics)
+    if with_ is None or without is None:
+        return Claim(**base, verdict=NOT_RUN, evidence=f"no formation error {window} in the metrics of "
+                                                       f"{on.run.name} or {off.run.name}")
     change = (with_ - without) / without * 100.0 if without else float("nan")
     verdict = REPRODUCED if with_ < without else NOT_REPRODUCED
-    evidence = (f"formation error RMS {_g(with_)} m with the term ({on.run.name}), {_g(without)} m "
-                f"without ({off.run.name}): {change:+.1f} %; max {_g(on.metrics['formation_error_max'])} m "
-                f"against {_g(off.metrics['formation_error_max'])} m")
-    late_on, late_off = _late_formation_rms(on), _late_formation_rms(off)
-    if late_on is not None and late_off is not None:
-        late = (late_on[0] - late_off[0]) / late_off[0] * 100.0 if late_off[0] else float("nan")
-        evidence += (f". Not used for the verdict, from trajectories.csv: RMS from the disturbance's start "
-                     f"(t = {late_on[1]:g} s) on, after the start-up transient, {_g(late_on[0])} m with, "
-                     f"{_g(late_off[0])} m without: {late:+.1f} %")
+    evidence = (f"decided {window}: formation error RMS {_g(with_)} m with the term ({on.run.name}), "
+                f"{_g(without)} m without ({off.run.name}): {change:+.1f} %")
+    whole_on, whole_off = on.metrics["formation_error_rms"], off.metrics["formation_error_rms"]
+    if (on.metrics.get("from_disturbance") or {}).get("start") is not None and whole_off:
+        evidence += (f". Over the whole run, dominated by the start-up transient: {_g(whole_on)} m with, "
+                     f"{_g(whole_off)} m without ({(whole_on - whole_off) / whole_off * 100.0:+.1f} %)")
     return Claim(**base, verdict=verdict, evidence=evidence + _unsafe_note(on, off))
-
-
-def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
-    """RMS over pairs and time of the formation error from the first disturbance's start on [m], and that start.
-
-    Read from the run's trajectories.csv; None without a disturbance, robots or readable columns.
-    """
-    names, disturbances = rec.info.get("robots"), rec.info.get("disturbances")
-    if not names or len(names) < 2 or not disturbances:
-        return None
-    t0 = min(d["start"] for d in disturbances)
-    try:
-        table = RunTable.from_csv(rec.folder / "trajectories.csv")
-        cols = lambda fmt: np.stack([np.stack([table.column(fmt(i, n, s)) for s in ("x", "y")], -1)
-                                     for i, n in enumerate(names, 1)], 1)
-        pose = cols(lambda i, n, s: f"{n}.{s}")
-        ref = cols(lambda i, n, s: f"planner.r{i}_ref_{s}[1]")
-    except (OSError, ValueError, KeyError):
-        return None
-    keep = table.time >= t0
-    if not keep.any():
-        return None
-    errors = np.stack(list(pair_position_errors(pose[keep], ref[keep]).values()), -1)
-    return float(np.sqrt(np.mean(errors**2))), t0
 
 
 def _no_completed_run(records: Sequence[RunRecord]) -> str:
@@ -363,7 +353,9 @@ def table5_rows(records: Sequence[RunRecord], robot_names: Sequence[str], format
                 rows.append([label, name] + ["failed"] * 5)
             else:
                 r = rec.metrics["robots"][name]
-                rows.append([label, name] + [f"{v:.4f}" for v in list(r["control_effort"]) + list(r["tracking_iae"])])
+                values = ([r["control_effort"][k] for k in EFFORT_COMPONENTS]
+                          + [r["tracking_iae"][k] for k in TRACKING_COMPONENTS])
+                rows.append([label, name] + [f"{v:.4f}" for v in values])
     return rows
 
 

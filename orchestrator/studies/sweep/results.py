@@ -7,8 +7,9 @@ run finishes, with the columns (:func:`result_columns`):
 * one column per parameter of the sweep (Monte Carlo: ``sample`` first), the
   value as written in the sweep file (lists as JSON);
 * every metric of :func:`orchestrator.results.metrics.compute_metrics`, nested keys
-  joined with dots and per-robot lists named by component, e.g.
-  ``robots.robot1.tracking_iae.x`` or ``controller_step_ms.p95``; the safety
+  joined with dots and list items numbered, e.g. ``robots.robot1.tracking_iae.x``,
+  ``from_disturbance.formation_error_rms``, ``disturbance_windows[1].robots.robot1.control_effort.tauR``
+  or ``controller_step_ms.p95``; the safety
   verdicts as ``safe``, ``collision_free``, ``first_collision.time``,
   ``first_collision.robot``, ``first_collision.with`` (empty without a
   collision), ``min_robot_gap``, ``limits_respected.torque``,
@@ -58,30 +59,25 @@ WALL_CLOCK_COLUMNS = ("wall_time_s", "real_time_factor", "controller_step_ms.med
 #: metric keys left out of results.csv (constant per sweep, or given by status / error)
 _DROPPED = ("completed", "error")
 _DROPPED_PREFIXES = ("limits.",)
-#: component names of the per-robot list metrics
-_LIST_LABELS = {"control_effort": ("tauR", "tauL"), "tracking_iae": ("x", "y", "phi")}
 #: metrics that are a record or None: None becomes the record's fields, empty (same columns in every row)
 _RECORDS = ("first_collision",)
 
 
 # =========================================================================== columns and cells
 def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
-    """Nested metrics -> ``{"a.b.c": value}``; lists become one key per component
-    (``tracking_iae.x``, ``.y``, ``.phi``; unknown lists ``[1]``, ``[2]``, ...); a record
+    """Nested metrics -> ``{"a.b.c": value}`` (``robots.robot1.tracking_iae.x``); list items
+    become ``[1]``, ``[2]``, ... (``disturbance_windows[1].formation_error_rms``); a record
     metric that is None (``first_collision``) becomes its fields, each None."""
     flat: dict = {}
     for name, value in metrics.items():
         key = f"{prefix}{name}"
         if value is None and not prefix and name in _RECORDS:
             value = dict.fromkeys(FIRST_COLLISION_FIELDS)
-        if isinstance(value, dict):
+        if isinstance(value, (list, tuple)):
+            value = {f"[{k}]": v for k, v in enumerate(value, 1)}
+            flat.update({k.replace(".[", "["): v for k, v in flatten_metrics(value, key + ".").items()})
+        elif isinstance(value, dict):
             flat.update(flatten_metrics(value, key + "."))
-        elif isinstance(value, (list, tuple)):
-            labels = _LIST_LABELS.get(str(name))
-            if labels is None or len(labels) != len(value):
-                labels = [f"[{k}]" for k in range(1, len(value) + 1)]
-            for label, v in zip(labels, value):
-                flat[f"{key}.{label}" if not label.startswith("[") else f"{key}{label}"] = v
         else:
             flat[key] = value
     return flat
