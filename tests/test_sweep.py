@@ -429,7 +429,17 @@ def test_results_rows_and_summary_carry_the_safety_verdicts(tmp_path):
         ("false", "false", "false")
     assert (bad_row["first_collision.time"], bad_row["first_collision.robot"], bad_row["first_collision.with"]) == \
         ("4.35", "robot2", "obstacles[1]")
-    write_summary(sweep, rows, out / "summary.png", out / "summary.md")
+    import matplotlib.figure
+
+    drawn = []
+    real_save = matplotlib.figure.Figure.savefig
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), real_save(fig, *a, **k)))
+        write_summary(sweep, rows, out / "summary.png", out / "summary.md")
+    panels = {ax.get_title(): ax for ax in drawn[0].axes}
+    limits = {"max |wheel speed|": sweep.scenario.robot.max_wheel_speed, "max |torque|": sweep.scenario.robot.max_torque}
+    for title, limit in limits.items():  # the limit is drawn: the 36.69 rad/s run is seen above it
+        assert any(list(line.get_ydata()) == [limit, limit] for line in panels[title].get_lines()), title
     summary = (out / "summary.md").read_text()
     assert "| fl | 2 | 2 | 0 | 2 of 2 | 1 of 2 |" in summary
     assert "## Runs that were not safe" in summary

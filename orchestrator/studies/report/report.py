@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 import os
 import re
 import shutil
@@ -55,29 +56,52 @@ __all__ = [
 #: verdicts of a claim
 REPRODUCED, NOT_REPRODUCED, NOT_RUN = "reproduced", "not reproduced", "not run"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, NOT_RUN)
-#: the figure files, in report order: file stem -> (paper figure, caption)
+#: the figure files, in report order: file stem -> (paper figure, what the paper's figure shows, what ours shows).
+#: Every time figure has the whole run and a zoom on the start-up and on the first disturbance
+#: (orchestrator/studies/report/figures.py, time_windows); controllers keep one colour, line style and marker
 FIGURES = {
-    "fig05_paths_without_formation": ("Fig. 5", "Paths of the robots (solid) and their references (dotted), the "
-                                                "virtual centre (dashed) and the obstacles, without the formation term."),
-    "fig06_formation_error_without_formation": ("Fig. 6", "Formation error |(p_i - p_j) - (p_di - p_dj)| between "
-                                                          "each pair of robots, without the formation term."),
-    "fig07_tracking_error_without_formation": ("Fig. 7", "Tracking errors in x, y and phi of every robot, without "
-                                                         "the formation term."),
-    "fig08_torques_robot1_without_formation": ("Fig. 8", "Wheel torques of the first robot with the torque limit, "
-                                                         "without the formation term."),
-    "fig09_paths_with_formation": ("Fig. 9", "Paths, references, virtual centre and obstacles with the formation term."),
-    "fig10_tracking_error_with_formation": ("Fig. 10", "Tracking errors in x, y and phi of every robot with the "
-                                                       "formation term."),
-    "fig11_formation_error_with_formation": ("Fig. 11", "Formation error between each pair of robots with the "
-                                                        "formation term."),
-    "fig12_torques_robot1_with_formation": ("Fig. 12", "Wheel torques of the first robot with the torque limit, "
-                                                       "with the formation term."),
-    "fig13_wheel_speeds_constraint": ("Fig. 13", "Wheel speeds of every robot (a) with and (b) without the "
-                                                 "wheel-speed constraint, with the limit."),
-    "fig14_wheel_speeds_actual_vs_desired": ("Fig. 14", "Actual (solid) and desired (dashed) wheel speeds (a) "
-                                                        "without and (b) with the wheel-speed constraint."),
-    "comparison": ("Table 5", "The controllers compared: formation error RMS, tracking IAE (sum over robots of "
-                              "E1 + E2 + E3) and control effort (sum over robots of U1 + U2)."),
+    "fig05_paths_without_formation": (
+        "Fig. 5", "the virtual centre's path, the robots' paths and the obstacles with MPC, disturbance on the "
+                  "first robot, without formation control",
+        "the same for every controller (a panel each): paths (solid), references (dotted), virtual centre (dashed), "
+        "bodies at the start (open) and the end (filled)"),
+    "fig06_formation_error_without_formation": (
+        "Fig. 6", "the formation error between the robots without formation control (\"relatively large\")",
+        "|(p_i - p_j) - (p_di - p_dj)| of each pair of robots, every controller, without the formation term"),
+    "fig07_tracking_error_without_formation": (
+        "Fig. 7", "the errors in X, Y and phi of robots 1-3 (panels a-c) without formation control",
+        "x - x_d, y - y_d, phi - phi_d of every robot (rows (a)-(c)), every controller, without the formation term"),
+    "fig08_torques_robot1_without_formation": (
+        "Fig. 8", "the first robot's wheel torques without formation control, within their bounds",
+        "tauR and tauL of the first robot, a row per controller, with the torque limit"),
+    "fig09_paths_with_formation": (
+        "Fig. 9", "the paths as in Fig. 5, with formation control",
+        "the paths with the formation term (top; at this scale they look like Fig. 5's) and what the term changes: "
+        "the distance between each robot's position with and without the term at the same time (bottom)"),
+    "fig10_tracking_error_with_formation": (
+        "Fig. 10", "the errors of robots 1-3 with formation control: the neighbours of the disturbed robot move off "
+                   "their own references to keep the formation",
+        "x - x_d, y - y_d, phi - phi_d of every robot, every controller, with the formation term"),
+    "fig11_formation_error_with_formation": (
+        "Fig. 11", "the formation error with formation control, \"reduced in comparison with case (a)\"",
+        "the formation error of each pair with the formation term (bold) and without it (faded, Fig. 6's lines) on "
+        "the same axes: the difference is the term's effect"),
+    "fig12_torques_robot1_with_formation": (
+        "Fig. 12", "the first robot's wheel torques with formation control",
+        "tauR and tauL of the first robot with the formation term, a row per controller, with the torque limit"),
+    "fig13_wheel_speeds_constraint": (
+        "Fig. 13", "the wheel speeds of NMPC (a) with and (b) without the wheel-speed constraint",
+        "wR and wL of every robot (rows), (a) with and (b) without the constraint, with the limit: without it the "
+        "start-up drives wheels past the limit"),
+    "fig14_wheel_speeds_actual_vs_desired": (
+        "Fig. 14", "actual and desired wheel speeds of NMPC without and with the constraint (the text's order)",
+        "actual (solid) and desired (dashed, the planner's) wheel speeds, in Fig. 13's order: (a) with and (b) "
+        "without the constraint"),
+    "comparison": (
+        "Table 5", "the control effort U1, U2 and the tracking errors E1-E3 per robot (its header is garbled)",
+        "bar charts, one quantity each (formation error RMS, tracking IAE of x + y, of phi, control effort summed "
+        "over robots), over the whole run (top) and from the first disturbance's start on (bottom), where the start-up "
+        "transient no longer dominates"),
 }
 #: docs/choices.md as the package ships it (a link to it in the source tree; the file itself in a wheel)
 CHOICES_FILE = Path(__file__).resolve().parent / "choices.md"
@@ -606,16 +630,16 @@ def _safe_cell(m: dict) -> str:
     return "yes" if m["safe"] else "**NO**: " + ("; ".join(safety_problems(m)) or "nothing recorded")
 
 
-def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linestyle: str = "-"):
+def _trace(rec: RunRecord | None, label: str, style: dict, tables: dict):
     from .figures import Trace  # matplotlib (~0.4 s to import): only when drawing
 
     if rec is None:
-        return Trace(label, None, colour, "not run", "not in the study", linestyle)
+        return Trace(label, None, style, "not run", "not in the study")
     table = tables.get(rec.run.name)
     if rec.usable:
-        return Trace(label, table, colour, linestyle=linestyle)
-    return Trace(label, table, colour, "failed" if rec.status != RUNNING else "unfinished",
-                 shorten(rec.error or rec.why_not(), 70), linestyle)
+        return Trace(label, table, style)
+    return Trace(label, table, style, "failed" if rec.status != RUNNING else "unfinished",
+                 shorten(rec.error or rec.why_not(), 70))
 
 
 def _load_tables(records: Sequence[RunRecord]) -> dict:
@@ -647,22 +671,33 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
     out: dict[str, str | Path] = {}
     if not kinds:
         return {stem: "no nominal run in the study" for stem in FIGURES}
-    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.kind_colour(k),
-                          tables, rf.kind_style(k)) for k in kinds] for fc in (False, True)}
+    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.kind_style(k), tables)
+                   for k in kinds] for fc in (False, True)}
     case = {False: "(a) without formation term", True: "(b) with formation term"}
     no_data = "not drawn: no run of this figure recorded any data (see Runs)"
-    for fc, prefix in ((False, "without"), (True, "with")):
-        n = {False: ("05", "06", "07", "08"), True: ("09", "11", "10", "12")}[fc]
+
+    def draw(stem, fc, plot, *args, **kwargs):
         drawn = any(tr.has_data for tr in traces[fc])
-        for stem, draw, title in (
-                (f"fig{n[0]}_paths_{prefix}_formation", rf.plot_paths,
-                 f"Virtual centre, robots' paths and obstacles, {case[fc]}"),
-                (f"fig{n[1]}_formation_error_{prefix}_formation", rf.plot_formation_errors,
-                 f"Formation error between the robots, {case[fc]}"),
-                (f"fig{n[2]}_tracking_error_{prefix}_formation", rf.plot_tracking_errors,
-                 f"Tracking errors, {case[fc]}"),
-                (f"fig{n[3]}_torques_robot1_{prefix}_formation", rf.plot_torques, case[fc])):
-            out[stem] = draw(traces[fc], scenario, fig_dir / f"{stem}.png", title) if drawn else no_data
+        out[stem] = plot(*args, fig_dir / f"{stem}.png", **kwargs) if drawn else no_data
+
+    def args(fc):
+        return traces[fc], scenario
+
+    draw("fig05_paths_without_formation", False, rf.plot_paths, *args(False),
+         title=f"Virtual centre, robots' paths and obstacles, {case[False]}")
+    draw("fig06_formation_error_without_formation", False, rf.plot_formation_errors, *args(False),
+         title=f"Formation error between the robots, {case[False]}")
+    draw("fig07_tracking_error_without_formation", False, rf.plot_tracking_errors, *args(False),
+         title=f"Tracking errors, {case[False]}")
+    draw("fig08_torques_robot1_without_formation", False, rf.plot_torques, *args(False), title=case[False])
+    draw("fig09_paths_with_formation", True, rf.plot_path_differences, traces[True], traces[False], scenario,
+         title=f"Robots' paths {case[True]}, and how far the term moves each robot")
+    draw("fig10_tracking_error_with_formation", True, rf.plot_tracking_errors, *args(True),
+         title=f"Tracking errors, {case[True]}")
+    draw("fig11_formation_error_with_formation", True, rf.plot_formation_errors, *args(True),
+         title=f"Formation error between the robots, {case[True]} (faded: {case[False][4:]})",
+         compare=traces[False], compare_label=" without the term")
+    draw("fig12_torques_robot1_with_formation", True, rf.plot_torques, *args(True), title=case[True])
     free = next((r for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), None)
     speeds, tracking = "fig13_wheel_speeds_constraint", "fig14_wheel_speeds_actual_vs_desired"
     if free is None:
@@ -671,28 +706,45 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
                                        f"controller)")
     else:
         label = KIND_LABELS.get(free.run.kind, free.run.kind)
-        on = _trace(_find(records, ROLE_NOMINAL, free.run.kind, True), f"{label} with wheel-speed constraint", "C0",
+        style = {"color": "C0"}
+        on = _trace(_find(records, ROLE_NOMINAL, free.run.kind, True), f"{label} with wheel-speed constraint", style,
                     tables)
-        off = _trace(free, f"{label} without wheel-speed constraint", "C0", tables)
+        off = _trace(free, f"{label} without wheel-speed constraint", style, tables)
         if not (on.has_data or off.has_data):
             out[speeds] = out[tracking] = no_data
         else:
             out[speeds] = rf.plot_wheel_speeds(on, off, scenario, fig_dir / f"{speeds}.png",
                                                f"Wheel speeds, {label}, formation term on")
-            out[tracking] = rf.plot_wheel_speed_tracking(off, on, scenario, fig_dir / f"{tracking}.png",
+            out[tracking] = rf.plot_wheel_speed_tracking(on, off, scenario, fig_dir / f"{tracking}.png",
                                                          f"Actual and desired wheel speeds, {label}, formation term on")
-    groups = {}
-    has_noise = any(r.run.role == ROLE_NOISE for r in records)
-    for k in kinds:
-        def metrics(rec):
-            return rec.metrics if rec is not None and rec.usable else None
-        groups[KIND_LABELS.get(k, k)] = {"without formation term": metrics(_find(records, ROLE_NOMINAL, k, False)),
-                                         "with formation term": metrics(_find(records, ROLE_NOMINAL, k, True))}
-        if has_noise:
-            groups[KIND_LABELS.get(k, k)]["with formation term and noise"] = metrics(_find(records, ROLE_NOISE, k))
-    out["comparison"] = rf.plot_comparison(groups, fig_dir / "comparison.png",
+    out["comparison"] = rf.plot_comparison(_comparison_groups(records, kinds), fig_dir / "comparison.png",
                                            "Controllers compared (disturbance on, completed runs only)")
     return out
+
+
+def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> dict:
+    """Controller label -> {variant -> metrics, or None for a run that failed}; a variant the study
+    did not run for that controller is left out."""
+    def metrics(rec):
+        return rec.metrics if rec.usable else None
+
+    groups = {}
+    for k in kinds:
+        variants = {"without formation term": _find(records, ROLE_NOMINAL, k, False),
+                    "with formation term": _find(records, ROLE_NOMINAL, k, True),
+                    "with formation term and noise": _find(records, ROLE_NOISE, k)}
+        groups[KIND_LABELS.get(k, k)] = {v: metrics(rec) for v, rec in variants.items() if rec is not None}
+    return groups
+
+
+def _windows_text(scenario: Scenario, stop_time: float) -> str:
+    """The zoom windows of the time figures, in words, from the scenario."""
+    from .figures import time_windows  # matplotlib (~0.4 s to import): only when drawing
+
+    end = stop_time if math.isfinite(stop_time) else (scenario.simulation.stop_time or 1.0)
+    zooms = ", ".join(f"{w.label} ({w.start:g}-{w.stop:g} s)" for w in time_windows(scenario, end))
+    return (f"The time figures show the whole run and zoom panels on {zooms}: the start-up runs to the first "
+            "disturbance, the disturbance's zoom from half its duration before it to 2.5 durations after its end.")
 
 
 def _claims_rows(claims: Sequence[Claim]):
@@ -754,13 +806,15 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
         doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
 
     doc.h(2, "Figures")
-    for stem, (paper_fig, caption) in FIGURES.items():
+    doc.p(_windows_text(scenario, stop_time) + " Shaded: the disturbance intervals of the scenario's "
+          "`[[disturbances]]`. Each controller keeps its colour, line style and marker in every figure.")
+    for stem, (paper_fig, paper_shows, ours) in FIGURES.items():
         result = figures.get(stem, "not drawn")
+        caption = f"**{paper_fig} analogue** (`{stem}.png`). The paper's figure shows {paper_shows}. Ours: {ours}."
         if isinstance(result, Path):
-            doc.image(_rel(result, out_dir), f"**{paper_fig} analogue** (`{result.name}`): {caption}")
+            doc.image(_rel(result, out_dir), caption)
         else:
-            doc.p(f"**{paper_fig} analogue** (`{stem}.png`): {result}")
-    doc.p("Shaded: the disturbance interval of the scenario's `[[disturbances]]`.")
+            doc.p(f"{caption} {result}")
 
     _runs_section(doc, records, out_dir)
     _scenario_section(doc, scenario, stop_time)

@@ -293,6 +293,8 @@ def _sum_of(row: dict, suffixes: tuple[str, ...]) -> float | None:
 #: the metrics of summary.png and summary.md: (key, label, unit, how to read it from a row)
 SUMMARY_METRICS = (
     ("formation_error_rms", "formation error RMS", "m", lambda r: _number(r.get("formation_error_rms"))),
+    ("formation_error_rms_from_disturbance", "formation error RMS from the disturbance on", "m",
+     lambda r: _number(r.get("from_disturbance.formation_error_rms"))),
     ("tracking_iae_position", "tracking IAE, x + y, sum over robots", "m.s",
      lambda r: _sum_of(r, (".tracking_iae.x", ".tracking_iae.y"))),
     ("control_effort", "control effort, sum over robots and wheels", "N^2.m^2.s",
@@ -311,6 +313,8 @@ def metric_value(row: dict, key: str) -> float | None:
     raise KeyError(key)
 
 
+#: the summary metrics that have a limit: the RobotParams field drawn as a line in summary.png
+_LIMIT_OF = {"max_abs_torque": "max_torque", "max_abs_wheel_speed": "max_wheel_speed"}
 #: point colours in summary.png by the formation_cost cell, when it is a swept parameter
 _TERM_COLOURS = {"true": "tab:blue", "false": "tab:orange"}
 
@@ -393,8 +397,14 @@ def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
 
     kinds = list(groups)
     split = "formation_cost" in sweep.parameters  # colour the points by the formation term
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
+    fig, axes = plt.subplots(2, 4, figsize=(17, 7.5), constrained_layout=True)
+    for ax in axes.ravel()[len(SUMMARY_METRICS):]:
+        ax.set_visible(False)
     for ax, (key, label, unit, read) in zip(axes.ravel(), SUMMARY_METRICS):
+        if key in _LIMIT_OF:  # the limit of the base scenario (a swept robot.* limit is in results.csv)
+            limit = getattr(sweep.scenario.robot, _LIMIT_OF[key])
+            ax.axhline(limit, color="#b2182b", linestyle=":", linewidth=1.3, label=f"limit {limit:g} {unit}")
+            ax.legend(loc="upper right", fontsize=8, frameon=False)
         data = [values[key][k] for k in kinds]
         positions = [i + 1 for i, d in enumerate(data) if d]
         if positions:
