@@ -22,11 +22,12 @@ from controllers.registry import kind_names as controller_kinds
 
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
+from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
 from .cosim.ssp import check_exportable, write_scenario_ssp
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, UsageError, one_line
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
-from .scenario import ScenarioError, load_scenario
+from .scenario import ScenarioError, load_scenario, scenario_label
 from .studies.report.report import make_report
 from .studies.report.study import STUDY_KINDS
 from .studies.sweep.run import connect, run_sweep
@@ -140,7 +141,10 @@ def _parser() -> argparse.ArgumentParser:
     system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
                                            "(for libcosim, ecos and `run --system`)")
     _scenario_arguments(system)
-    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--out", type=Path, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--diagram", type=Path, metavar="FILE.svg",
+                        help="draw the system's block diagram (every instance and connection group) into this file "
+                             "(.svg, .png or .pdf)")
     system.add_argument("--quiet", action="store_true", help="no build messages")
     build_cmd = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build_cmd.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
@@ -235,7 +239,20 @@ def cmd_run(args) -> int:
 
 
 def cmd_system(args) -> int:
+    if args.out is None and args.diagram is None:
+        raise UsageError("formation system: give --out FILE.ssp, --diagram FILE.svg or both (see --help)")
     s = _scenario(args)
+    if args.diagram is not None:
+        diagram = scenario_diagram(s)
+        if args.diagram.suffix.lower().lstrip(".") not in DIAGRAM_FORMATS:
+            raise UsageError(f"formation system: --diagram {args.diagram}: expected a file name ending in "
+                             + ", ".join(f".{f}" for f in DIAGRAM_FORMATS))
+        _writable_dir(args.diagram.parent, "--diagram")
+        path = draw_diagram(diagram, args.diagram, title=f"Scenario {scenario_label(s)}: the system co-simulated")
+        groups = ", ".join(f"{g} ({n})" for g, n in diagram.groups().items())
+        print(f"wrote {path}: {len(diagram.blocks)} blocks, {len(diagram.arrows)} arrows; connection groups {groups}")
+    if args.out is None:
+        return 0
     check_exportable(s)
     stop = stop_time_for(s, plan_scenario(s))
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)

@@ -36,6 +36,7 @@ from typing import Iterable, Sequence
 import markdown
 
 from ...errors import shorten
+from ...cosim.diagram import draw_diagram, scenario_diagram
 from ...planning import stop_time_for
 from ...progress import progress_bar
 from ...results.metrics import (EFFORT_COMPONENTS, LIMIT_RTOL, TRACKING_COMPONENTS, RunTable, safety_problems,
@@ -804,6 +805,16 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
                      (False, "Without the formation term (case a)")):
         doc.h(3, what)
         doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
+
+    doc.h(2, "The system")
+    diagram = scenario_diagram(scenario)
+    picture = draw_diagram(diagram, out_dir / "figures" / "system.svg",
+                           title=f"Scenario {scenario_label(scenario)}, controller {scenario.controller.kind}")
+    doc.image(_rel(picture, out_dir), f"**The block diagram** (`{picture.name}`; the paper's Simulink figure): every "
+              f"FMU instance of a run as a block, every connection group as an arrow, drawn from the connection list "
+              f"the master steps ({len(diagram.blocks)} blocks; "
+              + ", ".join(f"{g}: {n}" for g, n in diagram.groups().items())
+              + " scalar connections). `formation system --diagram FILE.svg` draws it for any scenario.")
 
     doc.h(2, "Figures")
     doc.p(_windows_text(scenario, stop_time) + " Shaded: the disturbance intervals of the scenario's "
