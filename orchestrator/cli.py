@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep`` and ``bench``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench`` and ``animate``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -155,6 +155,12 @@ def _parser() -> argparse.ArgumentParser:
                                                   "print a table, write JSON"))
     _sweep_arguments(sub.add_parser("sweep", help="run a batch study (Cartesian axes or Monte Carlo) on a Dask "
                                                   "cluster"))
+    animate = sub.add_parser("animate", help="write an animation (GIF or MP4) of a run folder")
+    animate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (trajectories.csv, scenario.toml)")
+    animate.add_argument("--out", type=Path, metavar="FILE", help="run.gif or run.mp4 (default: RUN_DIR/run.gif)")
+    animate.add_argument("--fps", type=_positive, default=10.0, help="frames per second (default 10)")
+    animate.add_argument("--speed", type=_positive, default=5.0,
+                         help="simulated seconds per second of animation (default 5)")
     return ap
 
 
@@ -319,10 +325,22 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_animate(args) -> int:
+    from .results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
+
+    start = time.perf_counter()
+    try:
+        path = animate_run(args.run_dir, args.out, fps=args.fps, speed=args.speed)
+    except AnimationInputError as exc:
+        raise UsageError(one_line(exc)) from None
+    print(f"wrote {path} ({time.perf_counter() - start:.1f} s)")
+    return 0
+
+
 def _commands() -> dict:
     """Command name -> its function (looked up when called)."""
     return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
-            "sweep": cmd_sweep, "bench": cmd_bench}
+            "sweep": cmd_sweep, "bench": cmd_bench, "animate": cmd_animate}
 
 
 def main(argv=None) -> int:

@@ -18,6 +18,8 @@ Writes into the output directory:
   when the run starts, with ``completed: false`` and an ``error`` saying the
   run is in progress or was killed, and replaced (atomically) at the end;
 * ``trajectory.png`` -- paths, obstacles and virtual centre (paper Fig. 5).
+* ``scenario.toml`` -- the scenario that was run, every key with its value in force (written
+  when the run starts; ``formation animate`` reads the obstacles and bodies from it).
 
 The master runs with sanity guards (:func:`guards_for`, docs/robustness.md):
 a non-finite output, a robot outside the scenario's bounding box or a
@@ -44,8 +46,10 @@ from .cosim.system import build_system, controller_name
 from .planning import plan_scenario, stop_time_for
 from .progress import progress_bar
 from .results.metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
-from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
+from .scenario import Scenario, ScenarioError, bounding_box, scenario_label, scenario_to_toml
 
+#: the scenario a run ran, written into its folder when it starts (:func:`orchestrator.scenario.scenario_to_toml`)
+SCENARIO_FILE = "scenario.toml"
 #: ``error`` of the ``metrics.json`` written when a run starts (replaced when it ends)
 IN_PROGRESS = "run in progress or killed"
 
@@ -148,9 +152,11 @@ def guards_for(s: Scenario, names: Sequence[str] | None = None) -> list:
 
 
 def _write_started(s: Scenario | None, out_dir: Path, stop_time: float) -> None:
-    """``metrics.json`` saying the run has not completed (yet): what a killed run leaves."""
+    """``scenario.toml`` (the scenario run, every key) and ``metrics.json`` saying the run has not
+    completed (yet): what a killed run leaves."""
     if s is None:
         return
+    (out_dir / SCENARIO_FILE).write_text(scenario_to_toml(s), encoding="utf-8")
     started = _time.strftime("%Y-%m-%dT%H:%M:%S%z")
     error = (f"{IN_PROGRESS} (started {started} by process {os.getpid()}; trajectories.csv holds what was "
              "simulated up to the last flush)")
@@ -235,7 +241,7 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, st
     metrics, lines = _results(table, s, out_dir, wall=wall, error=error, stop_time=stop,
                               title=f"Scenario {scenario_label(s)}", log=log)
     if out_dir is not None:
-        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
+        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png, {SCENARIO_FILE}")
     return Outcome(error is None, error, metrics, lines, out_dir, table, result)
 
 
@@ -300,7 +306,7 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
     if scenario is not None:
         metrics, lines = _results(table, scenario, out_dir, wall=wall, error=error, stop_time=ssp.stop_time,
                                   title=f"Scenario {ssp_path.name}", log=log)
-        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
+        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png, {SCENARIO_FILE}")
     else:
         metrics = {}
         steps = max(len(table.time) - 1, 0)

@@ -847,3 +847,57 @@ def scenario_label(s: Scenario) -> str:
     except OSError:
         pass
     return s.source
+
+
+# --------------------------------------------------------------------------- writing
+def _toml_value(value) -> str:
+    """One TOML value: bool, int, float (repr: reads back to the same double), str, or a list of them."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def _toml_table(header: str, values: dict) -> list[str]:
+    return [header] + [f"{_key_part(k)} = {_toml_value(v)}" for k, v in values.items() if v is not None] + [""]
+
+
+def _record_values(record) -> dict:
+    return {f.name: getattr(record, f.name) for f in table_fields(type(record)) if f.init}
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The scenario as a complete TOML scenario file: every table and key with the value in force.
+
+    :func:`scenario_from_dict` of the text gives back an equal scenario (``source`` aside):
+    ``formation run`` writes it into the run folder (``scenario.toml``), so that what a run
+    was is known without its original file.
+
+    Parameters
+    ----------
+    s : Scenario
+
+    Returns
+    -------
+    str
+    """
+    c = s.controller
+    lines = [f"# The scenario of this run, every key with its value (from {s.source})", ""]
+    lines += _toml_table("[simulation]", _record_values(s.simulation))
+    lines += _toml_table("[robot]", _record_values(s.robot))
+    for r in s.robots:
+        lines += _toml_table("[[robots]]", _record_values(r))
+    lines += _toml_table("[planner]", {f.name: getattr(s.planner, f.name) for f in dataclasses.fields(s.planner)})
+    for o in s.obstacles:
+        lines += _toml_table("[[obstacles]]", _record_values(o))
+    for d in s.disturbances:
+        lines += _toml_table("[[disturbances]]", _record_values(d))
+    lines += _toml_table("[noise]", _record_values(s.noise))
+    lines += _toml_table("[controller]", {"kind": c.kind, "horizon": c.horizon, "formation_cost": c.formation_cost,
+                                          **dict(c.tuning)})
+    return "\n".join(lines)

@@ -738,6 +738,30 @@ def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> di
     return groups
 
 
+#: the controller whose run with the formation term the report animates (the first kind of the study without it)
+ANIMATED_KIND = "nmpc"
+
+
+def _animation_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> None:
+    """The animation of one run with the formation term (``figures/run.gif``)."""
+    from ...results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
+
+    runs = [r for r in records if r.run.role == ROLE_NOMINAL and r.run.formation_cost and r.usable]
+    run = next((r for r in runs if r.run.kind == ANIMATED_KIND), runs[0] if runs else None)
+    doc.h(2, "The formation moving")
+    if run is None:
+        doc.p("No completed run with the formation term to animate.")
+        return
+    try:
+        gif = animate_run(run.folder, out_dir / "figures" / "run.gif")
+    except AnimationInputError as exc:
+        doc.p(f"Not animated: {exc}")
+        return
+    doc.image(_rel(gif, out_dir), f"**Animation** of `{run.run.name}` ({run.run.describe()}): bodies (discs of "
+              "body_radius with a heading tick), the paths so far, each robot's slot (cross) and the virtual "
+              "centre's path, 5 simulated seconds per second. `formation animate RUN_DIR` draws any run.")
+
+
 def _windows_text(scenario: Scenario, stop_time: float) -> str:
     """The zoom windows of the time figures, in words, from the scenario."""
     from .figures import time_windows  # matplotlib (~0.4 s to import): only when drawing
@@ -815,6 +839,8 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
               f"the master steps ({len(diagram.blocks)} blocks; "
               + ", ".join(f"{g}: {n}" for g, n in diagram.groups().items())
               + " scalar connections). `formation system --diagram FILE.svg` draws it for any scenario.")
+
+    _animation_section(doc, records, out_dir)
 
     doc.h(2, "Figures")
     doc.p(_windows_text(scenario, stop_time) + " Shaded: the disturbance intervals of the scenario's "
