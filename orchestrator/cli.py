@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench`` and ``animate``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench``, ``animate`` and ``schema``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -20,6 +20,7 @@ from pathlib import Path
 
 from controllers.registry import kind_names as controller_kinds
 
+from . import scenario_doc
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
 from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
@@ -155,6 +156,9 @@ def _parser() -> argparse.ArgumentParser:
                                                   "print a table, write JSON"))
     _sweep_arguments(sub.add_parser("sweep", help="run a batch study (Cartesian axes or Monte Carlo) on a Dask "
                                                   "cluster"))
+    schema = sub.add_parser("schema", help="the scenario file reference: every key, type, unit, default "
+                                           "(docs/scenario.md)")
+    schema.add_argument("--out", type=Path, metavar="FILE", help="write it into FILE (default: print it)")
     animate = sub.add_parser("animate", help="write an animation (GIF or MP4) of a run folder")
     animate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (trajectories.csv, scenario.toml)")
     animate.add_argument("--out", type=Path, metavar="FILE", help="run.gif or run.mp4 (default: RUN_DIR/run.gif)")
@@ -325,6 +329,10 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_schema(args) -> int:
+    return scenario_doc.main([] if args.out is None else ["--out", str(args.out)])
+
+
 def cmd_animate(args) -> int:
     from .results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
 
@@ -340,7 +348,8 @@ def cmd_animate(args) -> int:
 def _commands() -> dict:
     """Command name -> its function (looked up when called)."""
     return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
-            "sweep": cmd_sweep, "bench": cmd_bench, "animate": cmd_animate}
+            "sweep": cmd_sweep, "bench": cmd_bench, "animate": cmd_animate,
+            "schema": cmd_schema}
 
 
 def main(argv=None) -> int:

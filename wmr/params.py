@@ -6,16 +6,20 @@ from dataclasses import dataclass, field, fields
 from .config import check_positive
 
 
-def _param(default: float, unit: str, description: str):
-    """A parameter field: its default, its unit (an FMU unit such as ``kg.m2``) and its meaning."""
-    return field(default=default, metadata={"unit": unit, "description": description})
+#: the ranges a parameter may have (its metadata ``range``; checked by :meth:`RobotParams.__post_init__`)
+POSITIVE, NON_NEGATIVE = "> 0", ">= 0"
+
+
+def _param(default: float, unit: str, description: str, range_: str = POSITIVE):
+    """A parameter field: its default, its unit (an FMU unit such as ``kg.m2``), its meaning and its range."""
+    return field(default=default, metadata={"unit": unit, "description": description, "range": range_})
 
 
 @dataclass(frozen=True)
 class RobotParams:
     """Parameters of one robot.  Defaults are the paper's Tables 1 and 4.
 
-    Each field's unit and description are in its metadata (``unit``, ``description``): the
+    Each field's unit, description and range are in its metadata (``unit``, ``description``, ``range``): the
     FMUs register their robot parameters from them (:meth:`fmus.base.FormationSlave.add_robot_parameters`).
     ``body_radius`` is not in the paper (used for collision metrics).
     """
@@ -24,14 +28,15 @@ class RobotParams:
     inertia: float = _param(0.0572, "kg.m2", "Robot yaw moment of inertia I about the centre of mass")
     half_track: float = _param(0.125, "m", "Half track b: distance from the longitudinal axis to each wheel")
     wheel_radius: float = _param(0.05, "m", "Radius r of each driven wheel")
-    com_offset: float = _param(0.11, "m", "Distance d from the wheel-axle midpoint to the centre of mass")
+    com_offset: float = _param(0.11, "m", "Distance d from the wheel-axle midpoint to the centre of mass",
+                               NON_NEGATIVE)
     max_torque: float = _param(0.25, "N.m", "Wheel torque limit |tau| <= max_torque")
     max_wheel_speed: float = _param(12.0, "rad/s", "Wheel speed limit |w| <= max_wheel_speed")
     body_radius: float = _param(0.15, "m", "Radius of the disc around the centre of mass that the robot occupies")
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            check_positive(f.name, getattr(self, f.name), allow_zero=f.name == "com_offset")
+            check_positive(f.name, getattr(self, f.name), allow_zero=f.metadata["range"] == NON_NEGATIVE)
 
     # Derived constants of eq. 34 ------------------------------------------------
     @property
