@@ -202,3 +202,46 @@ def test_claims_follow_the_metrics(study, tmp_path):
     # a run without metrics backs no claim
     (copy / "runs" / "fl_no_formation" / "metrics.json").unlink()
     assert {c.id: c for c in claims_from_runs(copy)}["a.fl"].verdict == NOT_RUN
+
+
+# --------------------------------------------------------------------------- the page in a browser
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+
+
+def open_in_chromium(page, screenshot, user_data_dir):
+    """Load ``page`` in headless Chromium (Debian's, driven by its chromedriver) and save a screenshot;
+    return every image's (src, naturalWidth, complete)."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    assert CHROMIUM and CHROMEDRIVER, "Chromium is missing: apt-get install -y chromium chromium-driver (.ci/run does)"
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=1400,1000",
+                 f"--user-data-dir={user_data_dir}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(page.resolve().as_uri())
+        driver.execute_script("return Promise.all(Array.from(document.images).map(i => i.decode().catch(() => 0)))")
+        assert driver.save_screenshot(str(screenshot))
+        return driver.execute_script(
+            "return Array.from(document.images).map(i => [i.getAttribute('src'), i.naturalWidth, i.complete])")
+    finally:
+        driver.quit()
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_report_page_loads_every_image_in_a_browser(study, tmp_path):
+    out, _, _ = study
+    images = open_in_chromium(out / "report.html", tmp_path / "report.png", tmp_path / "chromium-profile")
+    assert (tmp_path / "report.png").read_bytes()[:8] == PNG_SIGNATURE
+    sources = [src for src, _, _ in images]
+    for stem in FIGURES:
+        assert f"figures/{stem}.png" in sources, stem
+    assert "figures/system.svg" in sources and "figures/run.gif" in sources  # diagram and animation inline
+    broken = [src for src, width, complete in images if not (complete and width > 0)]
+    assert not broken, f"images that did not load: {broken}"

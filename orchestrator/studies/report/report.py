@@ -33,7 +33,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Iterable, Sequence
 
-import markdown
+from markdown_it import MarkdownIt
 
 from ...errors import shorten
 from ...cosim.diagram import draw_diagram, scenario_diagram
@@ -427,9 +427,9 @@ class _Doc:
                 out.append(f"![{_plain(block[2])}]({block[1]})\n\n{block[2]}")
         return "\n\n".join(out) + "\n"
 
-    # -- HTML: the same Markdown rendered by python-markdown
+    # -- HTML: the same Markdown rendered by markdown-it-py (CommonMark with GFM tables)
     def html(self, title: str) -> str:
-        body = markdown.markdown(self.markdown(), extensions=["tables"], output_format="html")
+        body = MarkdownIt("commonmark").enable("table").render(self.markdown())
         return (f"<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
                 f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
                 + body + "\n</body>\n</html>\n")
@@ -443,6 +443,7 @@ th { background: #eee; }
 code { background: #f4f4f4; padding: 0 0.2em; }
 figure { margin: 1.5em 0; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
+img { max-width: 100%; height: auto; }
 figcaption { font-size: 0.9em; color: #333; }
 """
 def _plain(text: str) -> str:
