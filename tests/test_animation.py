@@ -34,6 +34,7 @@ def short_run(fmu_dir, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_run_folder_keeps_its_scenario_and_animates(short_run, capsys):
     scenario = load_scenario(short_run / "scenario.toml")
