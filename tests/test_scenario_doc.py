@@ -1,4 +1,7 @@
 """docs/scenario.md is generated from the schema's records, is current, and names every key of paper.toml."""
+import os
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -10,7 +13,10 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "scenario.md"
 
 
 def test_docs_scenario_md_is_current():
-    assert DOC.read_text(encoding="utf-8") == scenario_reference(), \
+    # in a fresh process: other tests register extra controller kinds (and their keys) in this one
+    fresh = subprocess.run([sys.executable, "-m", "orchestrator.scenario_doc"], capture_output=True, text=True,
+                           check=True, env=dict(os.environ, PYTHONPATH=str(DOC.parents[1])), cwd=DOC.parents[1])
+    assert DOC.read_text(encoding="utf-8") == fresh.stdout, \
         "docs/scenario.md is stale: python -m orchestrator.scenario_doc --out docs/scenario.md"
 
 
