@@ -36,7 +36,7 @@ from wmr.params import RobotParams
 
 from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
-from .settings import gain, setting
+from .settings import NON_NEGATIVE, POSITIVE, gain, setting
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
 PREDICTION_SUBSTEPS = 4
@@ -53,16 +53,14 @@ MAX_DECOUPLING_CONDITION = 1.0 / math.sqrt(np.finfo(float).eps)
 class FLGains:
     """Gains of the feedback-linearisation law (see module docstring): the ``fl`` kind's settings."""
 
-    kp: float = setting(4.0, "1/s2", "Proportional gain on the position error of C")
-    kd: float = setting(4.0, "1/s", "Derivative gain on the velocity error of C")
-    kf: float = setting(2.0, "1/s2", "Formation coupling gain on neighbour position errors")
-    kfd: float = setting(2.0, "1/s", "Formation coupling gain on neighbour velocity errors")
+    kp: float = setting(4.0, "1/s2", "Proportional gain on the position error of C", POSITIVE)
+    kd: float = setting(4.0, "1/s", "Derivative gain on the velocity error of C", POSITIVE)
+    kf: float = setting(2.0, "1/s2", "Formation coupling gain on neighbour position errors", NON_NEGATIVE)
+    kfd: float = setting(2.0, "1/s", "Formation coupling gain on neighbour velocity errors", NON_NEGATIVE)
 
     def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
+        for name in ("kp", "kd", "kf", "kfd"):
             gain(self, name)
-        for name in ("kf", "kfd"):
-            gain(self, name, allow_zero=True)
 
     def check_robot(self, p: RobotParams) -> None:
         """Feedback linearisation of the centre of mass needs com_offset d != 0: its decoupling

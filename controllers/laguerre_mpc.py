@@ -36,23 +36,21 @@ from wmr.config import ConfigError
 from wmr.params import RobotParams
 
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, laguerre_network, laguerre_parameterisation
-from .settings import MPCSettings, check_integer, finite, setting
+from .settings import MPCSettings, Range, gain, integer, setting
 
 
 @dataclass(frozen=True)
 class LaguerreSettings(MPCSettings):
     """The ``laguerre`` kind's settings: the MPC weights and the Laguerre network."""
 
-    laguerre_pole: float = setting(0.5, "1", "Pole a of the discrete Laguerre functions, 0 <= a < 1 "
-                                             "(a = 0: standard MPC)")
-    laguerre_terms: int = setting(3, None, "Number N of Laguerre functions per input (>= 1)")
+    laguerre_pole: float = setting(0.5, "1", "Pole a of the discrete Laguerre functions (a = 0: standard MPC)",
+                                   Range(0.0, 1.0, high_open=True))
+    laguerre_terms: int = setting(3, None, "Number N of Laguerre functions per input (at most horizon)", Range(1, 20))
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_integer("laguerre_terms", self.laguerre_terms, 1, 20)
-        if not (finite(self.laguerre_pole) and 0.0 <= self.laguerre_pole < 1.0):
-            raise ConfigError("laguerre_pole", "a number in [0, 1)", self.laguerre_pole)
-        object.__setattr__(self, "laguerre_pole", float(self.laguerre_pole))
+        integer(self, "laguerre_terms")
+        gain(self, "laguerre_pole")
 
     def check_selected(self, horizon: int) -> None:
         """The MPC rules, and at most ``horizon`` Laguerre functions (over the horizon's samples more

@@ -27,14 +27,15 @@ from wmr.config import ConfigError
 from wmr.params import RobotParams
 
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, mpc_parameterisation
-from .settings import MPCSettings, setting
+from .settings import MPCSettings, Range, setting
 
 
 @dataclass(frozen=True)
 class LinearMPCSettings(MPCSettings):
     """The ``mpc`` kind's settings: the MPC weights and the control horizon."""
 
-    control_horizon: int = setting(5, None, "Control horizon Nc (1..horizon): free torque increments, later ones zero")
+    control_horizon: int = setting(5, None, "Control horizon Nc: free torque increments, later ones zero",
+                                   Range(rule="1 to horizon"))
 
     def check_horizon(self, horizon: int) -> None:
         """Nc must lie in 1..Np."""

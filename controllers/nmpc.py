@@ -152,7 +152,7 @@ from wmr.params import RobotParams
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
-from .settings import MPCSettings, check_bool, check_integer, setting
+from .settings import MPCSettings, Range, check_bool, integer, setting
 
 #: run-to-convergence: stop when max |dz| is below this, or after CONVERGE_MAX_ITER iterations
 CONVERGE_TOL = 1e-8
@@ -189,8 +189,8 @@ _DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling"
 class NMPCTuning(MPCSettings):
     """Weights and options of the NMPC: the ``nmpc`` kind's settings."""
 
-    sqp_iterations: int = setting(1, None, f"SQP iterations per sample (1 = real-time iteration; "
-                                           f"1..{CONVERGE_MAX_ITER})")
+    sqp_iterations: int = setting(1, None, "SQP iterations per sample (1 = real-time iteration)",
+                                  Range(1, CONVERGE_MAX_ITER))
     sqp_converge: bool = setting(False, None, f"Iterate the SQP to convergence (step < 1e-8, at most "
                                               f"{CONVERGE_MAX_ITER} iterations) instead of sqp_iterations")
     terminal_cost: bool = setting(True, None, "Quasi-infinite-horizon terminal cost from the discrete Riccati "
@@ -198,7 +198,7 @@ class NMPCTuning(MPCSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_integer("sqp_iterations", self.sqp_iterations, 1, CONVERGE_MAX_ITER)
+        integer(self, "sqp_iterations")
         for name in ("sqp_converge", "terminal_cost"):
             check_bool(name, getattr(self, name))
 

@@ -23,14 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from wmr.config import ConfigError
+from wmr.config import ConfigError, range_of
 
 from .feedback_linearization import FLGains, feedback_linearization
 from .interface import MAX_HORIZON
 from .laguerre_mpc import LaguerreSettings, laguerre_mpc
 from .linear_mpc import LinearMPCSettings, linear_mpc
 from .nmpc import NMPCTuning, nonlinear_mpc
-from .settings import check_bool, check_integer, setting
+from .settings import Range, check_bool, check_integer, setting
 
 
 @dataclass(frozen=True)
@@ -146,8 +146,8 @@ class _Common:
     """The ``[controller]`` keys every kind shares."""
 
     kind: str = setting("fl", None, "Controller kind")
-    horizon: int = setting(10, None, f"Prediction horizon Np (paper, simulation section: Np = 10); "
-                                     f"1..{MAX_HORIZON}")
+    horizon: int = setting(10, None, "Prediction horizon Np (paper, simulation section: Np = 10)",
+                           Range(1, MAX_HORIZON))
     formation_cost: bool = setting(True, None, "Include the formation term (eqs. 56, 70) / formation coupling")
 
 
@@ -184,7 +184,8 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ConfigError("kind", "one of " + ", ".join(_KINDS), self.kind)
-        check_integer("horizon", self.horizon, 1, MAX_HORIZON)
+        bounds = range_of(_Common, "horizon")
+        check_integer("horizon", self.horizon, int(bounds.low), int(bounds.high))
         check_bool("formation_cost", self.formation_cost)
         given = dict(self.tuning)
         owners = _tuning_owners()

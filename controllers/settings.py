@@ -14,18 +14,20 @@ parameters (:class:`fmus.controller_base.ControllerSlave`) and the scenario load
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from wmr.config import ConfigError, check_positive, check_vector
+from wmr.config import DESCRIPTION, NON_NEGATIVE, POSITIVE, UNIT, ConfigError, Range, check_range, check_vector, \
+    described, range_of
 
-#: the metadata keys of a setting
-UNIT, DESCRIPTION = "unit", "description"
+__all__ = ["UNIT", "DESCRIPTION", "POSITIVE", "NON_NEGATIVE", "Range", "setting", "check_integer", "check_bool",
+           "integer", "weights", "gain", "finite", "MPCSettings"]
 
 
-def setting(default, unit: str | None, description: str):
+def setting(default, unit: str | None, description: str, range_: Range | None = None):
     """A settings field with its default, its unit (an FMU unit such as ``"1/s2"``; None for
-    integers and booleans) and a one-line description (without the unit)."""
-    return field(default=default, metadata={UNIT: unit, DESCRIPTION: description})
+    integers and booleans), a one-line description (without the unit) and the range of its
+    numbers (read by :func:`gain`, :func:`weights`, :func:`integer`)."""
+    return described(default, unit, description, range_)
 
 
 def check_integer(name: str, value, lo: int, hi: int) -> None:
@@ -40,18 +42,23 @@ def check_bool(name: str, value) -> None:
         raise ConfigError(name, "true or false", value)
 
 
+def integer(record, name: str) -> None:
+    """Check that ``record.name`` is an integer within the field's declared range."""
+    rng = range_of(record, name)
+    check_integer(name, getattr(record, name), int(rng.low), int(rng.high))
+
+
 def weights(record, name: str, n: int) -> None:
-    """Check that ``record.name`` is ``n`` finite numbers >= 0; store it as a tuple of floats."""
-    value = getattr(record, name)
-    check_vector(name, value, n)
-    if any(v < 0 for v in value):
-        raise ConfigError(name, f"a list of {n} numbers >= 0", value)
-    object.__setattr__(record, name, tuple(float(v) for v in value))
+    """Check that ``record.name`` is ``n`` finite numbers within the field's range; store it as a tuple of floats."""
+    check_vector(name, getattr(record, name), n)
+    check_range(record, name)
+    object.__setattr__(record, name, tuple(float(v) for v in getattr(record, name)))
 
 
-def gain(record, name: str, allow_zero: bool = False) -> None:
-    """Check that ``record.name`` is a finite number > 0 (>= 0); store it as a float."""
-    check_positive(name, getattr(record, name), allow_zero=allow_zero)
+def gain(record, name: str) -> None:
+    """Check that ``record.name`` is a finite number within the field's range (> 0 when it declares
+    none); store it as a float."""
+    check_range(record, name, POSITIVE)
     object.__setattr__(record, name, float(getattr(record, name)))
 
 
@@ -65,10 +72,11 @@ class MPCSettings:
     (defaults: the paper's simulation section; P is the paper's L)."""
 
     q: tuple = setting((110.0, 140.0, 50.0, 0.05, 0.05), "1",
-                       "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70)")
+                       "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70)", NON_NEGATIVE)
     p: tuple = setting((20.0, 30.0, 8.0, 0.012, 0.012), "1",
-                       "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L)")
-    r: tuple = setting((2000.0, 2000.0), "1", "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70)")
+                       "Formation weight P = diag(p) on e_i - e_j (eq. 70; the paper's L)", NON_NEGATIVE)
+    r: tuple = setting((2000.0, 2000.0), "1", "Weight R = diag(r) on the torque increments [tauR, tauL] (eq. 70)",
+                       NON_NEGATIVE)
     wheel_speed_constraint: bool = setting(True, None, "Constrain the predicted wheel speeds to |w| <= "
                                                        "max_wheel_speed (eqs. 74, 76)")
 

@@ -37,7 +37,8 @@ from os import PathLike
 from pathlib import Path
 
 from controllers.registry import ControllerConfig
-from wmr.config import ConfigError, PlannerConfig, check_positive, check_vector
+from wmr.config import (NON_NEGATIVE, POSITIVE, ConfigError, PlannerConfig, Range, check_positive, check_range,
+                         check_vector, range_of, ranged)
 from wmr.params import RobotParams
 
 #: most robots a scenario may hold (size of the planner FMU's offset arrays)
@@ -153,35 +154,36 @@ class SimulationConfig:
         than this.
     """
 
-    step_size: float = 0.05
-    stop_time: float | None = None
-    settle_time: float = 5.0
-    stepping: str = "jacobi"
-    bounding_box_margin: float = 50.0
-    max_fallback_time: float = 1.0
+    step_size: float = ranged(0.05, Range(MIN_STEP_SIZE, MAX_STEP_SIZE))
+    stop_time: float | None = ranged(None, Range(rule=f">= step_size, at most {MAX_STEPS} steps"))
+    settle_time: float = ranged(5.0, NON_NEGATIVE)
+    stepping: str = ranged("jacobi", Range(rule=", ".join(STEPPING_MODES)))
+    bounding_box_margin: float = ranged(50.0, POSITIVE)
+    max_fallback_time: float = ranged(1.0, POSITIVE)
 
     def __post_init__(self) -> None:
         check_positive("step_size", self.step_size)
+        steps = range_of(self, "step_size")
         if self.stop_time is not None and (not _is_number(self.stop_time) or not math.isfinite(self.stop_time)
                                            or self.stop_time < self.step_size):
             raise ConfigError("stop_time", f"a time >= step_size ({self.step_size:g} s), or no key for automatic",
                               self.stop_time)
-        if not MIN_STEP_SIZE <= self.step_size <= MAX_STEP_SIZE:
-            raise ConfigError("step_size", f"a step from {MIN_STEP_SIZE:g} s to {MAX_STEP_SIZE:g} s", self.step_size)
+        if not steps.contains(self.step_size):
+            raise ConfigError("step_size", f"a step from {steps.low:g} s to {steps.high:g} s", self.step_size)
         budget = MAX_STEPS * self.step_size
         if self.stop_time is not None:
             if self.stop_time > budget:
                 raise ConfigError("stop_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
                                                f"({budget:g} s)", self.stop_time)
             object.__setattr__(self, "stop_time", float(self.stop_time))
-        check_positive("settle_time", self.settle_time, allow_zero=True)
+        check_range(self, "settle_time")
         if self.settle_time > budget:
             raise ConfigError("settle_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
                                              f"({budget:g} s)", self.settle_time)
         if self.stepping not in STEPPING_MODES:
             raise ConfigError("stepping", _one_of(STEPPING_MODES), self.stepping)
-        check_positive("bounding_box_margin", self.bounding_box_margin)
-        check_positive("max_fallback_time", self.max_fallback_time)
+        check_range(self, "bounding_box_margin")
+        check_range(self, "max_fallback_time")
         for name in ("step_size", "settle_time", "bounding_box_margin", "max_fallback_time"):
             object.__setattr__(self, name, float(getattr(self, name)))
 
@@ -200,9 +202,9 @@ class RobotSpec:
         Initial ``(x, y, phi)`` of the robot's centre of mass C [m, m, rad].
     """
 
-    name: str
-    offset: tuple[float, float]
-    initial_pose: tuple[float, float, float]
+    name: str = ranged(rng=Range(rule=f"matches {ROBOT_NAME_PATTERN}"))
+    offset: tuple[float, float] = ranged(rng=Range(rule="slots 2 body_radius + planner.margin apart"))
+    initial_pose: tuple[float, float, float] = ranged(rng=Range(rule="clear of the obstacles and the other robots"))
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not re.fullmatch(ROBOT_NAME_PATTERN, self.name):
@@ -225,11 +227,11 @@ class Obstacle:
     """
 
     center: tuple[float, float]
-    radius: float
+    radius: float = ranged(rng=POSITIVE)
 
     def __post_init__(self) -> None:
         _set_vector(self, "center", 2)
-        check_positive("radius", self.radius)
+        check_range(self, "radius")
         object.__setattr__(self, "radius", float(self.radius))
 
 
@@ -247,15 +249,15 @@ class Disturbance:
         Added ``(tauR, tauL)`` [N.m].
     """
 
-    robot: str
-    start: float
-    stop: float
-    torque: tuple[float, float]
+    robot: str = ranged(rng=Range(rule="a robot's name"))
+    start: float = ranged(rng=NON_NEGATIVE)
+    stop: float = ranged(rng=Range(rule="> start"))
+    torque: tuple[float, float] = ranged(rng=Range())
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot, str) or not self.robot:
             raise ConfigError("robot", "the name of a robot", self.robot)
-        check_positive("start", self.start, allow_zero=True)
+        check_range(self, "start")
         if not _is_number(self.stop) or not math.isfinite(self.stop) or self.stop <= self.start:
             raise ConfigError("stop", f"a time > start ({self.start:g} s)", self.stop)
         _set_vector(self, "torque", 2)
@@ -279,17 +281,18 @@ class NoiseConfig:
         Seed of the noise generators, 0 to 2**31 - 1.
     """
 
-    position_std: float = 0.0
-    heading_std: float = 0.0
-    wheel_speed_std: float = 0.0
-    seed: int = 0
+    position_std: float = ranged(0.0, NON_NEGATIVE)
+    heading_std: float = ranged(0.0, NON_NEGATIVE)
+    wheel_speed_std: float = ranged(0.0, NON_NEGATIVE)
+    seed: int = ranged(0, Range(0, MAX_SEED))
 
     def __post_init__(self) -> None:
         for name in ("position_std", "heading_std", "wheel_speed_std"):
-            check_positive(name, getattr(self, name), allow_zero=True)
+            check_range(self, name)
             object.__setattr__(self, name, float(getattr(self, name)))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ConfigError("seed", f"an integer from 0 to {MAX_SEED}", self.seed)
+        seeds = range_of(self, "seed")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not seeds.contains(self.seed):
+            raise ConfigError("seed", f"an integer from {int(seeds.low)} to {int(seeds.high)}", self.seed)
 
 
 @dataclass(frozen=True)

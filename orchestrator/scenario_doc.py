@@ -5,7 +5,9 @@ Every table of a scenario file is read into a record (:data:`orchestrator.scenar
 
 - the TOML type, from the field's annotation and default (what the loader accepts);
 - the default (the field's default; "required" without one);
-- the unit and the meaning: the field's metadata (``unit``, ``description``, ``range``:
+- the range: the :class:`wmr.config.Range` in the field's metadata, the one its record's check reads
+  ("-": any value of the type);
+- the unit and the meaning: the field's metadata (``unit``, ``description``:
   :class:`wmr.params.RobotParams`, the controllers' settings made with
   :func:`controllers.settings.setting`), else its attribute docstring (``PlannerConfig``),
   else its entry in the class docstring's ``Attributes`` section, whose ``[unit]`` is the unit.
@@ -114,7 +116,7 @@ def field_doc(cls, f: dataclasses.Field, owner=None) -> dict:
     else:
         default = "required"
     return {"type": _kind_of(owner, f).describe(), "default": default, "unit": unit or "-",
-            "range": meta.get("range", "see meaning"), "description": text}
+            "range": "-" if meta.get("range") is None else str(meta["range"]), "description": text}
 
 
 def _resolve(text: str, owner) -> str:

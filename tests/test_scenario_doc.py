@@ -44,6 +44,8 @@ def test_units_and_ranges_come_from_the_definitions():
     assert rows["`kp`"][2] == "1/s2"  # a controller setting's metadata
     assert rows["`xi`"][2] == "1/s"  # PlannerConfig's attribute docstring
     assert rows["`step_size`"][2] == "s" and "from 0.001 to 1" in rows["`step_size`"][4]  # numpydoc, constants
+    assert rows["`step_size`"][3] == "[0.001, 1]" and rows["`seed`"][3] == "[0, 2147483647]"  # the checks' ranges
+    assert rows["`laguerre_pole`"][3] == "[0, 1)" and rows["`xi`"][3] == "> 0" and rows["`kf`"][3] == ">= 0"
     assert rows["`stop_time`"][1] == "`automatic`" and rows["`name`"][1] == "`required`"
 
 

@@ -1,18 +1,14 @@
 """Physical parameters of one differential-drive robot (paper, Tables 1 and 4)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
-from .config import check_positive
-
-
-#: the ranges a parameter may have (its metadata ``range``; checked by :meth:`RobotParams.__post_init__`)
-POSITIVE, NON_NEGATIVE = "> 0", ">= 0"
+from .config import NON_NEGATIVE, POSITIVE, Range, check_range, described
 
 
-def _param(default: float, unit: str, description: str, range_: str = POSITIVE):
+def _param(default: float, unit: str, description: str, range_: Range = POSITIVE):
     """A parameter field: its default, its unit (an FMU unit such as ``kg.m2``), its meaning and its range."""
-    return field(default=default, metadata={"unit": unit, "description": description, "range": range_})
+    return described(default, unit, description, range_)
 
 
 @dataclass(frozen=True)
@@ -36,7 +32,7 @@ class RobotParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            check_positive(f.name, getattr(self, f.name), allow_zero=f.metadata["range"] == NON_NEGATIVE)
+            check_range(self, f.name)
 
     # Derived constants of eq. 34 ------------------------------------------------
     @property

@@ -12,7 +12,7 @@ import numpy as np
 
 from controllers import registry
 from controllers.interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
-from controllers.settings import gain, setting
+from controllers.settings import POSITIVE, gain, setting
 from wmr.formation import tracking_error
 
 
@@ -20,7 +20,7 @@ from wmr.formation import tracking_error
 class PropSettings:
     """The ``prop`` kind's settings."""
 
-    wheel_gain: float = setting(0.05, "1", "Torque per wheel-speed error [N.m per rad/s]")
+    wheel_gain: float = setting(0.05, "1", "Torque per wheel-speed error [N.m per rad/s]", POSITIVE)
 
     def __post_init__(self) -> None:
         gain(self, "wheel_gain")
