@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import re
 import sys
@@ -44,6 +45,7 @@ _TABLES = {
 }
 
 
+@functools.cache
 def _attribute_docstrings(cls) -> dict[str, str]:
     """``name -> docstring`` of the string literals written right after each field (PlannerConfig's style)."""
     try:
@@ -59,6 +61,7 @@ def _attribute_docstrings(cls) -> dict[str, str]:
     return docs
 
 
+@functools.cache
 def _numpydoc_attributes(cls) -> dict[str, str]:
     """``name -> description`` from the ``Attributes`` section of the class docstring."""
     lines = (inspect.getdoc(cls) or "").splitlines()

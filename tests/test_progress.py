@@ -54,6 +54,7 @@ def test_progress_bar_is_a_line_progress_without_a_terminal(monkeypatch):
     assert not progress.is_terminal(io.StringIO())
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_run_logged_to_a_file_has_no_carriage_return(tmp_path, fmu_dir):
     log = tmp_path / "log.txt"
