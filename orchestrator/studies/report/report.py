@@ -33,7 +33,10 @@ from os import PathLike
 from pathlib import Path
 from typing import Iterable, Sequence
 
+import numpy as np
 from markdown_it import MarkdownIt
+
+from wmr.formation import pair_position_errors
 
 from ...errors import shorten
 from ...cosim.diagram import draw_diagram, scenario_diagram
@@ -739,6 +742,44 @@ def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> di
     return groups
 
 
+#: two controllers whose formation errors differ everywhere by less than this share of their largest
+#: formation error are said to coincide (their lines lie on top of each other at the figures' scale)
+COINCIDE_SHARE = 0.02
+
+
+def _coinciding_text(records: Sequence[RunRecord], scenario: Scenario) -> str:
+    """A sentence naming the controllers whose lines lie on top of each other (formation term on), with the
+    largest difference of their formation errors over pairs and time, or ``""``."""
+    names = [r.name for r in scenario.robots]
+    errors = {}
+    for kind in STUDY_KINDS:
+        rec = _find(records, ROLE_NOMINAL, kind, True)
+        if rec is None or not rec.usable or len(names) < 2:
+            continue
+        try:
+            table = RunTable.from_csv(rec.folder / "trajectories.csv")
+            pose = np.stack([np.stack([table.column(f"{n}.{c}") for c in ("x", "y")], -1) for n in names], 1)
+            ref = np.stack([np.stack([table.column(f"planner.r{i}_ref_{c}[1]") for c in ("x", "y")], -1)
+                            for i in range(1, len(names) + 1)], 1)
+        except (OSError, ValueError, KeyError):
+            continue
+        errors[kind] = np.stack(list(pair_position_errors(pose, ref).values()), -1)
+    close = []
+    kinds = list(errors)
+    for i, a in enumerate(kinds):
+        for b in kinds[i + 1:]:
+            steps = min(len(errors[a]), len(errors[b]))
+            gap = float(np.max(np.abs(errors[a][:steps] - errors[b][:steps])))
+            peak = float(max(np.max(errors[a]), np.max(errors[b])))
+            if gap < COINCIDE_SHARE * peak:
+                close.append(f"{KIND_LABELS.get(a, a)} and {KIND_LABELS.get(b, b)} (at most {gap * 1000:.1f} mm apart, "
+                             f"{100 * gap / peak:.1f} % of the largest error {peak:.3g} m)")
+    if not close:
+        return ""
+    return (" Nearly coinciding, formation term on (largest difference of the formation errors over pairs and "
+            "time): " + "; ".join(close) + ": their lines lie on top of each other, their markers show both.")
+
+
 #: the controller whose run with the formation term the report animates (the first kind of the study without it)
 ANIMATED_KIND = "nmpc"
 
@@ -845,7 +886,8 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
 
     doc.h(2, "Figures")
     doc.p(_windows_text(scenario, stop_time) + " Shaded: the disturbance intervals of the scenario's "
-          "`[[disturbances]]`. Each controller keeps its colour, line style and marker in every figure.")
+          "`[[disturbances]]`. Each controller keeps its colour, line style and marker in every figure."
+          + _coinciding_text(records, scenario))
     for stem, (paper_fig, paper_shows, ours) in FIGURES.items():
         result = figures.get(stem, "not drawn")
         caption = f"**{paper_fig} analogue** (`{stem}.png`). The paper's figure shows {paper_shows}. Ours: {ours}."
