@@ -404,7 +404,7 @@ def _plot(sweep: Sweep, groups, ok, values, png: Path) -> None:
         if key in _LIMIT_OF:  # the limit of the base scenario (a swept robot.* limit is in results.csv)
             limit = getattr(sweep.scenario.robot, _LIMIT_OF[key])
             ax.axhline(limit, color="#b2182b", linestyle=":", linewidth=1.3, label=f"limit {limit:g} {unit}")
-            ax.legend(loc="upper right", fontsize=8, frameon=False)
+            ax.legend(loc="best", fontsize=8, frameon=False)
         data = [values[key][k] for k in kinds]
         positions = [i + 1 for i, d in enumerate(data) if d]
         if positions:
