@@ -5,8 +5,9 @@ entries (default: :func:`~orchestrator.studies.report.study.default_study`) of o
 parallel worker processes (the studies' executor, :mod:`orchestrator.studies.executor`), each
 one pass of :func:`orchestrator.pipeline.run_scenario`, and writes::
 
-    DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, run.json (what was run, status)
-    DIR/figures/       one PNG per figure of the paper (see orchestrator/studies/report/figures.py)
+    DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, scenario.toml, run.json (what was run, status)
+    DIR/figures/       one PNG per figure of the paper (see orchestrator/studies/report/figures.py), the block
+                       diagram (system.svg) and the animation of one run (run.gif)
     DIR/study.json     the study: scenario, stop time, runs in order, workers, wall times
     DIR/claims.json    the claims table (also in the report)
     DIR/report.md      the report (scenario, choices, Table 5 analogue, claims, figures, runs)
@@ -985,7 +986,8 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
 
 
 def _scenario_facts(s: Scenario) -> dict:
-    """What the claims need to know of a run's scenario beyond its metrics."""
+    """What run.json records of a run's scenario beside its metrics (its robots and disturbances; the whole
+    scenario is in the run folder's scenario.toml)."""
     return {"robots": [r.name for r in s.robots],
             "disturbances": [{"robot": d.robot, "start": d.start, "stop": d.stop, "torque": list(d.torque)}
                              for d in s.disturbances]}
