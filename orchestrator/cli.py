@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench`` and ``scenario``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench``, ``scenario`` and ``animate``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk), 2 bad input (one line naming the file, the key and what was
@@ -20,14 +20,16 @@ from pathlib import Path
 
 from controllers.registry import kind_names as controller_kinds
 
+from . import scenario_doc
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
+from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
 from .cosim.ssp import check_exportable, write_scenario_ssp
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, OneLineParser, UsageError, one_line
 from .layouts import random_text
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
-from .scenario import BUILTIN_DIR, MAX_OBSTACLES, MAX_ROBOTS, ScenarioError, builtin_scenarios, load_scenario
+from .scenario import BUILTIN_DIR, MAX_OBSTACLES, MAX_ROBOTS, ScenarioError, builtin_scenarios, load_scenario, scenario_label
 from .studies.report.report import make_report
 from .studies.report.study import STUDY_KINDS
 from .studies.sweep.run import connect, run_sweep
@@ -136,7 +138,7 @@ def _count(lo: int, hi: int | None):
 
 def _scenario_command_arguments(parser: argparse.ArgumentParser) -> None:
     """``formation scenario random|show`` and their options."""
-    sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="{random,show}",
+    sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="{random,show,doc}",
                                 parser_class=OneLineParser)
     rand = sub.add_parser("random", help="a random obstacle layout as a scenario file (TOML)")
     rand.add_argument("--seed", type=_count(0, None), required=True, help="seed of the layout (integer >= 0)")
@@ -147,6 +149,9 @@ def _scenario_command_arguments(parser: argparse.ArgumentParser) -> None:
     rand.add_argument("--out", type=Path, metavar="FILE.toml", help="write here instead of stdout")
     show = sub.add_parser("show", help="print a built-in scenario file (TOML)")
     show.add_argument("name", help="built-in scenario: " + ", ".join(builtin_scenarios()))
+    doc = sub.add_parser("doc", help="the scenario file reference: every key, type, unit, default, range "
+                                     "(docs/scenario.md)")
+    doc.add_argument("--out", type=Path, metavar="FILE", help="write it into FILE (default: print it)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -163,7 +168,10 @@ def _parser() -> argparse.ArgumentParser:
     system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
                                            "(for libcosim, ecos and `run --system`)")
     _scenario_arguments(system)
-    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--out", type=Path, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--diagram", type=Path, metavar="FILE.svg",
+                        help="draw the system's block diagram (every instance and connection group) into this file "
+                             "(.svg, .png or .pdf)")
     system.add_argument("--quiet", action="store_true", help="no build messages")
     build_cmd = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build_cmd.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
@@ -176,6 +184,12 @@ def _parser() -> argparse.ArgumentParser:
                                                   "cluster"))
     _scenario_command_arguments(sub.add_parser("scenario", help="write scenario files: a random obstacle layout, "
                                                                 "or a built-in scenario"))
+    animate = sub.add_parser("animate", help="write an animation (GIF or MP4) of a run folder")
+    animate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (trajectories.csv, scenario.toml)")
+    animate.add_argument("--out", type=Path, metavar="FILE", help="run.gif or run.mp4 (default: RUN_DIR/run.gif)")
+    animate.add_argument("--fps", type=_positive, default=10.0, help="frames per second (default 10)")
+    animate.add_argument("--speed", type=_positive, default=5.0,
+                         help="simulated seconds per second of animation (default 5)")
     return ap
 
 
@@ -260,7 +274,20 @@ def cmd_run(args) -> int:
 
 
 def cmd_system(args) -> int:
+    if args.out is None and args.diagram is None:
+        raise UsageError("formation system: give --out FILE.ssp, --diagram FILE.svg or both (see --help)")
     s = _scenario(args)
+    if args.diagram is not None:
+        diagram = scenario_diagram(s)
+        if args.diagram.suffix.lower().lstrip(".") not in DIAGRAM_FORMATS:
+            raise UsageError(f"formation system: --diagram {args.diagram}: expected a file name ending in "
+                             + ", ".join(f".{f}" for f in DIAGRAM_FORMATS))
+        _writable_dir(args.diagram.parent, "--diagram")
+        path = draw_diagram(diagram, args.diagram, title=f"Scenario {scenario_label(s)}: the system co-simulated")
+        groups = ", ".join(f"{g} ({n})" for g, n in diagram.groups().items())
+        print(f"wrote {path}: {len(diagram.blocks)} blocks, {len(diagram.arrows)} arrows; connection groups {groups}")
+    if args.out is None:
+        return 0
     check_exportable(s)
     stop = stop_time_for(s, plan_scenario(s))
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
@@ -329,7 +356,10 @@ def cmd_bench(args) -> int:
 
 def cmd_scenario(args) -> int:
     """``formation scenario show NAME`` prints a built-in scenario file; ``random`` writes a random layout
-    (:func:`orchestrator.layouts.random_scenario`) to stdout or ``--out``."""
+    (:func:`orchestrator.layouts.random_scenario`) to stdout or ``--out``; ``doc`` the scenario file
+    reference (:mod:`orchestrator.scenario_doc`, docs/scenario.md)."""
+    if args.scenario_command == "doc":
+        return scenario_doc.main([] if args.out is None else ["--out", str(args.out)])
     if args.scenario_command == "show":
         if args.name not in builtin_scenarios():
             raise UsageError(f"formation scenario show: unknown scenario {args.name!r} "
@@ -349,10 +379,22 @@ def cmd_scenario(args) -> int:
     return 0
 
 
+def cmd_animate(args) -> int:
+    from .results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
+
+    start = time.perf_counter()
+    try:
+        path = animate_run(args.run_dir, args.out, fps=args.fps, speed=args.speed)
+    except AnimationInputError as exc:
+        raise UsageError(one_line(exc)) from None
+    print(f"wrote {path} ({time.perf_counter() - start:.1f} s)")
+    return 0
+
+
 def _commands() -> dict:
     """Command name -> its function (looked up when called)."""
     return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
-            "sweep": cmd_sweep, "bench": cmd_bench, "scenario": cmd_scenario}
+            "sweep": cmd_sweep, "bench": cmd_bench, "scenario": cmd_scenario, "animate": cmd_animate}
 
 
 def main(argv=None) -> int:

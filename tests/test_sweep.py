@@ -327,7 +327,8 @@ def test_results_file_streams_rows_resumes_and_locks(tmp_path):
     out.mkdir()
     first, second, third = sweep.runs
     metrics = {"controller": "fl", "formation_error_rms": 0.125, "goal_reached": False, "limits": {"max_torque": 0.25},
-               "robots": {"robot1": {"tracking_iae": [1.0, 2.0, 0.1], "control_effort": [0.5, 0.25]}}}
+               "robots": {"robot1": {"tracking_iae": {"x": 1.0, "y": 2.0, "phi": 0.1},
+                                      "control_effort": {"tauR": 0.5, "tauL": 0.25}}}}
     with ResultsFile(out, sweep) as results:
         assert results.finished_ids() == set()
         results.append(first, {"status": "ok", "metrics": metrics, "task_wall_s": 1.5, "worker": "h:1"})
@@ -428,7 +429,17 @@ def test_results_rows_and_summary_carry_the_safety_verdicts(tmp_path):
         ("false", "false", "false")
     assert (bad_row["first_collision.time"], bad_row["first_collision.robot"], bad_row["first_collision.with"]) == \
         ("4.35", "robot2", "obstacles[1]")
-    write_summary(sweep, rows, out / "summary.png", out / "summary.md")
+    import matplotlib.figure
+
+    drawn = []
+    real_save = matplotlib.figure.Figure.savefig
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), real_save(fig, *a, **k)))
+        write_summary(sweep, rows, out / "summary.png", out / "summary.md")
+    panels = {ax.get_title(): ax for ax in drawn[0].axes}
+    limits = {"max |wheel speed|": sweep.scenario.robot.max_wheel_speed, "max |torque|": sweep.scenario.robot.max_torque}
+    for title, limit in limits.items():  # the limit is drawn: the 36.69 rad/s run is seen above it
+        assert any(list(line.get_ydata()) == [limit, limit] for line in panels[title].get_lines()), title
     summary = (out / "summary.md").read_text()
     assert "| fl | 2 | 2 | 0 | 2 of 2 | 1 of 2 |" in summary
     assert "## Runs that were not safe" in summary

@@ -5,8 +5,9 @@ entries (default: :func:`~orchestrator.studies.report.study.default_study`) of o
 parallel worker processes (the studies' executor, :mod:`orchestrator.studies.executor`), each
 one pass of :func:`orchestrator.pipeline.run_scenario`, and writes::
 
-    DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, run.json (what was run, status)
-    DIR/figures/       one PNG per figure of the paper (see orchestrator/studies/report/figures.py)
+    DIR/runs/<name>/   trajectories.csv, metrics.json, trajectory.png, scenario.toml, run.json (what was run, status)
+    DIR/figures/       one PNG per figure of the paper (see orchestrator/studies/report/figures.py), the block
+                       diagram (system.svg) and the animation of one run (run.gif)
     DIR/study.json     the study: scenario, stop time, runs in order, workers, wall times
     DIR/claims.json    the claims table (also in the report)
     DIR/report.md      the report (scenario, choices, Table 5 analogue, claims, figures, runs)
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 import os
 import re
 import shutil
@@ -32,15 +34,17 @@ from os import PathLike
 from pathlib import Path
 from typing import Iterable, Sequence
 
-import markdown
 import numpy as np
-from tqdm import tqdm
+from markdown_it import MarkdownIt
 
 from wmr.formation import pair_position_errors
 
 from ...errors import shorten
+from ...cosim.diagram import draw_diagram, scenario_diagram
 from ...planning import stop_time_for
-from ...results.metrics import LIMIT_RTOL, RunTable, safety_problems, within_limit
+from ...progress import progress_bar
+from ...results.metrics import (EFFORT_COMPONENTS, LIMIT_RTOL, TRACKING_COMPONENTS, RunTable, safety_problems,
+                                within_limit)
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
 from ..run_folder import OK, RUNNING, fresh_folder
@@ -57,29 +61,52 @@ __all__ = [
 #: verdicts of a claim
 REPRODUCED, NOT_REPRODUCED, NOT_RUN = "reproduced", "not reproduced", "not run"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, NOT_RUN)
-#: the figure files, in report order: file stem -> (paper figure, caption)
+#: the figure files, in report order: file stem -> (paper figure, what the paper's figure shows, what ours shows).
+#: Every time figure has the whole run and a zoom on the start-up and on the first disturbance
+#: (orchestrator/studies/report/figures.py, time_windows); controllers keep one colour, line style and marker
 FIGURES = {
-    "fig05_paths_without_formation": ("Fig. 5", "Paths of the robots (solid) and their references (dotted), the "
-                                                "virtual centre (dashed) and the obstacles, without the formation term."),
-    "fig06_formation_error_without_formation": ("Fig. 6", "Formation error |(p_i - p_j) - (p_di - p_dj)| between "
-                                                          "each pair of robots, without the formation term."),
-    "fig07_tracking_error_without_formation": ("Fig. 7", "Tracking errors in x, y and phi of every robot, without "
-                                                         "the formation term."),
-    "fig08_torques_robot1_without_formation": ("Fig. 8", "Wheel torques of the first robot with the torque limit, "
-                                                         "without the formation term."),
-    "fig09_paths_with_formation": ("Fig. 9", "Paths, references, virtual centre and obstacles with the formation term."),
-    "fig10_tracking_error_with_formation": ("Fig. 10", "Tracking errors in x, y and phi of every robot with the "
-                                                       "formation term."),
-    "fig11_formation_error_with_formation": ("Fig. 11", "Formation error between each pair of robots with the "
-                                                        "formation term."),
-    "fig12_torques_robot1_with_formation": ("Fig. 12", "Wheel torques of the first robot with the torque limit, "
-                                                       "with the formation term."),
-    "fig13_wheel_speeds_constraint": ("Fig. 13", "Wheel speeds of every robot (a) with and (b) without the "
-                                                 "wheel-speed constraint, with the limit."),
-    "fig14_wheel_speeds_actual_vs_desired": ("Fig. 14", "Actual (solid) and desired (dashed) wheel speeds (a) "
-                                                        "without and (b) with the wheel-speed constraint."),
-    "comparison": ("Table 5", "The controllers compared: formation error RMS, tracking IAE (sum over robots of "
-                              "E1 + E2 + E3) and control effort (sum over robots of U1 + U2)."),
+    "fig05_paths_without_formation": (
+        "Fig. 5", "the virtual centre's path, the robots' paths and the obstacles with MPC, disturbance on the "
+                  "first robot, without formation control",
+        "the same for every controller (a panel each): paths (solid), references (dotted), virtual centre (dashed), "
+        "bodies at the start (open) and the end (filled)"),
+    "fig06_formation_error_without_formation": (
+        "Fig. 6", "the formation error between the robots without formation control (\"relatively large\")",
+        "|(p_i - p_j) - (p_di - p_dj)| of each pair of robots, every controller, without the formation term"),
+    "fig07_tracking_error_without_formation": (
+        "Fig. 7", "the errors in X, Y and phi of robots 1-3 (panels a-c) without formation control",
+        "x - x_d, y - y_d, phi - phi_d of every robot (rows (a)-(c)), every controller, without the formation term"),
+    "fig08_torques_robot1_without_formation": (
+        "Fig. 8", "the first robot's wheel torques without formation control, within their bounds",
+        "tauR and tauL of the first robot, a row per controller, with the torque limit"),
+    "fig09_paths_with_formation": (
+        "Fig. 9", "the paths as in Fig. 5, with formation control",
+        "the paths with the formation term (top; at this scale they look like Fig. 5's) and what the term changes: "
+        "the distance between each robot's position with and without the term at the same time (bottom)"),
+    "fig10_tracking_error_with_formation": (
+        "Fig. 10", "the errors of robots 1-3 with formation control: the neighbours of the disturbed robot move off "
+                   "their own references to keep the formation",
+        "x - x_d, y - y_d, phi - phi_d of every robot, every controller, with the formation term"),
+    "fig11_formation_error_with_formation": (
+        "Fig. 11", "the formation error with formation control, \"reduced in comparison with case (a)\"",
+        "the formation error of each pair with the formation term (bold) and without it (faded, Fig. 6's lines) on "
+        "the same axes: the difference is the term's effect"),
+    "fig12_torques_robot1_with_formation": (
+        "Fig. 12", "the first robot's wheel torques with formation control",
+        "tauR and tauL of the first robot with the formation term, a row per controller, with the torque limit"),
+    "fig13_wheel_speeds_constraint": (
+        "Fig. 13", "the wheel speeds of NMPC (a) with and (b) without the wheel-speed constraint",
+        "wR and wL of every robot (rows), (a) with and (b) without the constraint, with the limit: without it the "
+        "start-up drives wheels past the limit"),
+    "fig14_wheel_speeds_actual_vs_desired": (
+        "Fig. 14", "actual and desired wheel speeds of NMPC without and with the constraint (the text's order)",
+        "actual (solid) and desired (dashed, the planner's) wheel speeds, in Fig. 13's order: (a) with and (b) "
+        "without the constraint"),
+    "comparison": (
+        "Table 5", "the control effort U1, U2 and the tracking errors E1-E3 per robot (its header is garbled)",
+        "bar charts, one quantity each (formation error RMS, tracking IAE of x + y, of phi, control effort summed "
+        "over robots), over the whole run (top) and from the first disturbance's start on (bottom), where the start-up "
+        "transient no longer dominates"),
 }
 #: docs/choices.md as the package ships it (a link to it in the source tree; the file itself in a wheel)
 CHOICES_FILE = Path(__file__).resolve().parent / "choices.md"
@@ -137,58 +164,50 @@ def _missing(records: Sequence[RunRecord], needed: dict[str, RunRecord | None]) 
 
 
 def _tracking(m: dict) -> tuple[float, float, float]:
-    """(total, position part, heading part) of the tracking IAE summed over robots."""
-    pos = sum(r["tracking_iae"][0] + r["tracking_iae"][1] for r in m["robots"].values())
-    head = sum(r["tracking_iae"][2] for r in m["robots"].values())
+    """(total, position part [m.s], heading part [rad.s]) of the tracking IAE summed over robots."""
+    pos = sum(r["tracking_iae"]["x"] + r["tracking_iae"]["y"] for r in m["robots"].values())
+    head = sum(r["tracking_iae"]["phi"] for r in m["robots"].values())
     return pos + head, pos, head
+
+
+def _decisive_rms(m: dict) -> tuple[float | None, str]:
+    """The formation error RMS claim (a) is decided on [m], and which window it is.
+
+    From the first disturbance's start on (``from_disturbance``): the paper's claim is about
+    the response to the disturbance ("when the first robot has disturbance, the other two robot
+    try to compensate"), and the whole-run RMS is dominated by the start-up transient from the
+    off-slot initial poses.  Without a disturbance: the whole run.
+    """
+    late = m.get("from_disturbance") or {}
+    if late.get("start") is not None and late.get("formation_error_rms") is not None:
+        return late["formation_error_rms"], f"from the disturbance's start (t = {late['start']:g} s) on"
+    return m.get("formation_error_rms"), "over the whole run (the scenario has no disturbance)"
 
 
 def _claim_formation(records, kind: str) -> Claim:
     on, off = _find(records, ROLE_NOMINAL, kind, True), _find(records, ROLE_NOMINAL, kind, False)
     label = KIND_LABELS.get(kind, kind)
-    base = dict(id=f"a.{kind}", claim=f"{label}: the formation term reduces the formation error "
-                                      "(formation_error_rms with < without)",
-                paper="Figs. 6 and 11: the formation error \"is reduced in comparison with case (a)\"")
+    base = dict(id=f"a.{kind}", claim=f"{label}: the formation term reduces the formation error from the "
+                                      "disturbance on (from_disturbance.formation_error_rms with < without; "
+                                      "whole run without a disturbance)",
+                paper="Figs. 6 and 11: the formation error \"is reduced in comparison with case (a)\"; "
+                      "the disturbed robot's neighbours \"try to compensate the formation error\"")
     why = _missing(records, {f"{kind} with formation term": on, f"{kind} without formation term": off})
     if why:
         return Claim(**base, verdict=NOT_RUN, evidence=why)
-    with_, without = on.metrics["formation_error_rms"], off.metrics["formation_error_rms"]
+    (with_, window), (without, _) = _decisive_rms(on.metrics), _decisive_rms(off.metrics)
+    if with_ is None or without is None:
+        return Claim(**base, verdict=NOT_RUN, evidence=f"no formation error {window} in the metrics of "
+                                                       f"{on.run.name} or {off.run.name}")
     change = (with_ - without) / without * 100.0 if without else float("nan")
     verdict = REPRODUCED if with_ < without else NOT_REPRODUCED
-    evidence = (f"formation error RMS {_g(with_)} m with the term ({on.run.name}), {_g(without)} m "
-                f"without ({off.run.name}): {change:+.1f} %; max {_g(on.metrics['formation_error_max'])} m "
-                f"against {_g(off.metrics['formation_error_max'])} m")
-    late_on, late_off = _late_formation_rms(on), _late_formation_rms(off)
-    if late_on is not None and late_off is not None:
-        late = (late_on[0] - late_off[0]) / late_off[0] * 100.0 if late_off[0] else float("nan")
-        evidence += (f". Not used for the verdict, from trajectories.csv: RMS from the disturbance's start "
-                     f"(t = {late_on[1]:g} s) on, after the start-up transient, {_g(late_on[0])} m with, "
-                     f"{_g(late_off[0])} m without: {late:+.1f} %")
+    evidence = (f"decided {window}: formation error RMS {_g(with_)} m with the term ({on.run.name}), "
+                f"{_g(without)} m without ({off.run.name}): {change:+.1f} %")
+    whole_on, whole_off = on.metrics["formation_error_rms"], off.metrics["formation_error_rms"]
+    if (on.metrics.get("from_disturbance") or {}).get("start") is not None and whole_off:
+        evidence += (f". Over the whole run, dominated by the start-up transient: {_g(whole_on)} m with, "
+                     f"{_g(whole_off)} m without ({(whole_on - whole_off) / whole_off * 100.0:+.1f} %)")
     return Claim(**base, verdict=verdict, evidence=evidence + _unsafe_note(on, off))
-
-
-def _late_formation_rms(rec: RunRecord) -> tuple[float, float] | None:
-    """RMS over pairs and time of the formation error from the first disturbance's start on [m], and that start.
-
-    Read from the run's trajectories.csv; None without a disturbance, robots or readable columns.
-    """
-    names, disturbances = rec.info.get("robots"), rec.info.get("disturbances")
-    if not names or len(names) < 2 or not disturbances:
-        return None
-    t0 = min(d["start"] for d in disturbances)
-    try:
-        table = RunTable.from_csv(rec.folder / "trajectories.csv")
-        cols = lambda fmt: np.stack([np.stack([table.column(fmt(i, n, s)) for s in ("x", "y")], -1)
-                                     for i, n in enumerate(names, 1)], 1)
-        pose = cols(lambda i, n, s: f"{n}.{s}")
-        ref = cols(lambda i, n, s: f"planner.r{i}_ref_{s}[1]")
-    except (OSError, ValueError, KeyError):
-        return None
-    keep = table.time >= t0
-    if not keep.any():
-        return None
-    errors = np.stack(list(pair_position_errors(pose[keep], ref[keep]).values()), -1)
-    return float(np.sqrt(np.mean(errors**2))), t0
 
 
 def _no_completed_run(records: Sequence[RunRecord]) -> str:
@@ -363,7 +382,9 @@ def table5_rows(records: Sequence[RunRecord], robot_names: Sequence[str], format
                 rows.append([label, name] + ["failed"] * 5)
             else:
                 r = rec.metrics["robots"][name]
-                rows.append([label, name] + [f"{v:.4f}" for v in list(r["control_effort"]) + list(r["tracking_iae"])])
+                values = ([r["control_effort"][k] for k in EFFORT_COMPONENTS]
+                          + [r["tracking_iae"][k] for k in TRACKING_COMPONENTS])
+                rows.append([label, name] + [f"{v:.4f}" for v in values])
     return rows
 
 
@@ -410,9 +431,9 @@ class _Doc:
                 out.append(f"![{_plain(block[2])}]({block[1]})\n\n{block[2]}")
         return "\n\n".join(out) + "\n"
 
-    # -- HTML: the same Markdown rendered by python-markdown
+    # -- HTML: the same Markdown rendered by markdown-it-py (CommonMark with GFM tables)
     def html(self, title: str) -> str:
-        body = markdown.markdown(self.markdown(), extensions=["tables"], output_format="html")
+        body = MarkdownIt("commonmark").enable("table").render(self.markdown())
         return (f"<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
                 f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
                 + body + "\n</body>\n</html>\n")
@@ -420,12 +441,13 @@ class _Doc:
 
 _CSS = """
 body { font-family: system-ui, sans-serif; max-width: 75em; margin: 2em auto; padding: 0 1em; line-height: 1.4; }
-table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; display: block; overflow-x: auto; }
 th, td { border: 1px solid #bbb; padding: 0.25em 0.5em; vertical-align: top; text-align: left; }
 th { background: #eee; }
 code { background: #f4f4f4; padding: 0 0.2em; }
 figure { margin: 1.5em 0; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
+img { max-width: 100%; height: auto; }
 figcaption { font-size: 0.9em; color: #333; }
 """
 def _plain(text: str) -> str:
@@ -614,16 +636,16 @@ def _safe_cell(m: dict) -> str:
     return "yes" if m["safe"] else "**NO**: " + ("; ".join(safety_problems(m)) or "nothing recorded")
 
 
-def _trace(rec: RunRecord | None, label: str, colour: str, tables: dict, linestyle: str = "-"):
+def _trace(rec: RunRecord | None, label: str, style: dict, tables: dict):
     from .figures import Trace  # matplotlib (~0.4 s to import): only when drawing
 
     if rec is None:
-        return Trace(label, None, colour, "not run", "not in the study", linestyle)
+        return Trace(label, None, style, "not run", "not in the study")
     table = tables.get(rec.run.name)
     if rec.usable:
-        return Trace(label, table, colour, linestyle=linestyle)
-    return Trace(label, table, colour, "failed" if rec.status != RUNNING else "unfinished",
-                 shorten(rec.error or rec.why_not(), 70), linestyle)
+        return Trace(label, table, style)
+    return Trace(label, table, style, "failed" if rec.status != RUNNING else "unfinished",
+                 shorten(rec.error or rec.why_not(), 70))
 
 
 def _load_tables(records: Sequence[RunRecord]) -> dict:
@@ -655,22 +677,33 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
     out: dict[str, str | Path] = {}
     if not kinds:
         return {stem: "no nominal run in the study" for stem in FIGURES}
-    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.kind_colour(k),
-                          tables, rf.kind_style(k)) for k in kinds] for fc in (False, True)}
+    traces = {fc: [_trace(_find(records, ROLE_NOMINAL, k, fc), KIND_LABELS.get(k, k), rf.kind_style(k), tables)
+                   for k in kinds] for fc in (False, True)}
     case = {False: "(a) without formation term", True: "(b) with formation term"}
     no_data = "not drawn: no run of this figure recorded any data (see Runs)"
-    for fc, prefix in ((False, "without"), (True, "with")):
-        n = {False: ("05", "06", "07", "08"), True: ("09", "11", "10", "12")}[fc]
+
+    def draw(stem, fc, plot, *args, **kwargs):
         drawn = any(tr.has_data for tr in traces[fc])
-        for stem, draw, title in (
-                (f"fig{n[0]}_paths_{prefix}_formation", rf.plot_paths,
-                 f"Virtual centre, robots' paths and obstacles, {case[fc]}"),
-                (f"fig{n[1]}_formation_error_{prefix}_formation", rf.plot_formation_errors,
-                 f"Formation error between the robots, {case[fc]}"),
-                (f"fig{n[2]}_tracking_error_{prefix}_formation", rf.plot_tracking_errors,
-                 f"Tracking errors, {case[fc]}"),
-                (f"fig{n[3]}_torques_robot1_{prefix}_formation", rf.plot_torques, case[fc])):
-            out[stem] = draw(traces[fc], scenario, fig_dir / f"{stem}.png", title) if drawn else no_data
+        out[stem] = plot(*args, fig_dir / f"{stem}.png", **kwargs) if drawn else no_data
+
+    def args(fc):
+        return traces[fc], scenario
+
+    draw("fig05_paths_without_formation", False, rf.plot_paths, *args(False),
+         title=f"Virtual centre, robots' paths and obstacles, {case[False]}")
+    draw("fig06_formation_error_without_formation", False, rf.plot_formation_errors, *args(False),
+         title=f"Formation error between the robots, {case[False]}")
+    draw("fig07_tracking_error_without_formation", False, rf.plot_tracking_errors, *args(False),
+         title=f"Tracking errors, {case[False]}")
+    draw("fig08_torques_robot1_without_formation", False, rf.plot_torques, *args(False), title=case[False])
+    draw("fig09_paths_with_formation", True, rf.plot_path_differences, traces[True], traces[False], scenario,
+         title=f"Robots' paths {case[True]}, and how far the term moves each robot")
+    draw("fig10_tracking_error_with_formation", True, rf.plot_tracking_errors, *args(True),
+         title=f"Tracking errors, {case[True]}")
+    draw("fig11_formation_error_with_formation", True, rf.plot_formation_errors, *args(True),
+         title=f"Formation error between the robots, {case[True]} (faded: {case[False][4:]})",
+         compare=traces[False], compare_label=" without the term")
+    draw("fig12_torques_robot1_with_formation", True, rf.plot_torques, *args(True), title=case[True])
     free = next((r for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), None)
     speeds, tracking = "fig13_wheel_speeds_constraint", "fig14_wheel_speeds_actual_vs_desired"
     if free is None:
@@ -679,28 +712,107 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
                                        f"controller)")
     else:
         label = KIND_LABELS.get(free.run.kind, free.run.kind)
-        on = _trace(_find(records, ROLE_NOMINAL, free.run.kind, True), f"{label} with wheel-speed constraint", "C0",
+        style = {"color": "C0"}
+        on = _trace(_find(records, ROLE_NOMINAL, free.run.kind, True), f"{label} with wheel-speed constraint", style,
                     tables)
-        off = _trace(free, f"{label} without wheel-speed constraint", "C0", tables)
+        off = _trace(free, f"{label} without wheel-speed constraint", style, tables)
         if not (on.has_data or off.has_data):
             out[speeds] = out[tracking] = no_data
         else:
             out[speeds] = rf.plot_wheel_speeds(on, off, scenario, fig_dir / f"{speeds}.png",
                                                f"Wheel speeds, {label}, formation term on")
-            out[tracking] = rf.plot_wheel_speed_tracking(off, on, scenario, fig_dir / f"{tracking}.png",
+            out[tracking] = rf.plot_wheel_speed_tracking(on, off, scenario, fig_dir / f"{tracking}.png",
                                                          f"Actual and desired wheel speeds, {label}, formation term on")
-    groups = {}
-    has_noise = any(r.run.role == ROLE_NOISE for r in records)
-    for k in kinds:
-        def metrics(rec):
-            return rec.metrics if rec is not None and rec.usable else None
-        groups[KIND_LABELS.get(k, k)] = {"without formation term": metrics(_find(records, ROLE_NOMINAL, k, False)),
-                                         "with formation term": metrics(_find(records, ROLE_NOMINAL, k, True))}
-        if has_noise:
-            groups[KIND_LABELS.get(k, k)]["with formation term and noise"] = metrics(_find(records, ROLE_NOISE, k))
-    out["comparison"] = rf.plot_comparison(groups, fig_dir / "comparison.png",
+    out["comparison"] = rf.plot_comparison(_comparison_groups(records, kinds), fig_dir / "comparison.png",
                                            "Controllers compared (disturbance on, completed runs only)")
     return out
+
+
+def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> dict:
+    """Controller label -> {variant -> metrics, or None for a run that failed}; a variant the study
+    did not run for that controller is left out."""
+    def metrics(rec):
+        return rec.metrics if rec.usable else None
+
+    groups = {}
+    for k in kinds:
+        variants = {"without formation term": _find(records, ROLE_NOMINAL, k, False),
+                    "with formation term": _find(records, ROLE_NOMINAL, k, True),
+                    "with formation term and noise": _find(records, ROLE_NOISE, k)}
+        groups[KIND_LABELS.get(k, k)] = {v: metrics(rec) for v, rec in variants.items() if rec is not None}
+    return groups
+
+
+#: two controllers whose formation errors differ everywhere by less than this share of their largest
+#: formation error are said to coincide (their lines lie on top of each other at the figures' scale)
+COINCIDE_SHARE = 0.02
+
+
+def _coinciding_text(records: Sequence[RunRecord], scenario: Scenario) -> str:
+    """A sentence naming the controllers whose lines lie on top of each other (formation term on), with the
+    largest difference of their formation errors over pairs and time, or ``""``."""
+    names = [r.name for r in scenario.robots]
+    errors = {}
+    for kind in STUDY_KINDS:
+        rec = _find(records, ROLE_NOMINAL, kind, True)
+        if rec is None or not rec.usable or len(names) < 2:
+            continue
+        try:
+            table = RunTable.from_csv(rec.folder / "trajectories.csv")
+            pose = np.stack([np.stack([table.column(f"{n}.{c}") for c in ("x", "y")], -1) for n in names], 1)
+            ref = np.stack([np.stack([table.column(f"planner.r{i}_ref_{c}[1]") for c in ("x", "y")], -1)
+                            for i in range(1, len(names) + 1)], 1)
+        except (OSError, ValueError, KeyError):
+            continue
+        errors[kind] = np.stack(list(pair_position_errors(pose, ref).values()), -1)
+    close = []
+    kinds = list(errors)
+    for i, a in enumerate(kinds):
+        for b in kinds[i + 1:]:
+            steps = min(len(errors[a]), len(errors[b]))
+            gap = float(np.max(np.abs(errors[a][:steps] - errors[b][:steps])))
+            peak = float(max(np.max(errors[a]), np.max(errors[b])))
+            if gap < COINCIDE_SHARE * peak:
+                close.append(f"{KIND_LABELS.get(a, a)} and {KIND_LABELS.get(b, b)} (at most {gap * 1000:.1f} mm apart, "
+                             f"{100 * gap / peak:.1f} % of the largest error {peak:.3g} m)")
+    if not close:
+        return ""
+    return (" Nearly coinciding, formation term on (largest difference of the formation errors over pairs and "
+            "time): " + "; ".join(close) + ": their lines lie on top of each other, their markers show both.")
+
+
+#: the controller whose run with the formation term the report animates (the first kind of the study without it)
+ANIMATED_KIND = "nmpc"
+
+
+def _animation_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -> None:
+    """The animation of one run with the formation term (``figures/run.gif``)."""
+    from ...results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
+
+    runs = [r for r in records if r.run.role == ROLE_NOMINAL and r.run.formation_cost and r.usable]
+    run = next((r for r in runs if r.run.kind == ANIMATED_KIND), runs[0] if runs else None)
+    doc.h(2, "The formation moving")
+    if run is None:
+        doc.p("No completed run with the formation term to animate.")
+        return
+    try:
+        gif = animate_run(run.folder, out_dir / "figures" / "run.gif")
+    except AnimationInputError as exc:
+        doc.p(f"Not animated: {exc}")
+        return
+    doc.image(_rel(gif, out_dir), f"**Animation** of `{run.run.name}` ({run.run.describe()}): bodies (discs of "
+              "body_radius with a heading tick), the paths so far, each robot's slot (cross) and the virtual "
+              "centre's path, 5 simulated seconds per second. `formation animate RUN_DIR` draws any run.")
+
+
+def _windows_text(scenario: Scenario, stop_time: float) -> str:
+    """The zoom windows of the time figures, in words, from the scenario."""
+    from .figures import time_windows  # matplotlib (~0.4 s to import): only when drawing
+
+    end = stop_time if math.isfinite(stop_time) else (scenario.simulation.stop_time or 1.0)
+    zooms = ", ".join(f"{w.label} ({w.start:g}-{w.stop:g} s)" for w in time_windows(scenario, end))
+    return (f"The time figures show the whole run and zoom panels on {zooms}: the start-up runs to the first "
+            "disturbance, the disturbance's zoom from half its duration before it to 2.5 durations after its end.")
 
 
 def _claims_rows(claims: Sequence[Claim]):
@@ -761,14 +873,29 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
         doc.h(3, what)
         doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
 
+    doc.h(2, "The system")
+    diagram = scenario_diagram(scenario)
+    picture = draw_diagram(diagram, out_dir / "figures" / "system.svg",
+                           title=f"Scenario {scenario_label(scenario)}, controller {scenario.controller.kind}")
+    doc.image(_rel(picture, out_dir), f"**The block diagram** (`{picture.name}`; the paper's Simulink figure): every "
+              f"FMU instance of a run as a block, every connection group as an arrow, drawn from the connection list "
+              f"the master steps ({len(diagram.blocks)} blocks; "
+              + ", ".join(f"{g}: {n}" for g, n in diagram.groups().items())
+              + " scalar connections). `formation system --diagram FILE.svg` draws it for any scenario.")
+
+    _animation_section(doc, records, out_dir)
+
     doc.h(2, "Figures")
-    for stem, (paper_fig, caption) in FIGURES.items():
+    doc.p(_windows_text(scenario, stop_time) + " Shaded: the disturbance intervals of the scenario's "
+          "`[[disturbances]]`. Each controller keeps its colour, line style and marker in every figure."
+          + _coinciding_text(records, scenario))
+    for stem, (paper_fig, paper_shows, ours) in FIGURES.items():
         result = figures.get(stem, "not drawn")
+        caption = f"**{paper_fig} analogue** (`{stem}.png`). The paper's figure shows {paper_shows}. Ours: {ours}."
         if isinstance(result, Path):
-            doc.image(_rel(result, out_dir), f"**{paper_fig} analogue** (`{result.name}`): {caption}")
+            doc.image(_rel(result, out_dir), caption)
         else:
-            doc.p(f"**{paper_fig} analogue** (`{stem}.png`): {result}")
-    doc.p("Shaded: the disturbance interval of the scenario's `[[disturbances]]`.")
+            doc.p(f"{caption} {result}")
 
     _runs_section(doc, records, out_dir)
     _scenario_section(doc, scenario, stop_time)
@@ -833,7 +960,7 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
     runs_dir = Path(out_dir) / "runs"
     results: dict[str, dict] = {}
     jobs = []
-    bar = tqdm(total=len(runs), unit="run", desc="study", dynamic_ncols=True, disable=not progress)
+    bar = progress_bar(len(runs), unit="run", desc="study", disable=not progress)
 
     def done(job: Job, result: dict) -> None:
         results[job.key] = result
@@ -859,7 +986,8 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
 
 
 def _scenario_facts(s: Scenario) -> dict:
-    """What the claims need to know of a run's scenario beyond its metrics."""
+    """What run.json records of a run's scenario beside its metrics (its robots and disturbances; the whole
+    scenario is in the run folder's scenario.toml)."""
     return {"robots": [r.name for r in s.robots],
             "disturbances": [{"robot": d.robot, "start": d.start, "stop": d.stop, "torque": list(d.torque)}
                              for d in s.disturbances]}
