@@ -68,9 +68,21 @@ SLOTS = MAX_NEIGHBOURS
 CFLAGS = ("-O1", "-shared", "-fPIC", "-ffp-contract=off")
 #: environment variable naming the cache folder of compiled libraries
 CACHE_ENV = "FORMATION_CODEGEN_CACHE"
-#: SHA-256 of the sources the generated code depends on (this module and :mod:`wmr.robot`),
-#: read once at import: the key names the code that runs, even if the files change later
-_SOURCE_DIGEST = hashlib.sha256(b"".join(Path(m).read_bytes() for m in (__file__, robot.__file__))).hexdigest()
+#: what an FMU's bundled copy of this module is imported under, before ``controllers.``:
+#: "" in the repository, ``formation_<Model>_<hash12>.`` in an FMU (fmus/bundle.py)
+_BUNDLE_PREFIX = __name__.removesuffix("controllers.nmpc_codegen").encode()
+
+
+def _source_digest() -> str:
+    """SHA-256 of this module and :mod:`wmr.robot` as in the repository (a bundled copy's
+    import prefix removed)."""
+    texts = (Path(m).read_bytes() for m in (__file__, robot.__file__))
+    return hashlib.sha256(b"".join(t.replace(_BUNDLE_PREFIX, b"") if _BUNDLE_PREFIX else t for t in texts)).hexdigest()
+
+
+#: SHA-256 of the sources the generated code depends on, read once at import: the key names
+#: the code that runs, even if the files change later
+_SOURCE_DIGEST = _source_digest()
 _SUFFIX = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
 
 

@@ -17,7 +17,12 @@ pythonfmu 0.7.0 lacks or gets wrong for this project:
   other variables, the life-cycle mode and the subclass's hidden state
   (:meth:`FormationSlave.get_hidden_state`), as a JSON-serialisable dict;
 - the FMU's source hash, read from ``resources/source_hash.txt`` (written by
-  :mod:`fmus.build`), becomes the modelDescription ``version``.
+  :mod:`fmus.build`), becomes the modelDescription ``version``;
+- what the host needs (:func:`fmus.host.host_sentence`, from ``resources/requirements.txt``)
+  ends the model description's ``description``;
+- a failure of ``__init__`` in ``fmi2Instantiate`` gives a stand-in that says why instead of a
+  NULL instance (:class:`fmus.host.GuardedMeta`), and every instance guards the process exit
+  against pythonfmu 0.7.0's heap corruption (:func:`fmus.host.guard_exit`).
 
 A subclass registers its variables in ``__init__`` with :meth:`add_real`,
 :meth:`add_real_array`, :meth:`add_integer`, :meth:`add_boolean` and
@@ -108,6 +113,7 @@ from pythonfmu import DefaultExperiment, Fmi2Slave
 from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Boolean, Integer, Real, ScalarVariable, String
 
+from fmus.host import GuardedMeta, guard_exit, host_sentence, read_requirements
 from wmr.params import RobotParams
 
 #: name of the file, under the FMU's ``resources/``, that holds the source hash
@@ -216,7 +222,7 @@ class StateError(ValueError):
 ROBOT_PARAMETERS = tuple((f.name, f.metadata["unit"], f.metadata["description"]) for f in fields(RobotParams))
 
 
-class FormationSlave(Fmi2Slave):
+class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
     """Abstract base of the project's co-simulation slaves.
 
     Attributes
@@ -231,13 +237,17 @@ class FormationSlave(Fmi2Slave):
         Hash of the sources the FMU was built from (None when run unbuilt).
     """
 
-    default_experiment = DefaultExperiment(start_time=0.0, stop_time=60.0, step_size=0.05)
+    #: no stop time: a component has none of its own (a scenario's runs last from seconds to
+    #: minutes; the SSP and the container FMU carry theirs); the step is the paper's Ts
+    #: (docs/choices.md), the controllers' default sampling time
+    default_experiment = DefaultExperiment(start_time=0.0, step_size=0.05)
 
     #: largest communication step [s] fmi2DoStep takes (larger ones are discarded)
     max_step_size: float = math.inf
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        guard_exit(self.resources, type(self).__name__)
         self.r = np.zeros(0)
         self.iv: dict[str, int | bool | str] = {}
         self._vr_to_index = np.zeros(0, dtype=np.intp)  # -1 for non-Real
@@ -520,11 +530,22 @@ class FormationSlave(Fmi2Slave):
 
     # Model description -------------------------------------------------------
     def to_xml(self, model_options: dict[str, str] | None = None) -> Element:
-        """pythonfmu's model description plus units and ``InitialUnknowns``."""
+        """pythonfmu's model description plus units, ``InitialUnknowns`` and, at the end of
+        the description, what the host needs (from ``resources/requirements.txt``)."""
         root = super().to_xml(model_options or {})
+        self._add_host_sentence(root)
         self._add_units(root)
         self._add_initial_unknowns(root)
         return root
+
+    def _add_host_sentence(self, root: Element) -> None:
+        """End the description with :func:`fmus.host.host_sentence` (when built: the builder
+        instantiates the class with the staged resources, which hold ``requirements.txt``)."""
+        specifiers = read_requirements(self.resources) if self.resources is not None else []
+        if specifiers:
+            text = (root.get("description") or "").rstrip()
+            ending = "" if not text or text.endswith(".") else "."
+            root.set("description", f"{text}{ending} {host_sentence(specifiers)}".lstrip())
 
     def _add_units(self, root: Element) -> None:
         """Put ``<UnitDefinitions>`` after ``<CoSimulation>``; unit and exact start on Reals."""

@@ -2,18 +2,26 @@
 
 Every ``fmus/*_fmu.py`` script defines exactly one FMU class (a subclass of
 :class:`fmus.base.FormationSlave`); the FMU is named after the class
-(``Robot`` -> ``Robot.fmu``).  Script and class names are unique per FMU:
-all pythonfmu FMUs loaded into one process share ``sys.modules`` (pythonfmu
-issue 228).
+(``Robot`` -> ``Robot.fmu``).
 
-The FMU bundles copies of the packages :data:`PACKAGES` (only their ``*.py``
-files) and ``resources/source_hash.txt``, the :func:`source_hash` of exactly
-those copies, also written as the modelDescription ``version``.  An FMU whose
-stored hash differs from the current sources' is stale.
+What an FMU bundles (:mod:`fmus.bundle`): exactly the project modules its script
+imports (the import closure through :data:`PACKAGES`), as the package
+``resources/formation_<Model>_<hash12>/`` with their imports of project modules
+rewritten to import from it, and the entry script
+``resources/formation_<Model>_<hash12>_entry.py`` that pythonfmu loads: all pythonfmu
+FMUs of a process share one ``sys.modules``, so each FMU build runs its own code under
+names of its own (pythonfmu issue 228).  Besides: ``resources/source_hash.txt``, the
+:func:`source_hash` of the sources it was built from, also written as the
+modelDescription ``version`` (an FMU whose stored hash differs from the current
+sources' is stale); ``resources/requirements.txt``, the Python packages it imports
+(:mod:`fmus.describe`: derived from the closure, the packages' metadata and
+``pyproject.toml``), also said in one sentence of the model description; and
+``documentation/index.html``.
 
 A controller kind registered with an FMU script outside ``fmus/``
-(:attr:`controllers.registry.ControllerKind.fmu_script`) is built too, with its
-``bundle`` files copied beside the packages (and covered by its hash).
+(:attr:`controllers.registry.ControllerKind.fmu_script`) is built too; its
+``bundle`` files (its algorithm module) join the closure as top-level modules of the
+package (other files go to ``resources/``), and its hash covers them.
 
 Generated artefacts (:data:`ARTEFACTS`): the NonlinearMPC FMU also bundles the
 compiled library of its hot path (:mod:`controllers.nmpc_codegen`, for
@@ -38,11 +46,14 @@ from pythonfmu.builder import FmuBuilder
 
 import fmus
 from controllers import registry
+from fmus import bundle, describe
 from fmus.base import SOURCE_HASH_FILE
+from fmus.host import DOCUMENTATION_FILE, REQUIREMENTS_FILE
 
 #: root of the repository (holds the packages below)
 REPO_ROOT = Path(fmus.__file__).resolve().parent.parent
-#: packages bundled into every FMU; the last one holds the FMU scripts
+#: the project's packages, whose modules an FMU bundles as far as its script imports them;
+#: the last one holds the FMU scripts
 PACKAGES = ("wmr", "controllers", "fmus")
 FMUS_DIR = REPO_ROOT / "fmus"
 SCRIPT_GLOB = "*_fmu.py"
@@ -193,6 +204,12 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
     -------
     dict[str, Path]
         FMU name -> path of the (rebuilt or up-to-date) FMU.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or bundled code that breaks the rules of :mod:`fmus.bundle`, or
+        that imports a package ``pyproject.toml`` does not declare.
     """
     scripts = fmu_scripts()
     names = list(scripts) if names is None else list(names)
@@ -206,6 +223,7 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
     with tempfile.TemporaryDirectory(prefix="formation_fmus_") as tmp:
         stage = Path(tmp)
         digest = _stage_sources(stage)
+        staging = None
         for name in names:
             target = out_dir / f"{name}.fmu"
             extra = _bundle(name)
@@ -218,9 +236,10 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
                     folder.mkdir(parents=True)
                     artefacts, notice = ARTEFACTS[name](folder)
                     report(f"{target.name}: {notice}")
+                staging = staging or _Staging(stage)
                 script = scripts[name]
                 staged = stage / PACKAGES[-1] / script.name if script.parent == FMUS_DIR else script
-                _build_one(staged, stage, target, tuple(extra) + tuple(artefacts), wanted)
+                _build_one(staged, stage, target, tuple(extra) + tuple(artefacts), wanted, staging)
             else:
                 report(f"{target.name} is up to date")
             built[name] = target
@@ -228,7 +247,7 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
 
 
 def _stage_sources(stage: Path) -> str:
-    """Copy the ``*.py`` files of :data:`PACKAGES` and write their hash into ``stage``.
+    """Copy the ``*.py`` files of :data:`PACKAGES` into ``stage``.
 
     Returns
     -------
@@ -238,36 +257,100 @@ def _stage_sources(stage: Path) -> str:
     for rel in source_files():
         (stage / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO_ROOT / rel, stage / rel)
-    digest = source_hash(stage)
-    (stage / SOURCE_HASH_FILE).write_text(digest + "\n", encoding="ascii")
-    return digest
+    return source_hash(stage)
+
+
+class _Staging:
+    """What every FMU of one build shares: the staged sources, the project's declared
+    dependencies and the modules they provide, and each source
+    file rewritten once (under a placeholder package name, :data:`_PLACEHOLDER`)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.declared = describe.declared_dependencies(REPO_ROOT / "pyproject.toml")
+        self.provided = describe.provided_modules(self.declared)
+        self._rewritten: dict[tuple[Path, tuple], str] = {}
+
+    def rewritten(self, path: Path, sources: bundle.Sources) -> str:
+        """``path``'s text with its project imports under :data:`_PLACEHOLDER`."""
+        key = (path, tuple(sorted(sources.modules)))
+        if key not in self._rewritten:
+            text = path.read_text(encoding="utf-8")
+            if _PLACEHOLDER in text:
+                raise ValueError(f"{path}: uses the name {_PLACEHOLDER}, which the FMU builder reserves")
+            self._rewritten[key] = bundle.prefix_imports(text, _PLACEHOLDER, sources, str(path))
+        return self._rewritten[key]
+
+
+#: the bundle package's name while a source is rewritten once for every FMU of a build
+_PLACEHOLDER = "formation_bundle_placeholder"
+
+
+def _sources_for(script: Path, stage: Path, extra: Sequence[Path]) -> tuple[bundle.Sources, str]:
+    """The project modules an FMU may bundle (the staged packages, its bundled ``*.py``
+    files, its script when it lies outside them) and the script's module name."""
+    inside = script.parent == stage / PACKAGES[-1]
+    modules = {Path(p).stem: Path(p) for p in extra if Path(p).suffix == ".py"}
+    if not inside:
+        modules[script.stem] = script
+    dotted = f"{PACKAGES[-1]}.{script.stem}" if inside else script.stem
+    return bundle.Sources(stage, PACKAGES, modules), dotted
+
+
+def _stage_fmu(script: Path, stage: Path, folder: Path, extra: Sequence[Path], digest: str,
+               staging: _Staging) -> tuple[Path, list[describe.Requirement]]:
+    """Write FMU ``folder``: the bundle package (the closure of ``script``, rewritten), the
+    requirements, the source hash and the entry script; returns the entry script and the
+    requirements."""
+    name = fmu_class_name(script)
+    sources, dotted = _sources_for(script, stage, extra)
+    closure = bundle.import_closure(dotted, sources)
+    package = bundle.package_name(name, digest)
+    for module, path in closure.modules.items():
+        target = folder / package / sources.relative(module)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(staging.rewritten(path, sources).replace(_PLACEHOLDER, package), encoding="utf-8")
+    (folder / package / "__init__.py").write_text(
+        f'"""{name}.fmu\'s own copy of the formation-fmu sources it runs (source hash {digest[:12]}...)."""\n',
+        encoding="utf-8")
+    reqs = describe.requirements(closure.third_party, staging.declared, staging.provided)
+    (folder / REQUIREMENTS_FILE).write_text(describe.requirements_text(name, reqs), encoding="utf-8")
+    (folder / SOURCE_HASH_FILE).write_text(digest + "\n", encoding="ascii")
+    entry = folder / f"{bundle.entry_module(name, digest)}.py"
+    entry.write_text(bundle.entry_script(name, digest, dotted, {r.module: r.distribution for r in reqs}),
+                     encoding="utf-8")
+    return entry, reqs
 
 
 def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = (),
-               digest: str | None = None) -> None:
+               digest: str | None = None, staging: _Staging | None = None) -> None:
     """Build ``script`` from the staged sources (and ``extra`` files: a kind's bundle, generated artefacts, put at the top of
     ``resources/``) into ``target``, replaced
     atomically; ``digest`` is the hash written into it (default: the staged sources').
 
-    pythonfmu's builder imports the script as a top-level module with its
-    directory on ``sys.path`` and leaves both behind; they are undone here so
-    that a later in-process load of the FMU imports its own bundled copy.
+    pythonfmu's builder imports the entry script and the bundle package with their
+    directory on ``sys.path`` and leaves both behind; they are undone here (modules this
+    process had loaded before, e.g. from an FMU of the same build, are kept).
     """
     partial = target.with_name(f".{target.stem}.partial.fmu")
+    digest = digest or source_hash(stage)
+    staging = staging or _Staging(stage)
+    folder = stage / f".{target.stem}"
+    folder.mkdir(exist_ok=True)
+    entry, reqs = _stage_fmu(script, stage, folder, extra, digest, staging)
+    package = bundle.package_name(fmu_class_name(script), digest)
     saved_path = list(sys.path)
-    had_module = script.stem in sys.modules
-    hash_file = stage / SOURCE_HASH_FILE
-    if extra:  # a hash of its own, in a folder of its own
-        own = stage / f".{target.stem}"
-        own.mkdir(exist_ok=True)
-        hash_file = own / SOURCE_HASH_FILE
-        hash_file.write_text(digest + "\n", encoding="ascii")
-    project_files = [stage / p for p in PACKAGES] + [hash_file] + [Path(p) for p in extra]
+    before = {m for m in sys.modules if m == entry.stem or m == package or m.startswith(package + ".")}
+    project_files = [folder / package, folder / REQUIREMENTS_FILE, folder / SOURCE_HASH_FILE] + [
+        Path(p) for p in extra if Path(p).suffix != ".py"]
     try:
-        FmuBuilder.build_FMU(script, dest=partial, project_files=project_files, **MODEL_OPTIONS)
+        FmuBuilder.build_FMU(entry, dest=partial, project_files=project_files, **MODEL_OPTIONS)
+        with zipfile.ZipFile(partial, "a", zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr(DOCUMENTATION_FILE, describe.documentation_page(zf.read("modelDescription.xml"), reqs))
         os.replace(partial, target)
     finally:
         sys.path[:] = saved_path
-        if not had_module:
-            sys.modules.pop(script.stem, None)
+        for module in [m for m in sys.modules if (m == entry.stem or m == package or m.startswith(package + "."))
+                       and m not in before]:
+            del sys.modules[module]
         partial.unlink(missing_ok=True)

@@ -107,9 +107,9 @@ def test_start_values_round_trip_exactly():
     assert float(real.get("start")) == 0.1 + 0.2
 
 
-def test_default_experiment(robot):
-    assert robot.to_xml().find("DefaultExperiment").attrib == {
-        "startTime": "0.0", "stopTime": "60.0", "stepSize": "0.05"}
+def test_default_experiment_claims_no_stop_time(robot):
+    """A component has no run length of its own; the step is the paper's Ts."""
+    assert robot.to_xml().find("DefaultExperiment").attrib == {"startTime": "0.0", "stepSize": "0.05"}
 
 
 def test_array_names_and_slices():

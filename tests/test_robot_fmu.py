@@ -168,8 +168,14 @@ def test_fmu_contents(built_fmus):
         files = zf.namelist()
         stored = zf.read(f"resources/{SOURCE_HASH_FILE}").decode().strip()
     assert not [f for f in files if "__pycache__" in f or f.endswith(".pyc")]
-    assert {"resources/robot_fmu.py", "resources/fmus/base.py", "resources/wmr/robot.py",
-            "resources/controllers/interface.py"} <= set(files)
+    package = f"resources/formation_Robot_{stored[:12]}/"
+    bundled = {f[len(package):] for f in files if f.startswith(package)}
+    # exactly the Robot script's import closure (no controllers, no builder)
+    assert bundled == {"__init__.py", "fmus/__init__.py", "fmus/base.py", "fmus/host.py", "fmus/robot_fmu.py",
+                       "wmr/__init__.py", "wmr/params.py", "wmr/config.py", "wmr/robot.py"}
+    assert not [f for f in files if f.startswith(("resources/wmr/", "resources/fmus/", "resources/controllers/"))]
+    assert f"resources/formation_Robot_{stored[:12]}_entry.py" in files
+    assert {"resources/requirements.txt", "documentation/index.html"} <= set(files)
     assert read_model_description(built_fmus["Robot"]).version == stored
 
 
@@ -211,9 +217,9 @@ def test_fmu_runs_from_its_own_bundled_sources(built_fmus, tmp_path):
         result = simulate_fmu({str(built_fmus["Robot"])!r}, stop_time=0.5,
                               start_values={{"tauR": 0.1, "tauL": 0.05}})
         assert result["x"][-1] != 0.0
-        for name in ("wmr", "fmus.base", "controllers"):
-            module = sys.modules.get(name)
-            assert module is None or "resources" in module.__file__, module
+        assert not {{"wmr", "fmus", "controllers"}} & set(sys.modules)  # its own copy, under its own name
+        own = [m for name, m in sys.modules.items() if name.startswith("formation_Robot_")]
+        assert own and all("resources" in m.__file__ for m in own), own
         print("ok")
     """)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
