@@ -33,11 +33,6 @@ CONTROLLERS = ("fl", "mpc", "laguerre", "nmpc")
 IN_PROCESS_TOL = 1e-9
 CSV_TOL = 1e-5  # the ecos tool prints 6 decimals
 
-# pythonfmu 0.7.0 FMU libraries corrupt the heap at process exit unless finalized first
-# (interop.guard_pythonfmu_exit); this covers the whole pytest process.
-interop.guard_pythonfmu_exit()
-
-
 @pytest.fixture(scope="module")
 def paper(built_fmus, tmp_path_factory):
     """kind -> (SSP path, variables, our master's RunTable), built and run once per kind."""
@@ -133,4 +128,4 @@ def test_host_environment_preloads_libpython_and_puts_this_python_first():
     import sys
     from pathlib import Path
     assert first == str(Path(sys.executable).parent)
-    assert (Path(env["PYTHONPATH"].split(":")[0]) / "orchestrator" / "cosim" / "interop.py").is_file()
+    assert "GLIBC_TUNABLES" not in env  # the FMUs guard the exit themselves

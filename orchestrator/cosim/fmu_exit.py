@@ -1,8 +1,12 @@
-"""A guard against pythonfmu 0.7.0's heap corruption at process exit.
+"""A guard against pythonfmu 0.7.0's heap corruption at process exit, for FMUs without their own.
 
-Used by every process that loads our FMUs through our code: the master calls
-:func:`guard_pythonfmu_exit` before it loads FMUs, and the other-master runs of
-:mod:`orchestrator.cosim.interop` do the same.
+Our FMUs guard every host themselves (:func:`fmus.host.guard_exit`, registered at
+instantiation).  Other pythonfmu 0.7.0 FMUs do not: FMUs of other projects, our FMUs built
+before that guard, and the tests' own small FMUs (``tests/master_fmus``).  A Python process
+that loads such FMUs is kept from crashing at exit by :func:`guard_pythonfmu_exit`; the
+master calls it before it loads FMUs, and the other-master runs of
+:mod:`orchestrator.cosim.interop` do the same.  With our FMUs it finds every library's state
+already reset (resetting it again does nothing).
 """
 from __future__ import annotations
 
@@ -11,9 +15,6 @@ import ctypes
 import os
 import sys
 
-#: environment for C/C++ hosts of pythonfmu FMUs that keeps pythonfmu 0.7.0's exit-time
-#: use-after-free off the heap's free lists (see guard_pythonfmu_exit)
-EXIT_WORKAROUND_ENV = {"GLIBC_TUNABLES": "glibc.malloc.tcache_count=65535"}
 _guard_registered = False
 
 
@@ -64,9 +65,8 @@ def guard_pythonfmu_exit() -> None:
     This registers (once) an :mod:`atexit` handler that calls
     ``finalizePythonInterpreter`` of every FMU library still loaded while
     Python is alive, which resets the shared_ptr in the right order; the later
-    exit-time calls then find it empty.  C/C++ hosts cannot do that; for them
-    :data:`EXIT_WORKAROUND_ENV` makes glibc keep freed blocks of that size in
-    its per-thread cache, where the stray decrement touches no list pointer.
+    exit-time calls then find it empty.  (A C/C++ host has no such hook: there an
+    FMU has to guard itself, as ours do.)
     """
     global _guard_registered
     if not _guard_registered and sys.platform.startswith("linux"):

@@ -11,8 +11,9 @@ with ``trajectories.csv`` from our master.  Row k is the communication point
 ``t_k = k * step_size``; libcosim exposes no values before its first step, so
 its row 0 is NaN.
 
-pythonfmu 0.7.0 corrupts the heap at process exit (:func:`guard_pythonfmu_exit`
-explains it and, for Python hosts, prevents it).
+Our FMUs carry what a host needs to know (their ``resources/requirements.txt``) and
+guard the host's exit themselves; :func:`guard_pythonfmu_exit` covers pythonfmu FMUs
+that do not (:mod:`orchestrator.cosim.fmu_exit`).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .fmu_exit import EXIT_WORKAROUND_ENV, guard_pythonfmu_exit
+from .fmu_exit import guard_pythonfmu_exit
 from ..results.metrics import RunTable
 from .ssp import PARAMETER_SET
 
@@ -41,7 +42,6 @@ from .ssp import PARAMETER_SET
 TBB_LIBRARY = "libtbb.so.12"
 TBB_PACKAGE = "libtbb12"
 TBB_PYPI = "tbb"
-_PACKAGE_ROOT = Path(__file__).resolve().parents[2]  #: the folder holding orchestrator/, wmr/, ...
 
 
 def n_steps(step_size: float, stop_time: float) -> int:
@@ -176,22 +176,19 @@ def host_environment(base: dict | None = None) -> dict[str, str]:
 
     * ``LD_PRELOAD``: this interpreter's libpython (the FMU binaries do not link it);
     * ``PATH``: this interpreter's folder first: the embedded Python takes its
-      prefix, hence its standard library and site-packages (numpy, scipy,
-      osqp, control), from the first ``python3`` on PATH;
-    * ``PYTHONPATH``: the folder holding our packages (wmr, controllers, fmus),
-      in case they are not installed;
+      prefix, hence its standard library and site-packages (the packages of the
+      FMUs' ``requirements.txt``), from the first ``python3`` on PATH;
     * ``LD_LIBRARY_PATH``: ``<sys.prefix>/lib`` first, where the PyPI package
-      ``tbb`` puts the TBB runtime ecos needs;
-    * :data:`EXIT_WORKAROUND_ENV` (see :func:`guard_pythonfmu_exit`).
+      ``tbb`` puts the TBB runtime ecos needs.
+
+    Nothing else: the FMUs bundle their own code and guard the process exit themselves.
     """
     env = dict(os.environ if base is None else base)
     preload = [str(libpython())] + [p for p in env.get("LD_PRELOAD", "").split() if p]
     env["LD_PRELOAD"] = " ".join(dict.fromkeys(preload))
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent)] + [p for p in env.get("PATH", "").split(os.pathsep) if p])
-    env["PYTHONPATH"] = os.pathsep.join([str(_PACKAGE_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env["LD_LIBRARY_PATH"] = os.pathsep.join(
         [str(pip_tbb_dir())] + [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p])
-    env.update(EXIT_WORKAROUND_ENV)
     return env
 
 
