@@ -6,7 +6,9 @@ packages' metadata, the version specifier from the project's own dependency list
 (``pyproject.toml``, or the installed project's metadata), and the version built with.
 An FMU that imports a package the project does not declare is a build error.
 
-Build time only (the FMUs do not bundle this module).
+Build time only (the FMUs do not bundle this module); the container FMU of a whole system
+(:mod:`orchestrator.cosim.container`) describes itself with it too: :func:`fmu_requirements`,
+:func:`merge`, :func:`host_sentence`.
 """
 from __future__ import annotations
 
@@ -15,12 +17,13 @@ import importlib.metadata as metadata
 import inspect
 import re
 import tomllib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 from xml.etree import ElementTree
 
-from fmus.host import PYTHON_FLOOR, REQUIREMENTS_FILE
+from fmus.host import DOCUMENTATION_FILE, PYTHON_FLOOR, REQUIREMENTS_FILE, host_sentence
 
 #: the project's distribution name (its metadata holds the dependency list when installed)
 DISTRIBUTION = "formation-fmu"
@@ -28,7 +31,7 @@ _NAME = re.compile(r"^\s*([A-Za-z0-9][A-Za-z0-9._-]*)")
 #: an FMI scalar that is one element of an array-like port
 _ELEMENT = re.compile(r"^(?P<base>.*)\[(?P<k>\d+)\]$")
 _CAUSALITIES = (("parameter", "Parameters"), ("calculatedParameter", "Calculated parameters"),
-                ("input", "Inputs"), ("output", "Outputs"), ("local", "Locals"), ("independent", "Independent"))
+                ("input", "Inputs"), ("output", "Outputs"))
 
 
 def normalise(name: str) -> str:
@@ -53,6 +56,34 @@ class Requirement:
     def line(self) -> str:
         """Its line of ``requirements.txt``."""
         return f"{self.spec}  # built with {self.distribution} {self.built_with}; imported as {self.module}"
+
+    @classmethod
+    def parse(cls, line: str) -> Requirement:
+        """The requirement of a :meth:`line`; ValueError for another line."""
+        match = _LINE.match(line.strip())
+        if match is None:
+            raise ValueError(f"not a requirement line of an FMU of this component set: {line!r}")
+        return cls(match["module"], match["dist"], match["spec"], match["version"])
+
+
+_LINE = re.compile(r"^(?P<dist>[A-Za-z0-9][A-Za-z0-9._-]*)(?P<spec>[^#]*?)\s*# built with (?P=dist) "
+                   r"(?P<version>\S+); imported as (?P<module>\w+)$")
+
+
+def fmu_requirements(fmu: Path) -> list[Requirement]:
+    """The requirements an FMU of this component set lists in its ``resources/requirements.txt``."""
+    with zipfile.ZipFile(fmu) as zf:
+        text = zf.read(f"resources/{REQUIREMENTS_FILE}").decode("utf-8")
+    return [Requirement.parse(line) for line in text.splitlines() if line.strip() and not line.startswith("#")]
+
+
+def merge(lists: Iterable[Iterable[Requirement]]) -> list[Requirement]:
+    """One requirement per distribution (the first seen), sorted by module."""
+    out: dict[str, Requirement] = {}
+    for reqs in lists:
+        for r in reqs:
+            out.setdefault(normalise(r.distribution), r)
+    return sorted(out.values(), key=lambda r: r.module)
 
 
 def declared_dependencies(pyproject: Path | None) -> dict[str, tuple[str, str]]:
@@ -132,6 +163,7 @@ def documentation_page(model_description: bytes, reqs: Iterable[Requirement]) ->
     sections = "".join(_variable_table(title, group) for title, group in _by_causality(root))
     experiment = root.find("DefaultExperiment")
     step = experiment.get("stepSize") if experiment is not None else None
+    version = root.get("version")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{e(name)}</title>
 <style>body{{font-family:sans-serif;max-width:70em;margin:2em auto;line-height:1.4}}
@@ -140,7 +172,7 @@ code{{font-size:95%}}</style></head><body>
 <h1>{e(name)}</h1>
 <p>{e(root.get("description") or "")}</p>
 <p>FMI {e(root.get("fmiVersion") or "")} co-simulation FMU of formation-fmu, built with {e(root.get("generationTool") or "")}
-from the sources {e(root.get("version") or "")}{f"; communication step {e(step)} s by default" if step else ""}.
+{f"from the sources {e(version)}" if version else ""}{f"; communication step {e(step)} s by default" if step else ""}.
 Units used: {e(", ".join(sorted(units)) or "none")}.</p>
 <h2>What the host needs</h2>
 <p>This FMU runs Python code: the host process must have a Python {floor} or newer interpreter loaded.
@@ -152,8 +184,8 @@ first <code>python3</code> on <code>PATH</code>. That Python must be able to imp
 {REQUIREMENTS_FILE}</code>. When something is missing, the FMU says so in one line on standard error and through
 the host's FMI logger (whatever <code>loggingOn</code> is), e.g. "{e(name)}.fmu needs the Python package 'numpy'
 (pip install numpy) ...", and <code>fmi2DoStep</code> returns <code>fmi2Fatal</code>.</p>
-<p>The FMU's own Python code is bundled under <code>resources/</code> in a package named after this build, so that
-any mix of FMUs and builds runs in one process, each with its own code.</p>
+<p>Every FMU of formation-fmu bundles its own Python code under <code>resources/</code>, in a package named after its
+build, so that any mix of FMUs and builds runs in one process, each with its own code.</p>
 <h2>Variables</h2>
 {sections}
 </body></html>

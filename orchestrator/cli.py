@@ -14,6 +14,7 @@ import math
 import os
 import re
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -22,6 +23,7 @@ from controllers.registry import kind_names as controller_kinds
 
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
+from .cosim.container import ContainerUnavailable, write_container_fmu
 from .cosim.ssp import check_exportable, write_scenario_ssp
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, UsageError, one_line
 from .pipeline import run_scenario, run_ssp
@@ -137,10 +139,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     run.add_argument("--stepping", choices=("jacobi", "gauss-seidel"), help="master algorithm")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
-                                           "(for libcosim, ecos and `run --system`)")
+    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive (for libcosim, ecos "
+                                           "and `run --system`) or as one container FMU (for any FMI 2.0 tool)")
     _scenario_arguments(system)
-    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp|FILE.fmu",
+                        help="the file to write; its suffix chooses: .ssp an SSP archive, .fmu a co-simulation "
+                             "container FMU of the whole system")
     system.add_argument("--quiet", action="store_true", help="no build messages")
     build_cmd = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build_cmd.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
@@ -234,14 +238,34 @@ def cmd_run(args) -> int:
     return 0
 
 
+#: what ``formation system --out`` writes, by suffix
+SYSTEM_FORMATS = {".ssp": "an SSP archive", ".fmu": "a co-simulation container FMU of the whole system"}
+
+
 def cmd_system(args) -> int:
+    suffix = args.out.suffix.lower()
+    if suffix not in SYSTEM_FORMATS:
+        raise UsageError(f"formation system: --out {args.out}: expected a file name ending in "
+                         + " or ".join(f"{k} ({v})" for k, v in SYSTEM_FORMATS.items()))
     s = _scenario(args)
     check_exportable(s)
     stop = stop_time_for(s, plan_scenario(s))
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
-    path = write_scenario_ssp(args.out, s, fmus, stop)
-    print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
-          f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
+    what = (f"{len(s.robots)} robots, controller {s.controller.kind}, step {s.simulation.step_size:g} s, "
+            f"stop time {stop:g} s")
+    if suffix == ".ssp":
+        path = write_scenario_ssp(args.out, s, fmus, stop)
+        print(f"wrote {path}: {what}, parameter set 'initial'")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="formation_system_") as tmp:
+        ssp = write_scenario_ssp(Path(tmp) / "system.ssp", s, fmus, stop)
+        try:
+            info = write_container_fmu(ssp, args.out)
+        except ContainerUnavailable as exc:
+            print(f"formation system: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+    print(f"wrote {info.path}: {what}; {info.instances} FMU instances, {info.links} links, "
+          f"{info.start_values} start values, {info.outputs} outputs")
     return 0
 
 
