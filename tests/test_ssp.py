@@ -9,8 +9,10 @@ from pathlib import Path
 from xml.etree.ElementTree import fromstring
 
 import numpy as np
+import pyssp_standard as pyssp
 import pytest
 from fmpy import read_model_description
+from xmlschema import XMLSchemaValidationError
 
 from orchestrator import cli
 from orchestrator.cosim.master import ComponentSpec
@@ -87,6 +89,54 @@ def test_every_connection_endpoint_is_a_declared_typed_connector(paper_ssp, tmp_
         start = connectors[(link.get("startElement"), link.get("startConnector"))]
         end = connectors[(link.get("endElement"), link.get("endConnector"))]
         assert start[0] == "output" and end[0] == "input" and start[1] == end[1]
+
+
+def _extract_ssd(ssp: Path, folder: Path) -> Path:
+    with zipfile.ZipFile(ssp) as z:
+        path = folder / SSD_FILE
+        path.write_bytes(z.read(SSD_FILE))
+    return path
+
+
+@pytest.mark.parametrize("kind", [k if k == "fl" else pytest.param(k, marks=pytest.mark.slow) for k in CONTROLLERS])
+def test_every_ssd_we_write_passes_the_ssp_schema(built_fmus, tmp_path, kind):
+    """pyssp-standard checks the SSD against the SSP 1.0 schemas (xmlschema); it does fail a
+    document that breaks them (an unknown connector kind)."""
+    s = load_scenario("paper").with_overrides(controller_kind=kind)
+    ssd = _extract_ssd(write_scenario_ssp(tmp_path / f"{kind}.ssp", s, built_fmus, 1.0), tmp_path)
+    pyssp.SSD(ssd, mode="r").__check_compliance__()
+    broken = tmp_path / "broken.ssd"
+    broken.write_text(ssd.read_text(encoding="utf-8").replace('kind="output"', 'kind="sideways"', 1), encoding="utf-8")
+    with pytest.raises(XMLSchemaValidationError, match="sideways"):
+        pyssp.SSD(broken, mode="r").__check_compliance__()
+
+
+def test_an_independent_reader_reads_what_we_wrote(paper_ssp, tmp_path):
+    """pyssp-standard's reader against ours: components, sources, connectors, connections, every
+    parameter value (pyssp gives the value texts: a Real parses to exactly our double) and
+    the experiment."""
+    ours = read_ssp(paper_ssp)
+    theirs = pyssp.SSD(_extract_ssd(paper_ssp, tmp_path), mode="r")
+    assert [(e.name, e.source) for e in theirs.system.elements] == [(c.name, ours.sources[c.name])
+                                                                   for c in ours.components]
+    for element, comp in zip(theirs.system.elements, ours.components):
+        assert [(k.name, k.kind, type(k.type_).__name__.removeprefix("Type")) for k in element.connectors] == [
+            (k.name, k.kind, k.type) for k in ours.connectors[comp.name]]
+        values = {}
+        for binding in element.parameter_bindings or []:
+            assert binding.ssv.name == PARAMETER_SET
+            for p in binding.ssv.parameters:
+                values[p["name"]] = (p["type_name"], p["type_value"].parameter["value"])
+        assert values.keys() == comp.parameters.keys(), comp.name
+        for name, value in comp.parameters.items():
+            type_name, text = values[name]
+            assert PY_TYPES[type_name] is type(value), f"{comp.name}.{name}"
+            parsed = {"Real": float, "Integer": int, "Boolean": lambda v: v == "true", "String": str}[type_name](text)
+            assert parsed == value, f"{comp.name}.{name}"
+    assert [(c.start_element, c.start_connector, c.end_element, c.end_connector)
+            for c in theirs.system.connections] == [(c.src, c.src_var, c.dst, c.dst_var) for c in ours.connections]
+    assert (theirs.default_experiment.start_time, theirs.default_experiment.stop_time) == (
+        ours.start_time, ours.stop_time)
 
 
 @pytest.mark.slow
