@@ -236,7 +236,7 @@ def build_fmus(out_dir: Path, names: Iterable[str] | None = None, force: bool = 
                     folder.mkdir(parents=True)
                     artefacts, notice = ARTEFACTS[name](folder)
                     report(f"{target.name}: {notice}")
-                staging = staging or _Staging(stage)
+                staging = staging or _Staging()
                 script = scripts[name]
                 staged = stage / PACKAGES[-1] / script.name if script.parent == FMUS_DIR else script
                 _build_one(staged, stage, target, tuple(extra) + tuple(artefacts), wanted, staging)
@@ -260,13 +260,15 @@ def _stage_sources(stage: Path) -> str:
     return source_hash(stage)
 
 
-class _Staging:
-    """What every FMU of one build shares: the staged sources, the project's declared
-    dependencies and the modules they provide, and each source
-    file rewritten once (under a placeholder package name, :data:`_PLACEHOLDER`)."""
+#: the bundle package's name while a source is rewritten once for every FMU of a build
+_PLACEHOLDER = "formation_bundle_placeholder"
 
-    def __init__(self, root: Path):
-        self.root = root
+
+class _Staging:
+    """What every FMU of one build shares: the project's declared dependencies and the modules
+    they provide, and each source file rewritten once (under :data:`_PLACEHOLDER`)."""
+
+    def __init__(self):
         self.declared = describe.declared_dependencies(REPO_ROOT / "pyproject.toml")
         self.provided = describe.provided_modules(self.declared)
         self._rewritten: dict[tuple[Path, tuple], str] = {}
@@ -280,10 +282,6 @@ class _Staging:
                 raise ValueError(f"{path}: uses the name {_PLACEHOLDER}, which the FMU builder reserves")
             self._rewritten[key] = bundle.prefix_imports(text, _PLACEHOLDER, sources, str(path))
         return self._rewritten[key]
-
-
-#: the bundle package's name while a source is rewritten once for every FMU of a build
-_PLACEHOLDER = "formation_bundle_placeholder"
 
 
 def _sources_for(script: Path, stage: Path, extra: Sequence[Path]) -> tuple[bundle.Sources, str]:
@@ -334,13 +332,15 @@ def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = 
     """
     partial = target.with_name(f".{target.stem}.partial.fmu")
     digest = digest or source_hash(stage)
-    staging = staging or _Staging(stage)
     folder = stage / f".{target.stem}"
     folder.mkdir(exist_ok=True)
-    entry, reqs = _stage_fmu(script, stage, folder, extra, digest, staging)
+    entry, reqs = _stage_fmu(script, stage, folder, extra, digest, staging or _Staging())
     package = bundle.package_name(fmu_class_name(script), digest)
-    saved_path = list(sys.path)
-    before = {m for m in sys.modules if m == entry.stem or m == package or m.startswith(package + ".")}
+
+    def loaded() -> set[str]:  # the modules of this FMU build in sys.modules
+        return {m for m in sys.modules if m in (entry.stem, package) or m.startswith(package + ".")}
+
+    saved_path, before = list(sys.path), loaded()
     project_files = [folder / package, folder / REQUIREMENTS_FILE, folder / SOURCE_HASH_FILE] + [
         Path(p) for p in extra if Path(p).suffix != ".py"]
     try:
@@ -350,7 +350,6 @@ def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = 
         os.replace(partial, target)
     finally:
         sys.path[:] = saved_path
-        for module in [m for m in sys.modules if (m == entry.stem or m == package or m.startswith(package + "."))
-                       and m not in before]:
+        for module in loaded() - before:
             del sys.modules[module]
         partial.unlink(missing_ok=True)

@@ -304,7 +304,7 @@ def _worker(argv: list[str]) -> None:
     fmu, seed, sequences, calls, root = Path(argv[0]), int(argv[1]), int(argv[2]), int(argv[3]), Path(argv[4])
     result = Fuzzer(fmu, root, seed).run(sequences, calls)
     print("RESULT", json.dumps(result), flush=True)
-    os._exit(0)  # skip pythonfmu's exit-time heap corruption (README, "pythonfmu at process exit")
+    os._exit(0)  # skip the exit handlers: an instance left after fmi2Fatal is undefined (README, "At process exit")
 
 
 # =========================================================================== the tests
