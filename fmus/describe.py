@@ -93,7 +93,11 @@ def declared_dependencies(pyproject: Path | None) -> dict[str, tuple[str, str]]:
         with open(pyproject, "rb") as f:
             entries = tomllib.load(f)["project"]["dependencies"]
     else:
-        entries = [r for r in metadata.requires(DISTRIBUTION) or [] if "extra ==" not in r]
+        try:
+            entries = [r for r in metadata.requires(DISTRIBUTION) or [] if "extra ==" not in r]
+        except metadata.PackageNotFoundError:
+            raise ValueError(f"cannot tell which packages the FMUs may import: no {pyproject} and "
+                             f"{DISTRIBUTION} is not installed") from None
     out = {}
     for entry in entries:
         requirement = entry.split(";")[0].strip()
