@@ -78,6 +78,7 @@ SIMULATE = """
 """
 
 
+@pytest.mark.slow
 def test_two_builds_of_robot_in_one_process_each_run_their_own_code(built_fmus, other_robot, tmp_path):
     """Any order; and the repository's own ``wmr.robot`` imported first changes nothing."""
     a, b = str(built_fmus["Robot"]), str(other_robot)
