@@ -24,6 +24,7 @@ pythonfmu 0.7.0's C side (PySlaveInstance.cpp, fmi2.cpp) passes ``instance_name`
 class; only it passes ``logger``: the builder, which instantiates the class to write the
 model description, gets the exception instead of a stand-in, so a broken build fails.
 """
+import _ctypes
 import abc
 import ctypes
 import importlib
@@ -158,7 +159,7 @@ def _keep_alive(*objects):
 def unavailable_slave(exc, model=None, starting=False):
     """A slave class named ``model`` (default: the configured one) that reports ``exc``
     (:func:`explain`) and refuses to step."""
-    from pythonfmu import Fmi2Slave
+    from pythonfmu import Fmi2Slave  # here, not at the top: this module must import in any Python, to say why not
 
     model = model or _fmu["model"] or "this"
     message = explain(model, exc, starting)
@@ -267,7 +268,6 @@ def guard_exit(resources, model_identifier):
         library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
     except OSError:  # not loaded from there
         return None
-    import _ctypes
     try:
         finalize = ctypes.cast(library.finalizePythonInterpreter, ctypes.c_void_p).value
         stat = os.stat(path)
