@@ -47,7 +47,7 @@ def test_the_diagram_command_writes_an_svg_with_every_block(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["system"], "--out FILE.ssp, --diagram FILE.svg"),
+    (["system"], "--out FILE.ssp|FILE.fmu, --diagram FILE.svg"),
     (["system", "--diagram", "x.txt"], "--diagram x.txt"),
 ])
 def test_bad_diagram_arguments_exit_2(tmp_path, capsys, argv, needle):

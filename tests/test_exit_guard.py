@@ -5,8 +5,8 @@ then resets it again in its destructor function, writing into the freed block: `
 simulate`` ended with ``free(): corrupted unsorted chunks`` (status 134) in 15 of 20 runs of
 Robot.fmu.  Whether a run dies depends on the heap's layout, so the check that decides is
 valgrind's: no invalid access in ``finalizePythonInterpreter``.  It is required on Linux (where
-the library and the bug are): without valgrind the test fails, naming how to install it
-(``.ci/run`` does).
+the library and the bug are): a missing valgrind is installed with apt-get where this process
+may (tests/system_tools.py), else the test fails naming how to install it.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import pytest
 import pythonfmu
 
 from fmus import host
+from system_tools import require
 
 pytestmark = [pytest.mark.integration,
               pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the pythonfmu library of linux64")]
@@ -36,8 +37,7 @@ def _env() -> dict:
 
 def _stripped_copy(fmu: Path, dest: Path) -> Path:
     """``fmu`` with its linux64 library stripped of its symbol table (guard_exit then pins it)."""
-    strip = shutil.which("strip")
-    assert strip, "binutils' strip is needed for this check (apt-get install -y binutils)"
+    (strip,) = require("strip")
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(dest, "w", zipfile.ZIP_DEFLATED) as out:
         for item in src.infolist():
             data = src.read(item)
@@ -55,17 +55,15 @@ def test_the_symbols_are_read_from_the_library(tmp_path):
     assert set(symbols) == {"finalizePythonInterpreter", "__dso_handle"} and all(symbols.values())
     stripped = tmp_path / "lib.so"
     shutil.copy2(LIBRARY, stripped)
-    strip = shutil.which("strip")
-    if strip:
-        subprocess.run([strip, "--strip-all", str(stripped)], check=True)
-        assert host._elf_symbols(str(stripped), ("__dso_handle",)) == {}
+    (strip,) = require("strip")
+    subprocess.run([strip, "--strip-all", str(stripped)], check=True)
+    assert host._elf_symbols(str(stripped), ("__dso_handle",)) == {}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("library", ["with symbols", "stripped"])
 def test_no_invalid_access_at_exit_under_valgrind(built_fmus, tmp_path, library):
-    valgrind = shutil.which("valgrind")
-    assert valgrind, "valgrind is needed for this check (apt-get install -y valgrind; .ci/run installs it)"
+    (valgrind,) = require("valgrind")
     fmu = built_fmus["Robot"] if library == "with symbols" else _stripped_copy(built_fmus["Robot"], tmp_path / "Robot.fmu")
     done = subprocess.run([valgrind, "--error-limit=no", sys.executable, str(FMPY), "simulate", str(fmu),
                            "--stop-time", "1", "--output-file", "out.csv"], cwd=tmp_path, env=_env(),

@@ -20,6 +20,7 @@ from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
 from orchestrator.scenario import load_scenario
 from orchestrator.studies import run_folder
+from system_tools import require
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
@@ -205,23 +206,20 @@ def test_claims_follow_the_metrics(study, tmp_path):
 
 
 # --------------------------------------------------------------------------- the page in a browser
-CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
-
-
 def open_in_chromium(page, screenshot, user_data_dir):
     """Load ``page`` in headless Chromium (Debian's, driven by its chromedriver) and save a screenshot;
     return every image's (src, naturalWidth, complete)."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
-    assert CHROMIUM and CHROMEDRIVER, "Chromium is missing: apt-get install -y chromium chromium-driver (.ci/run does)"
+    chromium, chromedriver = require("chromium", "chromedriver")
     options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
+    options.binary_location = chromium
     for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=1400,1000",
                  f"--user-data-dir={user_data_dir}"):
         options.add_argument(flag)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver = webdriver.Chrome(service=Service(chromedriver), options=options)
     try:
         driver.set_page_load_timeout(60)
         driver.get(page.resolve().as_uri())
