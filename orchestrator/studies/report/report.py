@@ -526,7 +526,9 @@ def _scenario_section(doc: _Doc, s: Scenario, stop_time: float) -> None:
     sim, rp, pc, c = s.simulation, s.robot, s.planner, s.controller
     doc.h(2, "Scenario")
     auto = "automatic: arrival of the virtual centre + settle time" if sim.stop_time is None else "given"
-    doc.p(f"Scenario `{scenario_label(s)}` (`{s.source}`): {len(s.robots)} robots, {len(s.obstacles)} obstacles, "
+    label = scenario_label(s)
+    where = "built in; `formation scenario show " + label + "` prints it" if label != s.source else s.source
+    doc.p(f"Scenario `{label}` ({where}): {len(s.robots)} robots, {len(s.obstacles)} obstacles, "
           f"virtual centre from {_vec(pc.start)} to the goal {_vec(pc.goal)}. Communication step "
           f"Ts = {sim.step_size:g} s, {sim.stepping} stepping, stop time {stop_time:g} s ({auto}), horizon "
           f"Np = {c.horizon}.")
