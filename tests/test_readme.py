@@ -43,3 +43,18 @@ def test_the_fmpy_example_runs_robot_and_hold_torque(built_fmus, tmp_path):
     for k in range(40):
         x = robot.step(x, np.array([0.02, 0.01]) if k else np.zeros(2), 0.05, RobotParams())
     np.testing.assert_allclose(got, x, rtol=0, atol=1e-12)
+
+
+def _first_commands() -> list[str]:
+    text = (REPO_ROOT / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"```sh\n(.*?)```", text, re.S).group(1)
+    return [line.split("#")[0].strip() for line in block.splitlines() if line.strip()]
+
+
+def test_the_readme_starts_with_the_main_job_and_the_tests_that_ci_runs():
+    """Two commands open the README: install and run the paper's study (its figures), install and
+    run the tests; ``.ci/run`` runs exactly the second."""
+    main_job, tests = _first_commands()
+    assert main_job.startswith("python -m pip install . && formation report")
+    ci = (REPO_ROOT / ".ci" / "run").read_text(encoding="utf-8").strip().splitlines()[-1]
+    assert ci == tests
