@@ -62,6 +62,16 @@ class Status(IntEnum):
     NOT_STARTED = -1  #: no step computed yet
 
 
+def preview_used(horizon: int) -> int:
+    """How many leading samples of each preview array input (own reference ``ref_<s>``,
+    neighbours' plans ``nb<j>_plan_e<s>``) a controller of prediction horizon ``horizon`` reads:
+    rows 0..N + 1.  Own reference: rows 0..N + delay_steps.  A neighbour's plan: rows 1..N + 1,
+    since every controller publishes each sample with ``plan_t0 = t + delay_steps * step_size``,
+    so a plan is 0 or 1 samples old when read.  The controller FMUs read later rows as this last
+    one, and a system connects only these (docs/design.md, "Lean transfers")."""
+    return min(int(horizon) + 2, PREVIEW)
+
+
 def check_common_arguments(step_size: float, horizon: int, delay_steps: int) -> None:
     """Raise ValueError unless the arguments every controller takes are valid:
     ``step_size > 0`` [s], ``1 <= horizon <= PREVIEW - 1``, ``delay_steps`` 0 or 1."""

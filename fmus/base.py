@@ -100,6 +100,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import traceback
 from abc import abstractmethod
 from dataclasses import fields
@@ -206,12 +207,14 @@ def _settable_modes(causality: Fmi2Causality, variability: Fmi2Variability,
 
 
 class _RealRefs(NamedTuple):
-    """A checked list of Real value references: buffer indices, and whether all of them may
-    be set in each mode."""
+    """A checked list of Real value references: buffer indices, whether all of them may be set
+    in each mode, and the ``struct`` of as many doubles :meth:`FormationSlave.set_real` packs
+    their values with."""
 
     index: np.ndarray
     vr: np.ndarray
     settable: dict[str, bool]
+    pack: struct.Struct
 
 
 class StateError(ValueError):
@@ -417,7 +420,8 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if (index < 0).any():
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
-        return _RealRefs(index, vr, {m: bool(self._settable[m][vr].all()) for m in MODES})
+        return _RealRefs(index, vr, {m: bool(self._settable[m][vr].all()) for m in MODES},
+                         struct.Struct(f"={vr.size}d"))
 
     def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
         """Describe the references of ``vrs`` that are unknown or not of ``var_type``."""
@@ -454,8 +458,11 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             refs = self._real_refs(vrs)
         except (KeyError, TypeError):
             return self._refuse("fmi2SetReal", self._bad_refs(vrs, Real))
-        values = np.asarray(values, dtype=float)
-        if refs.settable[self._mode] and np.isfinite(values).all():
+        try:  # pythonfmu passes a list of floats: packed at C speed, about half of np.asarray's cost
+            values = np.frombuffer(refs.pack.pack(*values))
+        except struct.error:
+            values = np.asarray(values, dtype=float)
+        if refs.settable[self._mode] and np.count_nonzero(np.isfinite(values)) == values.size:
             self.r[refs.index] = values
             return None
         reasons = []

@@ -25,7 +25,7 @@ from controllers import registry
 from controllers.interface import (DIAGNOSTICS, MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PLAN_T0, PREVIEW,
                                    REF_SIGNALS, REF_UNITS, STATE_SIGNALS, STATE_UNITS, TORQUES, ControllerInputs,
                                    nb_plan_array, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_array,
-                                   ref_array)
+                                   preview_used, ref_array)
 from controllers.settings import DESCRIPTION, UNIT
 from fmus.base import FormationSlave
 from wmr.params import RobotParams
@@ -175,6 +175,9 @@ class ControllerSlave(FormationSlave):
         if not 0 <= self.n_nb <= MAX_NEIGHBOURS:
             raise ValueError(f"n_neighbours must be 0..{MAX_NEIGHBOURS}, got {self.n_nb}")
         delay = int(self.iv["delay_steps"])
+        # preview rows beyond those the controller reads are read as the last of them
+        rows = np.minimum(np.arange(PREVIEW), preview_used(horizon) - 1)
+        self._ref_read, self._nb_plan_read = self._ref[:, rows], self._nb_plan[:, :, rows]
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
     def refuse_step(self, t: float, h: float) -> str | None:
@@ -197,11 +200,11 @@ class ControllerSlave(FormationSlave):
         return ControllerInputs(
             t=t,
             state=self.r[self._state],
-            ref=self.r[self._ref].T,
+            ref=self.r[self._ref_read].T,
             nb_state=self.r[self._nb_state[:m]],
             nb_ref=self.r[self._nb_ref[:m]],
             nb_plan_t0=self.r[self._nb_t0[:m]],
-            nb_plan=np.transpose(self.r[self._nb_plan[:m]], (0, 2, 1)),
+            nb_plan=np.transpose(self.r[self._nb_plan_read[:m]], (0, 2, 1)),
         )
 
     def step(self, t: float, h: float) -> None:

@@ -1,7 +1,7 @@
 """The block diagram: drawn from the master's connection list (or an SSD's), every instance a block."""
 import pytest
 
-from controllers.interface import PREVIEW, REF_SIGNALS, STATE_SIGNALS
+from controllers.interface import REF_SIGNALS, STATE_SIGNALS, preview_used
 from orchestrator import cli
 from orchestrator.cosim.diagram import GROUPS, diagram_of, scenario_diagram
 from orchestrator.cosim.ssp import read_ssp
@@ -9,18 +9,20 @@ from orchestrator.scenario import load_scenario
 
 
 def test_the_paper_system_has_seven_blocks_and_every_connection_group():
-    d = scenario_diagram(load_scenario("paper"))
+    paper = load_scenario("paper")
+    d = scenario_diagram(paper)
     names = {b.name for b in d.blocks}
     assert names == {"planner", "robot1", "robot2", "robot3", "robot1_controller", "robot2_controller",
                      "robot3_controller"}
     n, s = 3, len(STATE_SIGNALS)
+    used = preview_used(paper.controller.horizon)  # only the preview samples the controllers read
     assert d.groups() == {  # every scalar connection counted once, in its group
-        "references + preview": n * len(REF_SIGNALS) * PREVIEW,
+        "references + preview": n * len(REF_SIGNALS) * used,
         "neighbour references": n * (n - 1) * s,
         "measured state": n * s,
         "neighbour states": n * (n - 1) * s,
         "torques": 2 * n,
-        "plans": n * (n - 1) * (1 + s * PREVIEW),  # plan_t0 and the predicted errors
+        "plans": n * (n - 1) * (1 + s * used),  # plan_t0 and the predicted errors
     }
     rows = {b.name: b.row for b in d.blocks}
     columns = {b.name: b.column for b in d.blocks}

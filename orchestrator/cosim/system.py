@@ -12,9 +12,9 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from controllers import registry
-from controllers.interface import (DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS, TORQUES,
-                                   nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
-                                   planner_ref_port, ref_port)
+from controllers.interface import (DIAGNOSTICS, PLAN_T0, REF_SIGNALS, STATE_SIGNALS, TORQUES, nb_plan_port,
+                                   nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port, planner_ref_port,
+                                   preview_used, ref_port)
 from wmr.params import parameter_names
 
 from ..scenario import Scenario
@@ -82,10 +82,16 @@ def _robot_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     return ComponentSpec(rs.name, fmu, par)
 
 
+def n_neighbours(s: Scenario) -> int:
+    """Neighbour slots each controller uses: every other robot under the formation term, none
+    without it (no controller reads its neighbours then)."""
+    return len(s.robots) - 1 if s.controller.formation_cost else 0
+
+
 def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     c = s.controller
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
-    par.update(step_size=s.simulation.step_size, horizon=c.horizon, n_neighbours=len(s.robots) - 1,
+    par.update(step_size=s.simulation.step_size, horizon=c.horizon, n_neighbours=n_neighbours(s),
                formation_cost=c.formation_cost,
                delay_steps=1 if s.simulation.stepping == "jacobi" else 0)
     settings = c.settings_for(c.kind)
@@ -100,23 +106,26 @@ def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
 
 
 def _connections(s: Scenario) -> list[Connection]:
+    """Every input a controller reads, and nothing else: the used neighbour slots, and of each
+    preview array the samples :func:`controllers.interface.preview_used` names."""
     names = [r.name for r in s.robots]
+    samples = range(preview_used(s.controller.horizon))
     conns: list[Connection] = []
     for i, name in enumerate(names):
         ctrl = controller_name(name)
         conns += [Connection(PLANNER, planner_ref_port(i, sig, k), ctrl, ref_port(sig, k))
-                  for sig in REF_SIGNALS for k in range(PREVIEW)]
+                  for sig in REF_SIGNALS for k in samples]
         conns += [Connection(name, f"{sig}_meas", ctrl, sig) for sig in STATE_SIGNALS]
         conns += [Connection(ctrl, tau, name, tau) for tau in TORQUES]
         neighbours = [j for j in range(len(names)) if j != i]
-        for m, j in enumerate(neighbours):
+        for m, j in enumerate(neighbours[:n_neighbours(s)]):
             other = controller_name(names[j])
             conns += [Connection(names[j], f"{sig}_meas", ctrl, nb_state_port(m, sig)) for sig in STATE_SIGNALS]
             conns += [Connection(PLANNER, planner_ref_port(j, sig, 0), ctrl, nb_ref_port(m, sig))
                       for sig in STATE_SIGNALS]
             conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
             conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
-                      for sig in STATE_SIGNALS for k in range(PREVIEW)]
+                      for sig in STATE_SIGNALS for k in samples]
     return conns
 
 
