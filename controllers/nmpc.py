@@ -228,6 +228,11 @@ def generated_spec(horizon: int, substeps: int = SQP_SUBSTEPS) -> nmpc_codegen.S
     return nmpc_codegen.Spec(int(horizon), int(substeps), PREDICTION_SUBSTEPS)
 
 
+def _all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()`` at a third of its cost (``.all()`` dispatches through Python)."""
+    return np.count_nonzero(np.isfinite(a)) == a.size
+
+
 def _wrap_in_place(a: np.ndarray) -> None:
     """``a = wrap_angle(a)`` (:func:`wmr.formation.wrap_angle`'s operations, in place)."""
     np.add(a, np.pi, out=a)
@@ -395,6 +400,8 @@ class NonlinearMPC:
         #: reference rows used for x_0..x_N
         self.rows = np.clip(self.delay + np.arange(n + 1), 0, PREVIEW - 1)
         self._shift = np.minimum(np.arange(1, n + 1), n - 1)
+        #: rows of the predicted errors e_0..e_N that make the published plan (the last held)
+        self._plan_rows = np.minimum(np.arange(PREVIEW), n)
         #: (delay + k) Ts for k = 1..N: times of x_1..x_N after the measurement [s]
         self._step_times = (self.delay + np.arange(1, n + 1)) * self.ts
         self._lim_u = np.full(NU * n, params.max_torque)
@@ -653,7 +660,7 @@ class NonlinearMPC:
         n = self.horizon
         ref = np.asarray(inp.ref, float)
         x0 = self._x0(inp)
-        if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
+        if not (_all_finite(x0) and _all_finite(ref)):
             return self._fallback(inp, "non-finite state or reference")
         rr = ref[self.rows]
         buffer = None if self._gen is None else self._gen.qp.arg["ej"]
@@ -667,10 +674,8 @@ class NonlinearMPC:
             return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
         tau, saturated, guarded = self._limit(x0, ubar[0].copy(), bw)
-        plan = np.empty((PREVIEW, NX))
-        plan[:n + 1] = e_plan
-        plan[n + 1:] = e_plan[-1]
-        if not (np.isfinite(plan).all() and np.isfinite(tau).all()):
+        plan = e_plan[self._plan_rows]
+        if not (_all_finite(plan) and _all_finite(tau)):
             return self._fallback(inp, "non-finite solution", x0=x0)
         extra = {"qp_iterations": total_iter, "qp_status": status,
                  "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
@@ -748,7 +753,7 @@ class NonlinearMPC:
             dz, iters, status = self._solve_qp(h, lin, rows, hi, lo)
             total_iter += iters
             it += 1
-            if dz is None or not np.isfinite(dz).all():
+            if dz is None or not _all_finite(dz):
                 return it, total_iter, status, step, None, None
             dx = g @ dz + c
             xbar += dx
@@ -799,7 +804,7 @@ class NonlinearMPC:
                 dz, iters, status = self._solve_qp(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu])
             total_iter += iters
             it += 1
-            if dz is None or not np.isfinite(dz).all():
+            if dz is None or not _all_finite(dz):
                 return it, total_iter, status, step, None, None
             up.arg["dz"][:] = dz
             up()

@@ -705,8 +705,8 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         except Exception:
             return self._discard(f"step at t={current_time!r} s failed:\n{traceback.format_exc()}")
         outputs = self.r[self._output_index]
-        bad = ~np.isfinite(outputs)
-        if bad.any():
+        if np.count_nonzero(np.isfinite(outputs)) != outputs.size:  # (a third of .all()'s cost)
+            bad = ~np.isfinite(outputs)
             names = [self._names[i] for i in self._output_index[bad]]
             return self._discard(f"step at t={current_time!r} s gave non-finite outputs {names}")
         return True

@@ -177,7 +177,8 @@ class ControllerSlave(FormationSlave):
         delay = int(self.iv["delay_steps"])
         # preview rows beyond those the controller reads are read as the last of them
         rows = np.minimum(np.arange(PREVIEW), preview_used(horizon) - 1)
-        self._ref_read, self._nb_plan_read = self._ref[:, rows], self._nb_plan[:, :, rows]
+        self._ref_read = np.ascontiguousarray(self._ref[:, rows])  # (C order gathers faster)
+        self._nb_plan_read = np.ascontiguousarray(self._nb_plan[:, :, rows])
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
     def refuse_step(self, t: float, h: float) -> str | None:

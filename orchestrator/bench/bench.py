@@ -31,7 +31,8 @@ Sections (JSON keys):
     stepping wall time minus the time spent inside the FMUs' functions
     (``fmi2DoStep``, and ``fmi2SetReal`` / ``fmi2GetReal`` of the connected
     variables, reported as ``do_step_us_per_fmu_step`` and
-    ``transfer_us_per_fmu_step``), over FMUs x steps.  libcosim's is its stepping
+    ``transfer_us_per_fmu_step``; ``transfer_share`` is the transfers' part of the stepping
+    wall time, ``values_per_step`` the Real values they move), over FMUs x steps.  libcosim's is its stepping
     wall time minus the same time inside the FMUs (the same FMUs do the same work
     and move the same connections there), over FMUs x steps.  The totals per FMU
     and step, FMU time included, are ``ours_total_us_per_fmu_step`` and
@@ -80,10 +81,15 @@ SCALING_ROBOTS = (3, 5, 8)
 SCALING_STOP_TIME = 20.0
 #: radius of the scaling formations [m]
 SCALING_RADIUS = 1.0
-#: targets of issue 6 (reported beside the measurements, never asserted)
-TARGETS = {"nmpc_median_ms": 0.25, "nmpc_speedup_vs_ipopt": 7.0, "nmpc_cost_rel_diff": 0.01,
+#: share of the master section's stepping time spent in the transfers (``transfer_share``) before
+#: issue 18: 58.4 of 182.0 us per FMU and step, ``formation bench --skip controllers,ipopt,scaling``
+#: on the commit before issue 18's lean transfers (load average 1.8)
+TRANSFER_SHARE_BEFORE = 0.321
+#: targets of issue 18 (reported beside the measurements, never asserted)
+TARGETS = {"nmpc_median_ms": 0.15, "nmpc_speedup_vs_ipopt": 10.0, "nmpc_cost_rel_diff": 0.01,
            "master_us_per_fmu_step": 10.0, "master_speedup_vs_libcosim": 5.0,
-           "paper_nmpc_real_time_factor": 30.0, "eight_robots_nmpc_real_time_factor": 5.0}
+           "master_transfer_share": TRANSFER_SHARE_BEFORE / 2,
+           "paper_nmpc_real_time_factor": 40.0, "eight_robots_nmpc_real_time_factor": 10.0}
 
 
 # --------------------------------------------------------------------------- options
@@ -246,10 +252,16 @@ def master_overhead(s, fmus: dict, stop_time: float | None = None) -> dict:
     ours, lib = (ours_loop - in_fmus) * per, (lib_loop - in_fmus) * per
     return {"us_per_fmu_step": ours, "libcosim_us_per_fmu_step": lib, "speedup_vs_libcosim": lib / ours,
             "do_step_us_per_fmu_step": inside["do_step"] * per,
-            "transfer_us_per_fmu_step": inside["transfer"] * per,
+            "transfer_us_per_fmu_step": inside["transfer"] * per, "transfer_share": inside["transfer"] / ours_loop,
+            "values_per_step": _values_per_step(m),
             "ours_total_us_per_fmu_step": ours_loop * per, "libcosim_total_us_per_fmu_step": lib_loop * per,
             "total_speedup_vs_libcosim": lib_loop / ours_loop,
             "fmus": n_fmus, "steps": steps, "recorded_variables": len(record)}
+
+
+def _values_per_step(m: Master) -> int:
+    """Real values one step of ``m`` moves: every connected input set, every exported output read."""
+    return sum(len(p.inputs["Real"].vrs) + len(p.outputs["Real"].vrs) for p in m._plans.values())
 
 
 def _timed(function, totals: dict, key: str):
@@ -316,6 +328,9 @@ def table_lines(r: dict) -> list[str]:
         row("master overhead per FMU and step [us]", m["us_per_fmu_step"], ".2f", f"<= {t['master_us_per_fmu_step']}")
         row("libcosim overhead per FMU and step [us]", m["libcosim_us_per_fmu_step"], ".2f")
         row("master vs libcosim", m["speedup_vs_libcosim"], ".1f", f">= {t['master_speedup_vs_libcosim']}")
+        if "transfer_share" in m:
+            row("transfers' share of the master's stepping time", m["transfer_share"], ".3f",
+                f"<= {t.get('master_transfer_share', float('nan')):.3f}")
     for n, sc in r.get("scaling", {}).items():
         rows.append(f"| {n} robots, nmpc: real-time factor, whole run / stepping | {sc['real_time_factor']:.1f} / "
                     f"{sc['loop_real_time_factor']:.1f} | {'>= ' + str(t['eight_robots_nmpc_real_time_factor']) if n == '8' else ''} |")
