@@ -253,14 +253,15 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         guard_exit(self.resources, type(self).__name__)
         self.r = np.zeros(0)
         self.iv: dict[str, int | bool | str] = {}
-        self._vr_to_index = np.zeros(0, dtype=np.intp)  # -1 for non-Real
+        self._vr_to_index: list[int] = []  # per value reference, -1 for non-Real
         self._units: list[str] = []  # per buffer index
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
         self._registered: set[str] = set()
         self._index_cache: dict[tuple[int, ...], _RealRefs] = {}
         self._index_to_vr: list[int] = []  # per buffer index
-        self._settable = {mode: np.zeros(0, dtype=bool) for mode in MODES}  # per value reference
+        self._settable: dict[str, list[bool]] = {mode: [] for mode in MODES}  # per value reference
+        self._tables: tuple | None = None  # the two above as arrays, made on first lookup
         self._param_index: list[int] = []  # buffer indices of the Real parameters
         self._param_names: list[str] = []  # names of the other parameters
         self._convert: dict[str, type] = {}  # iv name -> type
@@ -375,9 +376,10 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         var = var_type(name, causality=causality, description=description, variability=variability,
                        initial=initial, getter=getter, setter=setter)
         self.register_variable(var, nested=False)
-        self._vr_to_index = np.append(self._vr_to_index, index)
+        self._vr_to_index.append(index)  # (lists: np.append per variable made registration quadratic)
         for mode, ok in _settable_modes(causality, variability, initial).items():
-            self._settable[mode] = np.append(self._settable[mode], ok)
+            self._settable[mode].append(ok)
+        self._tables = None
         if index >= 0:
             self._index_to_vr.append(var.value_reference)
         if causality == Fmi2Causality.parameter:
@@ -413,14 +415,18 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         return refs
 
     def _lookup_real_refs(self, vrs: tuple[int, ...]) -> _RealRefs:
+        if self._tables is None:
+            self._tables = (np.array(self._vr_to_index, dtype=np.intp),
+                            {m: np.array(ok, dtype=bool) for m, ok in self._settable.items()})
+        vr_to_index, settable = self._tables
         vr = np.asarray(vrs, dtype=np.int64)
-        if vr.size and (vr.min() < 0 or vr.max() >= self._vr_to_index.size):
+        if vr.size and (vr.min() < 0 or vr.max() >= vr_to_index.size):
             raise KeyError(f"unknown valueReference in {vr.tolist()}")
-        index = self._vr_to_index[vr]
+        index = vr_to_index[vr]
         if (index < 0).any():
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
-        return _RealRefs(index, vr, {m: bool(self._settable[m][vr].all()) for m in MODES},
+        return _RealRefs(index, vr, {m: bool(settable[m][vr].all()) for m in MODES},
                          struct.Struct(f"={vr.size}d"))
 
     def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
@@ -443,7 +449,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         except (KeyError, TypeError):
             pass
         out = [float(self.r[self._vr_to_index[int(vr)]])
-               if 0 <= int(vr) < self._vr_to_index.size and self._vr_to_index[int(vr)] >= 0
+               if 0 <= int(vr) < len(self._vr_to_index) and self._vr_to_index[int(vr)] >= 0
                else math.nan for vr in vrs]
         self._refuse("fmi2GetReal", self._bad_refs(vrs, Real), "NaN returned for them")
         return out
