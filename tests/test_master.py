@@ -172,8 +172,8 @@ def record_extractions(monkeypatch) -> list[str]:
     extracted: list[str] = []
     real_extract = master_module.extract
 
-    def noting_extract(path):
-        extracted.append(real_extract(path))
+    def noting_extract(path, unzipdir=None):
+        extracted.append(str(real_extract(path, unzipdir=unzipdir)))
         return extracted[-1]
 
     monkeypatch.setattr(master_module, "extract", noting_extract)

@@ -49,7 +49,8 @@ def build_fault_fmu(script: str, dest: Path) -> Path:
 def test_a_bound_stops_the_run_before_the_value_is_recorded(trivial, monkeypatch):
     extracted = []
     real_extract = master_module.extract
-    monkeypatch.setattr(master_module, "extract", lambda p: extracted.append(real_extract(p)) or extracted[-1])
+    monkeypatch.setattr(master_module, "extract",
+                        lambda p, unzipdir=None: extracted.append(real_extract(p, unzipdir=unzipdir)) or extracted[-1])
     master = Master([ComponentSpec("s", trivial["counter"])], [], 0.5, 10.0,
                     guards=[Bound("s", "y", -1.0, 5.0, "counter 's' ran away")])
     assert master.columns == ["time", "s.y"]  # a guarded output is recorded

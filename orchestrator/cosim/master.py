@@ -29,8 +29,8 @@ import math
 import numbers
 import operator
 import re
-import shutil
 import time as _time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -48,11 +48,13 @@ from fmpy.fmi2 import (
     fmi2Warning,
 )
 
+from ..errors import describe_os_error
+from ..outputs import make_temp_dir, remove_temp_dir
 from .fmu_exit import guard_pythonfmu_exit
 from .recorder import MemoryRecorder, Recorder
 
-__all__ = ["Bound", "ComponentSpec", "Connection", "GuardError", "Master", "MasterError", "RunResult",
-           "Streak"]
+__all__ = ["Bound", "ComponentSpec", "Connection", "GuardError", "Master", "MasterError", "RunInterrupted",
+           "RunResult", "Streak"]
 
 _STATUS_LABELS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 _STEPPINGS = ("jacobi", "gauss-seidel")
@@ -206,6 +208,17 @@ class GuardError(MasterError):
         return f"run stopped at t={self.time:.10g} s by a sanity guard: {self.reason}"
 
 
+class RunInterrupted(MasterError):
+    """The run was asked to stop (``Master.run(interrupt=...)``: a signal, a closing worker).
+
+    ``component`` is ``"master"``, ``time`` the last communication point reached (recorded),
+    ``reason`` what asked, e.g. ``"SIGTERM"``.  The instances are terminated and freed normally.
+    """
+
+    def _summary(self) -> str:
+        return f"interrupted by {self.reason} at t = {self.time:.10g} s"
+
+
 def _condense(message: str) -> str:
     """One line of a log message: a Python traceback in it is replaced by its exception line
     (what followed the traceback, e.g. a note, is kept)."""
@@ -273,6 +286,7 @@ def _load_models(components: Sequence[ComponentSpec]) -> dict[Path, object]:
             continue
         if not path.is_file():
             raise ValueError(f"component {spec.name!r}: FMU file not found: {spec.fmu}")
+        _check_archive(spec)
         try:
             model = read_model_description(str(path))
         except ValidationError as exc:
@@ -281,6 +295,19 @@ def _load_models(components: Sequence[ComponentSpec]) -> dict[Path, object]:
             raise ValueError(f"component {spec.name!r}: {spec.fmu} is not an FMI 2.0 co-simulation FMU")
         models[path] = model
     return models
+
+
+def _check_archive(spec: ComponentSpec) -> None:
+    """Raise ValueError naming the component and file unless its FMU is a readable zip archive
+    whose every member matches its CRC (a truncated or corrupted file fails here, before
+    anything is loaded, rather than half way through extracting it)."""
+    try:
+        with zipfile.ZipFile(spec.fmu) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise ValueError(f"component {spec.name!r}: {spec.fmu} is not a readable FMU ({exc})") from None
+    if bad is not None:
+        raise ValueError(f"component {spec.name!r}: {spec.fmu} is corrupted ({bad} does not match its CRC)")
 
 
 def _variable(plan: _ComponentPlan, name: str, role: str, causality: str):
@@ -537,6 +564,14 @@ class _Guards:
         raise _GuardTripped(g.component, t, f"{g.what or 'output stuck'}: {g.component}.{g.variable} = {g.value:g} "
                                             f"at all of the last {int(self.counts[k])} communication points "
                                             f"(t={float(self.since[k]):.10g} s to {t:.10g} s; at most {g.max_steps} allowed)")
+
+
+class _StopAsked(Exception):
+    """Internal: ``interrupt()`` gave ``reason``."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
 
 
 class _GuardTripped(Exception):
@@ -875,7 +910,8 @@ class Master:
         self.logging = bool(logging)
 
     def run(self, recorder: Recorder | None = None,
-            progress: Callable[[int, int], object] | None = None) -> RunResult:
+            progress: Callable[[int, int], object] | None = None,
+            interrupt: Callable[[], str | None] | None = None) -> RunResult:
         """Instantiate, initialise, step to the stop time, and free everything.
 
         Parameters
@@ -885,6 +921,10 @@ class Master:
             `MemoryRecorder` if None. Closed at the end, also after a failure.
         progress : callable, optional
             ``progress(k, n_steps)`` after each step, ``k`` = steps done.
+        interrupt : callable, optional
+            ``interrupt()`` after each instance is loaded and after each step: a
+            reason (e.g. ``"SIGTERM"``) stops the run there with
+            :class:`RunInterrupted`; None goes on.
 
         Returns
         -------
@@ -896,23 +936,25 @@ class Master:
         MasterError
             If an FMI call of an instance returns a status worse than
             ``fmi2Warning`` (or an instance cannot be loaded or created), or,
-            as its subclass GuardError, if a sanity guard trips; raised after
-            every instance is freed and the recorder is closed.  Its
-            ``result`` holds the steps completed (and recorded) before.
+            as its subclass GuardError, if a sanity guard trips, or as
+            RunInterrupted when ``interrupt`` said so; raised after every
+            instance is freed and the recorder is closed.  Its ``result``
+            holds the steps completed (and recorded) before.
         """
         guard_pythonfmu_exit()
         recorder = MemoryRecorder() if recorder is None else recorder
-        run = _Run(self, recorder, progress)
+        run = _Run(self, recorder, progress, interrupt)
         return run.execute()
 
 
 class _Run:
     """State of one :meth:`Master.run`: loaded instances, buffers, step counter."""
 
-    def __init__(self, master: Master, recorder: Recorder, progress) -> None:
+    def __init__(self, master: Master, recorder: Recorder, progress, interrupt=None) -> None:
         self.master = master
         self.recorder = recorder
         self.progress = progress
+        self.interrupt = interrupt
         self.slaves: list[_Slave] = []
         self.unzip_dirs: dict[Path, str] = {}
         self.out_buffer = np.zeros(len(master.columns) - 1)
@@ -940,7 +982,15 @@ class _Run:
         except _GuardTripped as exc:
             messages = next((slave.messages for slave in self.slaves if slave.name == exc.component), [])
             raise GuardError(exc.component, exc.time, messages, exc.reason, self._result(completed=False)) from None
+        except _StopAsked as exc:
+            raise RunInterrupted("master", self.time, [], exc.reason, self._result(completed=False)) from None
         return self._result(completed=True)
+
+    def _check_interrupt(self) -> None:
+        """Raise `_StopAsked` when ``interrupt()`` gives a reason."""
+        reason = self.interrupt() if self.interrupt is not None else None
+        if reason:
+            raise _StopAsked(reason)
 
     def _result(self, completed: bool) -> RunResult:
         """Return the run's outcome so far."""
@@ -953,12 +1003,25 @@ class _Run:
         """Extract each FMU file once, then load, instantiate and initialise every instance."""
         master = self.master
         for plan in master._plans.values():
+            self._check_interrupt()
             if plan.path not in self.unzip_dirs:
-                self.unzip_dirs[plan.path] = extract(str(plan.path))
+                self._extract(plan)
             self._load(plan, self.unzip_dirs[plan.path])
+        self._check_interrupt()
         for slave in self.slaves:
             slave.initialise(master.start_time)
             slave.bind(self.out_buffer)
+
+    def _extract(self, plan: _ComponentPlan) -> None:
+        """Extract an FMU file into a temporary folder of its own (removed by `_release`, also
+        when the extraction fails half way)."""
+        try:
+            unzip_dir = str(make_temp_dir(plan.path.stem))
+            self.unzip_dirs[plan.path] = unzip_dir
+            extract(str(plan.path), unzipdir=unzip_dir)
+        except (OSError, zipfile.BadZipFile) as exc:
+            what = describe_os_error(exc) if isinstance(exc, OSError) else str(exc)
+            raise MasterError(plan.spec.name, self.time, [], f"cannot extract {plan.spec.fmu} ({what})") from None
 
     def _load(self, plan: _ComponentPlan, unzip_dir: str) -> None:
         """Load the library and instantiate one component, keeping it for cleanup."""
@@ -995,6 +1058,7 @@ class _Run:
         wall = self.step_wall_times
         clock = _time.perf_counter
         check = self.guards.check if self.guards.active else None
+        interrupt = self.interrupt
         for k in range(n_steps):
             began = clock()
             self.time = t = master.start_time + k * h
@@ -1008,6 +1072,8 @@ class _Run:
             wall[k] = clock() - began
             if progress is not None:
                 progress(k + 1, n_steps)
+            if interrupt is not None and k + 1 < n_steps and interrupt():
+                raise _StopAsked(interrupt())
 
     def _jacobi_plan(self, slaves: Sequence[_Slave]) -> tuple[list, list, list]:
         """Return ``(input writers, steppers, output readers)`` as bound methods."""
@@ -1055,4 +1121,4 @@ class _Run:
                 else:
                     slave.release()
             for unzip_dir in self.unzip_dirs.values():
-                shutil.rmtree(unzip_dir, ignore_errors=True)
+                remove_temp_dir(Path(unzip_dir))

@@ -7,6 +7,8 @@ also when the run fails, so that everything recorded so far is kept.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Sequence
@@ -132,12 +134,26 @@ class CsvRecorder(Recorder):
     and after a kill with :meth:`orchestrator.results.metrics.RunTable.from_csv`, which
     drops a last row cut short.
 
+    A write that fails (a full disk: ENOSPC, or EFBIG at a file-size limit) raises its
+    ``OSError`` from :meth:`append` or :meth:`close`, after cutting the file back to the
+    end of the last flush that succeeded: the file then holds exactly :attr:`rows_written`
+    whole rows, up to :attr:`last_time_written`, and nothing more is written.
+
     Parameters
     ----------
     path : str or pathlib.Path
         File to write; its parent directory must exist. An existing file is replaced.
     flush_every_s : float, optional
         Largest simulated time between two flushes, in s.
+
+    Attributes
+    ----------
+    rows_written : int
+        Rows on disk (after the header).
+    last_time_written : float or None
+        Time of the last row on disk [s].
+    bytes_written : int
+        Size of the file on disk [bytes].
     """
 
     _MAX_BUFFERED_ROWS = 4096
@@ -152,16 +168,25 @@ class CsvRecorder(Recorder):
         self._count = 0
         self._row_format = ""
         self._last_flush_time = 0.0
+        self._digest = hashlib.sha256()
+        self.rows_written = 0
+        self.last_time_written: float | None = None
+        self.bytes_written = 0
+        self.failed: OSError | None = None
+
+    @property
+    def sha256(self) -> str:
+        """SHA-256 (hex) of the file's content on disk."""
+        return self._digest.hexdigest()
 
     def open(self, columns: Sequence[str]) -> None:
         """Create the file and write the header line (see `Recorder.open`)."""
-        self._file = self.path.open("w", encoding="utf-8", newline="\n")
-        self._file.write(",".join(columns) + "\n")
-        self._file.flush()
+        self._file = self.path.open("wb", buffering=0)
         self._buffer = np.empty((self._MAX_BUFFERED_ROWS, len(columns)))
         self._count = 0
         self._row_format = ",".join(["%.17g"] * len(columns))
         self._last_flush_time = -np.inf
+        self._write((",".join(columns) + "\n").encode("utf-8"))
 
     def append(self, time: float, values: np.ndarray) -> None:
         """Buffer one row, flushing when due (see `Recorder.append`)."""
@@ -174,17 +199,19 @@ class CsvRecorder(Recorder):
             self._last_flush_time = time
 
     def close(self) -> None:
-        """Write the buffered rows, flush and close the file (see `Recorder.close`)."""
+        """Write the buffered rows, flush and close the file (see `Recorder.close`); after a
+        failed write only closes it."""
         if self._file is None:
             return
         try:
-            self._flush()
+            if self.failed is None:
+                self._flush()
         finally:
             self._file.close()
             self._file = None
 
     def _flush(self) -> None:
-        """Write the buffered rows with one write call and flush the file.
+        """Write the buffered rows with one write call.
 
         One call (not one per row) leaves the file at a row boundary between
         flushes, so a process killed then leaves whole rows only; a kill during
@@ -192,11 +219,30 @@ class CsvRecorder(Recorder):
         :meth:`orchestrator.results.metrics.RunTable.from_csv` drops.
         """
         if self._count:
+            rows = self._buffer[: self._count]
             row_format = self._row_format
-            text = "\n".join([row_format % tuple(row) for row in self._buffer[: self._count].tolist()])
-            self._file.write(text + "\n")
+            text = "\n".join([row_format % tuple(row) for row in rows.tolist()]) + "\n"
+            last = float(rows[-1, 0])
             self._count = 0
-        self._file.flush()
+            self._write(text.encode("utf-8"), len(rows), last)
+
+    def _write(self, data: bytes, rows: int = 0, last: float | None = None) -> None:
+        """Write ``data`` whole, or cut the file back to its last good end and raise."""
+        if self.failed is not None:
+            raise self.failed
+        view, done = memoryview(data), 0
+        try:
+            while done < len(data):
+                done += self._file.write(view[done:])
+        except OSError as exc:
+            self.failed = exc
+            os.ftruncate(self._file.fileno(), self.bytes_written)
+            raise
+        self._digest.update(data)
+        self.bytes_written += len(data)
+        self.rows_written += rows
+        if last is not None:
+            self.last_time_written = last
 
 
 class TeeRecorder(Recorder):
