@@ -3,7 +3,9 @@
 
 :func:`plan_scenario` plans once (cached in this process, so that a Planner FMU loaded in
 it reuses the plan) and reports every failure as bad input; :func:`steps_for` is the one
-step-grid rule (a time ``t`` takes ``ceil(t / h)`` steps of ``h``, up to rounding);
+step-grid rule for computed times (a time ``t`` takes ``ceil(t / h)`` steps of ``h``, up to
+:data:`~orchestrator.scenario.GRID_TOLERANCE`); a stop time the user gives must lie on the
+grid (:func:`orchestrator.scenario.grid_problem`, checked with the scenario);
 :func:`stop_time_for` gives the stop time of a run: the scenario's, or the planned arrival
 plus the settle time, on the grid and at most :data:`~orchestrator.scenario.MAX_STEPS`
 steps.
@@ -18,10 +20,7 @@ import numpy as np
 from wmr.path import PlanningError
 from wmr.planner import plan_cached
 
-from .scenario import MAX_STEPS, Scenario, ScenarioError
-
-#: a time within this many steps below a grid point counts as on it (rounding of t / h)
-GRID_TOLERANCE = 1e-9
+from .scenario import GRID_TOLERANCE, MAX_STEPS, Scenario, ScenarioError
 
 
 def steps_for(t: float, h: float) -> int:

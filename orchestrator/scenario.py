@@ -56,6 +56,8 @@ MAX_SEED = 2**31 - 1
 MIN_STEP_SIZE, MAX_STEP_SIZE = 1e-3, 1.0
 #: most communication steps a run may take (the master keeps one row per step in memory)
 MAX_STEPS = 200_000
+#: a time within this many steps of a grid point counts as on it (rounding of t / h)
+GRID_TOLERANCE = 1e-9
 #: smallest distance between the virtual centre's start and its goal [m] (the metrics' goal tolerance)
 MIN_GOAL_DISTANCE = 0.05
 #: most [[disturbances]] one robot may have (the Robot FMU's scheduled windows, fmus/robot_fmu.py)
@@ -106,6 +108,18 @@ class ScenarioError(ValueError):
     def __reduce__(self):
         extra = (self.got,) if self.has_value else ()
         return (type(self), (self.file, self.key, self.expected) + extra)
+
+
+def grid_problem(t: float, h: float, start: float = 0.0) -> str | None:
+    """None when ``t - start`` [s] is a whole number of communication steps ``h`` [s] (up to
+    :data:`GRID_TOLERANCE` steps), else what was expected, with the nearest grid times
+    (a stop time off the grid is refused, never rounded: docs/robustness.md)."""
+    steps = (t - start) / h
+    if abs(steps - round(steps)) <= GRID_TOLERANCE:
+        return None
+    below, above = (start + k * h for k in (math.floor(steps), math.ceil(steps)))
+    nearest = f"{above:.10g} s" if below <= start else f"{below:.10g} s or {above:.10g} s"
+    return f"a whole number of steps of {h:g} s (nearest: {nearest})"
 
 
 def _one_line(text: str) -> str:
@@ -173,6 +187,9 @@ class SimulationConfig:
             if self.stop_time > budget:
                 raise ConfigError("stop_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
                                                f"({budget:g} s)", self.stop_time)
+            off_grid = grid_problem(self.stop_time, self.step_size)
+            if off_grid:
+                raise ConfigError("stop_time", off_grid, self.stop_time)
             object.__setattr__(self, "stop_time", float(self.stop_time))
         check_positive("settle_time", self.settle_time, allow_zero=True)
         if self.settle_time > budget:
@@ -800,8 +817,15 @@ def load_scenario(spec: str | PathLike) -> Scenario:
         If the file cannot be read (key ``<file>``), is not valid TOML (key
         ``line L, column C``) or holds an invalid scenario.
     """
+    return read_scenario(spec)[0]
+
+
+def read_scenario(spec: str | PathLike) -> tuple[Scenario, str]:
+    """:func:`load_scenario` and the file's text, read once (a pipe such as ``<(cat s.toml)``
+    can be read only once)."""
     path = _resolve(spec)
-    return scenario_from_dict(_read_toml(path), str(path))
+    text = _read_text(path)
+    return scenario_from_dict(parse_toml(text, str(path)), str(path)), text
 
 
 def _resolve(spec: str | PathLike) -> Path:
@@ -810,8 +834,8 @@ def _resolve(spec: str | PathLike) -> Path:
     return Path(spec)
 
 
-def _read_toml(path: Path) -> dict:
-    """Read and parse ``path``, reporting every failure as a one-line ScenarioError."""
+def _read_text(path: Path) -> str:
+    """Read ``path`` as UTF-8, reporting every failure as a one-line ScenarioError."""
     file = str(path)
     try:
         raw = path.read_bytes()
@@ -820,14 +844,22 @@ def _read_toml(path: Path) -> dict:
         raise ScenarioError(file, "<file>", f"a readable scenario file or a built-in scenario name "
                                             f"({builtins}); {error.strerror or error}") from error
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as error:
         raise ScenarioError(file, "<file>", f"UTF-8 text (invalid byte at offset {error.start})") from error
+
+
+def parse_toml(text: str, file: str) -> dict:
+    """Parse TOML ``text`` (a leading UTF-8 byte-order mark is ignored), reporting every
+    failure as a one-line ScenarioError naming ``file`` and the line and column."""
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as error:
         key, message = _toml_location(error)
         raise ScenarioError(file, key, f"valid TOML ({message})") from error
+    except RecursionError:
+        raise ScenarioError(file, "<file>", "valid TOML of a sensible depth (arrays or inline tables are "
+                                            "nested too deeply to parse)") from None
 
 
 def _toml_location(error: tomllib.TOMLDecodeError) -> tuple[str, str]:

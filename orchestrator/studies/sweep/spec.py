@@ -40,7 +40,6 @@ import json
 import math
 import os
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -49,7 +48,7 @@ import numpy as np
 
 from controllers import registry
 
-from ...scenario import (BUILTIN_DIR, MAX_SEED, Scenario, ScenarioError, builtin_scenarios, load_scenario,
+from ...scenario import (BUILTIN_DIR, MAX_SEED, Scenario, ScenarioError, builtin_scenarios, load_scenario, parse_toml,
                          scenario_from_dict, table_fields)
 
 __all__ = [
@@ -450,13 +449,7 @@ def sweep_from_text(text: str, path: str | os.PathLike) -> Sweep:
     anchors a relative ``base`` path."""
     path = Path(path)
     file = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        match = re.match(r"^(?P<m>.*) \(at (?P<w>line \d+, column \d+|end of document)\)$", str(error), re.S)
-        where, message = (match["w"], match["m"]) if match else ("<file>", str(error))
-        raise ScenarioError(file, where, f"valid TOML ({message})") from None
-    return _Loader(data, path).load()
+    return _Loader(parse_toml(text, file), path).load()
 
 
 class _Loader:
@@ -481,7 +474,7 @@ class _Loader:
                                     + (f" (did you mean {close[0]!r}?)" if close else ""))
         self.base_path = base_path = self._base_path()
         load_scenario(base_path)  # the base file's own errors name the base file
-        self.base_dict = tomllib.loads(base_path.read_text(encoding="utf-8"))
+        self.base_dict = parse_toml(base_path.read_text(encoding="utf-8"), str(base_path))
         self.merged = self._merge(self.base_dict, {k: v for k, v in data.items() if k in _SCENARIO_TABLES})
         self.scenario = scenario_from_dict(copy.deepcopy(self.merged), self.file)
         has_axes, has_mc = "axes" in data, "monte_carlo" in data
