@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
@@ -40,7 +39,9 @@ from fmpy import read_model_description
 
 from .master import ComponentSpec, Connection
 from .system import build_system
-from ..scenario import ScenarioError, scenario_from_dict
+from ..outputs import replacing
+from ..scenario import (GRID_TOLERANCE, MAX_STEP_SIZE, MAX_STEPS, MIN_STEP_SIZE, ScenarioError, grid_problem,
+                        parse_toml, scenario_from_dict)
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -170,7 +171,8 @@ def write_ssp(path: Path, components: Sequence[ComponentSpec], connections: Sequ
     """Write an SSP archive with the SSD and every FMU file under ``resources/``.
 
     ``record``: outputs declared as connectors besides the connected ones;
-    ``resources``: further files, archive path -> content (e.g. the scenario).
+    ``resources``: further files, archive path -> content (e.g. the scenario).  The archive
+    is written under a partial name and renamed when whole.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -183,12 +185,13 @@ def write_ssp(path: Path, components: Sequence[ComponentSpec], connections: Sequ
     sources = {c.name: f"resources/{Path(c.fmu).name}" for c in components}
     root = system_structure(list(components), list(connections), step_size, stop_time, sources, record)
     xml = parseString(tostring(root, "utf-8")).toprettyxml(indent="  ", encoding="UTF-8")
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr(SSD_FILE, xml)
-        for name, f in sorted(fmu_files.items()):
-            z.write(f, f"resources/{name}")
-        for name, content in (resources or {}).items():
-            z.writestr(name, content)
+    with replacing(path) as partial:  # written whole, then renamed: never half an archive
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr(SSD_FILE, xml)
+            for name, f in sorted(fmu_files.items()):
+                z.write(f, f"resources/{name}")
+            for name, content in (resources or {}).items():
+                z.writestr(name, content)
     return path
 
 
@@ -258,6 +261,8 @@ class SspSystem:
     stop_time: float | None
     scenario_text: str | None = None
     overrides: Mapping[str, object] = field(default_factory=dict)
+    #: component -> parameter -> the ssv type it is bound as (``"Real"``, ``"Integer"``, ...)
+    binding_types: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
 
 
 def _float_attr(el: Element | None, name: str, where: str) -> float | None:
@@ -272,9 +277,12 @@ def _float_attr(el: Element | None, name: str, where: str) -> float | None:
     return value
 
 
-def _parameters(comp: Element, name: str, parameter_set: str | None, files: Mapping[str, bytes]) -> dict:
-    """The parameter values bound to component ``name`` in ``parameter_set`` (None: every set)."""
+def _parameters(comp: Element, name: str, parameter_set: str | None, files: Mapping[str, bytes],
+                types: dict | None = None) -> dict:
+    """The parameter values bound to component ``name`` in ``parameter_set`` (None: every set);
+    the ssv type of each binding goes into ``types``."""
     values: dict[str, object] = {}
+    types = {} if types is None else types
     bindings = comp.find("ssd:ParameterBindings", NS)
     for binding in ([] if bindings is None else bindings.findall("ssd:ParameterBinding", NS)):
         where = f"component {name!r}: parameter binding"
@@ -304,6 +312,7 @@ def _parameters(comp: Element, name: str, parameter_set: str | None, files: Mapp
                 type_name = typed[0].tag.rsplit("}", 1)[1]
                 values[pname] = _parse_value(type_name, typed[0].get("value", ""),
                                              f"parameter {name}.{pname}")
+                types[pname] = type_name
     return values
 
 
@@ -342,7 +351,7 @@ def read_ssd(text: str | bytes, fmu_dir: Path | None = None, *, parameter_set: s
     if system.find("ssd:Connectors", NS) is not None or system.find("ssd:Elements/ssd:System", NS) is not None:
         raise ValueError(f"{SSD_FILE}: only flat systems (no system connectors, no subsystems) are supported")
     base = Path(fmu_dir) if fmu_dir is not None else None
-    components, connectors, sources = [], {}, {}
+    components, connectors, sources, binding_types = [], {}, {}, {}
     for comp in system.findall("ssd:Elements/ssd:Component", NS):
         name, source = comp.get("name"), comp.get("source")
         if not name or not source:
@@ -356,7 +365,9 @@ def read_ssd(text: str | bytes, fmu_dir: Path | None = None, *, parameter_set: s
         connectors[name] = tuple(declared)
         sources[name] = source
         fmu = base / PurePosixPath(source) if base is not None else Path(source)
-        components.append(ComponentSpec(name, fmu, _parameters(comp, name, parameter_set, files or {})))
+        binding_types[name] = {}
+        components.append(ComponentSpec(name, fmu, _parameters(comp, name, parameter_set, files or {},
+                                                               binding_types[name])))
     connections = tuple(Connection(c.get("startElement"), c.get("startConnector"),
                                    c.get("endElement"), c.get("endConnector"))
                         for c in system.findall("ssd:Connections/ssd:Connection", NS))
@@ -366,7 +377,7 @@ def read_ssd(text: str | bytes, fmu_dir: Path | None = None, *, parameter_set: s
     return SspSystem(components=tuple(components), connections=connections, connectors=connectors,
                      sources=sources, step_size=_float_attr(algo, "baseStepSize", "osp:FixedStepAlgorithm"),
                      start_time=_float_attr(exp, "startTime", "ssd:DefaultExperiment") or 0.0,
-                     stop_time=_float_attr(exp, "stopTime", "ssd:DefaultExperiment"))
+                     stop_time=_float_attr(exp, "stopTime", "ssd:DefaultExperiment"), binding_types=binding_types)
 
 
 def read_ssp(path: Path, extract_to: Path | None = None, *,
@@ -393,12 +404,67 @@ def read_ssp(path: Path, extract_to: Path | None = None, *,
         raise ValueError(f"{path}: {exc}") from None
     text = files.get(SCENARIO_RESOURCE)
     overrides = {}
-    if OVERRIDES_RESOURCE in files:
-        try:
-            overrides = tomllib.loads(files[OVERRIDES_RESOURCE].decode("utf-8"))
-        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise ValueError(f"{path}: {OVERRIDES_RESOURCE}: not valid TOML ({exc})") from None
-    return replace(ssp, scenario_text=None if text is None else text.decode("utf-8"), overrides=overrides)
+    try:
+        if OVERRIDES_RESOURCE in files:
+            overrides = parse_toml(files[OVERRIDES_RESOURCE].decode("utf-8"), f"{path}:{OVERRIDES_RESOURCE}")
+        text = None if text is None else text.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: a resource is not UTF-8 text ({exc})") from None
+    return replace(ssp, scenario_text=text, overrides=overrides)
+
+
+def check_ssp(ssp: SspSystem, path: Path) -> None:
+    """Raise ValueError (one line naming ``path`` and what is wrong) unless ``ssp``, read with
+    :func:`read_ssp` into a folder, can be run by our master with the limits of a scenario:
+    a step size from :data:`~orchestrator.scenario.MIN_STEP_SIZE` to
+    :data:`~orchestrator.scenario.MAX_STEP_SIZE` and a stop time on its grid, at most
+    :data:`~orchestrator.scenario.MAX_STEPS` steps after the start time; every component's FMU
+    in the archive and readable (every member matching its CRC); every parameter bound with
+    the type of the FMU variable it sets."""
+    h, t0, t1 = ssp.step_size, ssp.start_time, ssp.stop_time
+    if h is None:
+        raise ValueError(f"{path}: the SSD gives no step size (osp:FixedStepAlgorithm baseStepSize)")
+    if t1 is None:
+        raise ValueError(f"{path}: the SSD gives no stop time (ssd:DefaultExperiment stopTime)")
+    if not MIN_STEP_SIZE <= h <= MAX_STEP_SIZE:
+        raise ValueError(f"{path}: osp:FixedStepAlgorithm baseStepSize: expected a step from {MIN_STEP_SIZE:g} s "
+                         f"to {MAX_STEP_SIZE:g} s, got {h!r}")
+    steps = (t1 - t0) / h
+    if steps < 1 - GRID_TOLERANCE or steps > MAX_STEPS + GRID_TOLERANCE:
+        raise ValueError(f"{path}: ssd:DefaultExperiment stopTime: expected a time from one step to {MAX_STEPS} "
+                         f"steps of {h:g} s after startTime {t0:g} s, got {t1!r}")
+    off_grid = grid_problem(t1, h, t0)
+    if off_grid:
+        raise ValueError(f"{path}: ssd:DefaultExperiment stopTime: expected {off_grid} after startTime {t0:g} s, "
+                         f"got {t1!r}")
+    variables: dict[Path, dict] = {}
+    for c in ssp.components:
+        where = f"{path}: component {c.name!r} ({ssp.sources[c.name]})"
+        fmu = Path(c.fmu)
+        if fmu not in variables:
+            variables[fmu] = _fmu_variables(fmu, where)
+        for name, bound in ssp.binding_types.get(c.name, {}).items():
+            variable = variables[fmu].get(name)
+            if variable is not None and variable.type != bound:
+                raise ValueError(f"{where}: parameter {name!r} is a {variable.type} of {fmu.name}, bound as "
+                                 f"ssv:{bound}; expected ssv:{variable.type}")
+
+
+def _fmu_variables(fmu: Path, where: str) -> dict:
+    """Name -> model variable of ``fmu``, or ValueError saying why it cannot be read."""
+    if not fmu.is_file():
+        raise ValueError(f"{where}: no such FMU in the archive")
+    try:
+        with zipfile.ZipFile(fmu) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise ValueError(f"{where}: not a readable FMU ({exc})") from None
+    if bad is not None:
+        raise ValueError(f"{where}: the FMU is corrupted ({bad} does not match its CRC)")
+    try:
+        return {v.name: v for v in read_model_description(str(fmu)).modelVariables}
+    except Exception as exc:  # noqa: BLE001  (fmpy's ValidationError, a bad XML, ...)
+        raise ValueError(f"{where}: invalid FMU ({type(exc).__name__}: {exc})") from None
 
 
 def is_prediction(variable: str) -> bool:
@@ -426,11 +492,7 @@ def scenario_of(ssp: SspSystem, source: str):
     """
     if ssp.scenario_text is None:
         return None
-    try:
-        data = tomllib.loads(ssp.scenario_text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "<file>", f"valid TOML ({exc})") from None
-    s = scenario_from_dict(data, source)
+    s = scenario_from_dict(parse_toml(ssp.scenario_text, source), source)
     known = ("controller_kind", "formation_cost", "stop_time", "step_size")
     unknown = sorted(set(ssp.overrides) - set(known))
     if unknown:
