@@ -23,6 +23,7 @@ import os
 import shutil
 import sys
 import tempfile
+import uuid
 import zipfile
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -217,7 +218,7 @@ def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = 
     directory on ``sys.path`` and leaves both behind; they are undone here so
     that a later in-process load of the FMU imports its own bundled copy.
     """
-    partial = target.with_name(f".{target.stem}.partial.fmu")
+    partial = target.with_name(f".{target.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial.fmu")  # one per builder
     saved_path = list(sys.path)
     had_module = script.stem in sys.modules
     hash_file = stage / SOURCE_HASH_FILE
