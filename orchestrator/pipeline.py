@@ -19,6 +19,19 @@ Writes into the output directory:
   run is in progress or was killed, and replaced (atomically) at the end;
 * ``trajectory.png`` -- paths, obstacles and virtual centre (paper Fig. 5).
 
+One run owns its folder (docs/robustness.md, "Output folders"): it holds an exclusive
+lock on it for its whole life (:class:`orchestrator.outputs.FolderLock`; a second run into
+it is refused naming the holder) and starts by removing the files of :data:`RUN_FILES`
+that an earlier run left, so that no file of another run is ever left beside its own.
+``metrics.json`` names the run (``run``: an id, when and where it started) and, once the
+run has ended, the CSV beside it (``trajectories``: rows, last time, size, SHA-256).
+
+The run is interruptible (:mod:`orchestrator.signals`): SIGINT or SIGTERM stop the master
+at its next communication point; the run then ends as a failed one whose ``error`` says
+``interrupted by SIGTERM at t = ... s`` (:attr:`Outcome.interrupted`), without its figure.
+A write that fails for want of room (a full disk) stops it too, with the CSV cut back to
+its last whole flush and an ``error`` that says where it stops.
+
 The master runs with sanity guards (:func:`guards_for`, docs/robustness.md):
 a non-finite output, a robot outside the scenario's bounding box or a
 controller whose solver keeps failing stops the run, which then did not
@@ -28,8 +41,9 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
+import socket
 import time as _time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -39,16 +53,22 @@ from tqdm import tqdm
 
 from fmus.build import fmu_source_hash, source_hash
 
-from .cosim.master import Bound, Master, MasterError, RunResult, Streak
+from . import signals
+from .cosim.master import Bound, Master, MasterError, RunInterrupted, RunResult, Streak
 from .cosim.recorder import CsvRecorder, MemoryRecorder, Recorder, TeeRecorder
-from .cosim.ssp import SCENARIO_RESOURCE, SspSystem, mismatch, read_ssp, recorded_outputs, scenario_of
+from .cosim.ssp import SCENARIO_RESOURCE, SspSystem, check_ssp, mismatch, read_ssp, recorded_outputs, scenario_of
 from .cosim.system import build_system, controller_name
+from .errors import OutputError, describe_os_error, single_line
+from .outputs import FolderLock, clear, make_temp_dir, remove_temp_dir, replacing
 from .planning import plan_scenario, stop_time_for
 from .results.metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
 from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
 
 #: ``error`` of the ``metrics.json`` written when a run starts (replaced when it ends)
 IN_PROGRESS = "run in progress or killed"
+#: the files a run writes into its folder (removed when a run starts there)
+CSV_FILE, METRICS_FILE, FIGURE_FILE = "trajectories.csv", "metrics.json", "trajectory.png"
+RUN_FILES = (CSV_FILE, METRICS_FILE, FIGURE_FILE)
 
 
 class ColumnFilter(Recorder):
@@ -93,6 +113,8 @@ class Outcome:
         The recorded trajectories.
     result : RunResult or None
         The master's result (step count, wall times); None when a failure left none.
+    interrupted : str or None
+        The signal (``"SIGTERM"``) or stop request that ended the run early, or None.
     """
 
     completed: bool
@@ -102,6 +124,7 @@ class Outcome:
     out_dir: Path | None
     table: RunTable | None = None
     result: RunResult | None = None
+    interrupted: str | None = None
 
 
 def _progress_bar(n_steps: int, h: float):
@@ -148,58 +171,196 @@ def guards_for(s: Scenario, names: Sequence[str] | None = None) -> list:
     return guards if names is None else [g for g in guards if g.component in set(names)]
 
 
+def new_run_record() -> dict:
+    """What ``metrics.json`` says of the run that wrote it (``run``): a unique ``id``, when
+    it ``started``, the ``pid`` and ``host`` of its process."""
+    return {"id": uuid.uuid4().hex, "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z"), "pid": os.getpid(),
+            "host": socket.gethostname()}
+
+
+class RunFolder:
+    """The folder of one run, owned for the run's life (a context manager): locked
+    (:class:`~orchestrator.outputs.FolderLock`), cleared of the :data:`RUN_FILES` of an earlier
+    run, and given ``metrics.json`` saying the run has not completed (yet): what a killed run
+    leaves.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Created if needed.
+    what : str
+        The folder as the user named it, for errors (``"--out out"``).
+    run : dict
+        :func:`new_run_record`.
+    """
+
+    def __init__(self, out_dir: Path, what: str, run: dict):
+        self.out_dir = Path(out_dir)
+        self.run = run
+        self.lock = FolderLock(self.out_dir, what, "formation run", {"run_id": run["id"]})
+        self.what = what
+
+    def __enter__(self) -> RunFolder:
+        self.lock.acquire()
+        try:
+            clear(self.out_dir, RUN_FILES, self.what)
+        except BaseException:
+            self.lock.release()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.lock.release()
+        return False
+
+    def write_started(self, s: Scenario | None, stop_time: float) -> None:
+        """``metrics.json`` with ``completed: false`` and an ``error`` saying the run is in
+        progress or was killed (nothing for an SSP run without its scenario)."""
+        if s is None:
+            return
+        error = (f"{IN_PROGRESS} (started {self.run['started']} by process {self.run['pid']}; trajectories.csv "
+                 "holds what was simulated up to the last flush)")
+        metrics = compute_metrics(RunTable(time=[], columns=(), data=[]), s, wall_time_s=math.nan, completed=False,
+                                  error=error, stop_time=stop_time)
+        metrics.update(error_log=[], run=self.run, trajectories=None)
+        path = self.out_dir / METRICS_FILE
+        try:
+            write_metrics(metrics, path)
+        except OSError as exc:
+            raise OutputError(f"formation: cannot write {single_line(path)} ({describe_os_error(exc)}); "
+                              "nothing was run") from None
+
+
 def _write_started(s: Scenario | None, out_dir: Path, stop_time: float) -> None:
-    """``metrics.json`` saying the run has not completed (yet): what a killed run leaves."""
-    if s is None:
-        return
-    started = _time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    error = (f"{IN_PROGRESS} (started {started} by process {os.getpid()}; trajectories.csv holds what was "
-             "simulated up to the last flush)")
-    metrics = compute_metrics(RunTable(time=[], columns=(), data=[]), s, wall_time_s=math.nan, completed=False,
-                              error=error, stop_time=stop_time)
-    metrics["error_log"] = []
-    write_metrics(metrics, out_dir / "metrics.json")
+    """The ``metrics.json`` a run starts with (:meth:`RunFolder.write_started`), in a folder
+    that is not locked (tests)."""
+    RunFolder(out_dir, str(out_dir), new_run_record()).write_started(s, stop_time)
 
 
-def _simulate(master: Master, record: Sequence[tuple[str, str]], out_dir: Path | None, progress: bool):
-    """Run ``master``, streaming the ``record`` columns to ``trajectories.csv`` (in memory only
-    when ``out_dir`` is None); return ``(table, error, wall time, log of the failing instance,
-    master result or None)``."""
+@dataclass
+class _Simulated:
+    """What :func:`_simulate` returns."""
+
+    table: RunTable
+    error: str | None
+    wall: float
+    log: list
+    result: RunResult | None
+    csv: CsvRecorder | None
+    interrupted: str | None
+
+
+def _simulate(master: Master, record: Sequence[tuple[str, str]], out_dir: Path | None,
+              progress: bool) -> _Simulated:
+    """Run ``master`` (signals deferred: :func:`orchestrator.signals.stop_reason` stops it),
+    streaming the ``record`` columns to ``trajectories.csv`` (in memory only when ``out_dir``
+    is None)."""
     keep = [f"{c}.{v}" for c, v in record]
     memory = MemoryRecorder()
-    sink = memory if out_dir is None else TeeRecorder(CsvRecorder(out_dir / "trajectories.csv"), memory)
+    csv = None if out_dir is None else CsvRecorder(out_dir / CSV_FILE)
+    sink = memory if csv is None else TeeRecorder(csv, memory)
     recorder = ColumnFilter(sink, keep)
     update, bar = (_progress_bar(master.n_steps, master.step_size) if progress else (None, None))
-    error, log, result = None, [], None
+    error, log, result, interrupted = None, [], None, None
     try:
-        result = master.run(recorder, progress=update)
+        result = master.run(recorder, progress=update, interrupt=signals.stop_reason)
         wall = result.wall_time_s
     except MasterError as exc:
         error, log, result = str(exc), list(exc.messages), exc.result
         wall = exc.result.wall_time_s if exc.result is not None else float("nan")
+        if isinstance(exc, RunInterrupted):
+            interrupted = exc.reason
+    except OSError as exc:
+        if csv is None or csv.failed is not exc:
+            raise
+        error, wall = _write_failure(exc, csv, memory), float("nan")
     finally:
         if bar is not None:
             bar.close()
-    return RunTable.from_recorder(memory), error, wall, log, result
+    table = RunTable.from_recorder(memory)
+    if csv is not None and csv.failed is not None:  # the CSV stops earlier: describe what it holds
+        table = RunTable(time=table.time[:csv.rows_written], columns=table.columns,
+                         data=table.data[:csv.rows_written])
+    return _Simulated(table, error, wall, log, result, csv, interrupted)
 
 
-def _results(table: RunTable, s: Scenario, out_dir: Path | None, *, wall: float, error: str | None,
-             stop_time: float, title: str, log: Sequence[str] = ()) -> tuple[dict, list[str]]:
-    """The metrics and the summary lines; with ``out_dir``, also ``metrics.json`` and ``trajectory.png``."""
-    metrics = compute_metrics(table, s, wall_time_s=wall, completed=error is None, error=error,
+def _write_failure(exc: OSError, csv: CsvRecorder, memory: MemoryRecorder) -> str:
+    """The ``error`` of a run whose CSV could not be written (a full disk)."""
+    reached = float(memory.time[-1]) if len(memory.time) else None
+    stops = ("holds its header only" if csv.last_time_written is None
+             else f"holds every row up to t = {csv.last_time_written:.10g} s")
+    at = "" if reached is None else f" at t = {reached:.10g} s"
+    return f"cannot write {single_line(csv.path)} ({describe_os_error(exc)}): the run stopped{at}; {CSV_FILE} {stops}"
+
+
+def _results(sim: _Simulated, s: Scenario, out_dir: Path | None, *, stop_time: float,
+             run: dict | None = None) -> tuple[dict, list[str], str | None]:
+    """The metrics and the summary lines; with ``out_dir``, also ``metrics.json``.  The last
+    item says why ``metrics.json`` could not be written (a full disk), or is None."""
+    metrics = compute_metrics(sim.table, s, wall_time_s=sim.wall, completed=sim.error is None, error=sim.error,
                               stop_time=stop_time)
-    metrics["error_log"] = list(log)
+    metrics["error_log"] = list(sim.log)
+    failure = None
     if out_dir is not None:
-        write_metrics(metrics, out_dir / "metrics.json")
-        if len(table.time) > 1:
-            from .results.plots import plot_trajectory  # matplotlib takes ~0.4 s to import: only when drawing
+        metrics["run"] = run
+        metrics["trajectories"] = _csv_record(sim.csv)
+        path = out_dir / METRICS_FILE
+        try:
+            write_metrics(metrics, path)
+        except OSError as exc:
+            failure = f"{single_line(path)} could not be written ({describe_os_error(exc)})"
+    return metrics, summary_lines(metrics), failure
 
-            plot_trajectory(table, s, out_dir / "trajectory.png", title=title)
-    return metrics, summary_lines(metrics)
+
+def _csv_record(csv: CsvRecorder | None) -> dict | None:
+    """What ``metrics.json`` says of the CSV beside it: ``file``, ``rows``, ``last_time`` [s],
+    ``bytes``, ``sha256`` (of the file as the run left it)."""
+    if csv is None:
+        return None
+    return {"file": CSV_FILE, "rows": csv.rows_written, "last_time": csv.last_time_written,
+            "bytes": csv.bytes_written, "sha256": csv.sha256}
+
+
+def _figure(table: RunTable, s: Scenario, out_dir: Path, title: str) -> str | None:
+    """Draw ``trajectory.png`` (written under a partial name, renamed when whole); a note when
+    it could not be written."""
+    if len(table.time) <= 1:
+        return None
+    from .results.plots import plot_trajectory  # matplotlib takes ~0.4 s to import: only when drawing
+
+    path = out_dir / FIGURE_FILE
+    try:
+        with replacing(path) as partial:
+            plot_trajectory(table, s, partial, title=title)
+    except signals.Interrupted as exc:
+        raise signals.Interrupted(exc.signum, f"while drawing {single_line(path)} (the run had ended: "
+                                              f"{CSV_FILE} and {METRICS_FILE} are whole)") from None
+    except OSError as exc:
+        return f"note: {single_line(path)} could not be written ({describe_os_error(exc)})"
+    return None
+
+
+def _run(master: Master, record: Sequence[tuple[str, str]], s: Scenario | None, out_dir: Path | None, *,
+         progress: bool, stop_time: float, title: str,
+         run: dict | None) -> tuple[_Simulated, dict, list[str], str | None]:
+    """Simulate, then write ``metrics.json`` (both with signals deferred) and, unless the run
+    was interrupted, ``trajectory.png``; without a scenario (an SSP without its own) only the
+    CSV.  Returns the simulation, the metrics, the summary lines and the outcome's error
+    (with what could not be written)."""
+    with signals.deferred():
+        sim = _simulate(master, record, out_dir, progress)
+        metrics, lines, failure = (_results(sim, s, out_dir, stop_time=stop_time, run=run) if s is not None
+                                   else ({}, [], None))
+    error = sim.error if failure is None else "; ".join(filter(None, [sim.error, failure]))
+    if s is not None and out_dir is not None and sim.interrupted is None and failure is None:
+        note = _figure(sim.table, s, out_dir, title)
+        if note:
+            lines.append(note)
+    return sim, metrics, lines, error
 
 
 def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, stop_time: float | None = None,
-                 progress: bool = True, guards: bool = True) -> Outcome:
+                 progress: bool = True, guards: bool = True, what: str | None = None) -> Outcome:
     """Simulate scenario ``s`` with the built FMUs: plan -> system -> simulate -> metrics -> files.
 
     Parameters
@@ -208,7 +369,8 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, st
     fmus : dict
         FMU model name -> built FMU file (:func:`fmus.build.build_fmus`).
     out_dir : Path or None
-        Where the three result files go (created); None keeps the run in memory
+        Where the three result files go (created, locked for the run, cleared of an earlier
+        run's files: :class:`RunFolder`); None keeps the run in memory
         (:attr:`Outcome.table`), as the benchmark does.
     stop_time : float, optional
         End of the run on the step grid [s]; default :func:`orchestrator.planning.stop_time_for`
@@ -217,27 +379,37 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, st
         A progress bar.
     guards : bool
         The sanity guards of :func:`guards_for` (the benchmark measures the master without them).
+    what : str, optional
+        ``out_dir`` as the user named it, for errors (default: the path).
 
     Raises
     ------
     ScenarioError
         When the automatic stop time cannot be planned (nothing was created).
+    UsageError
+        When another process is running into ``out_dir`` (naming it), or the folder cannot be
+        created or cleared (nothing was run).
+    OutputError
+        When the first ``metrics.json`` cannot be written (a full disk; nothing was run).
     """
     stop = stop_time_for(s) if stop_time is None else stop_time
     system = build_system(s, fmus)
     master = Master(system.components, system.connections, s.simulation.step_size, stop,
                     stepping=s.simulation.stepping, order=system.order, record=system.record,
                     guards=guards_for(s) if guards else ())
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_started(s, out_dir, stop)
-    table, error, wall, log, result = _simulate(master, system.record, out_dir, progress)
-    metrics, lines = _results(table, s, out_dir, wall=wall, error=error, stop_time=stop,
-                              title=f"Scenario {scenario_label(s)}", log=log)
-    if out_dir is not None:
-        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
-    return Outcome(error is None, error, metrics, lines, out_dir, table, result)
+    title = f"Scenario {scenario_label(s)}"
+    if out_dir is None:
+        sim, metrics, lines, error = _run(master, system.record, s, None, progress=progress, stop_time=stop,
+                                          title=title, run=None)
+        return Outcome(error is None, error, metrics, lines, None, sim.table, sim.result, sim.interrupted)
+    out_dir = Path(out_dir)
+    run = new_run_record()
+    with RunFolder(out_dir, what or str(out_dir), run) as folder:
+        folder.write_started(s, stop)
+        sim, metrics, lines, error = _run(master, system.record, s, out_dir, progress=progress, stop_time=stop,
+                                          title=title, run=run)
+    lines.append(f"results in {out_dir}/: {', '.join(RUN_FILES)}")
+    return Outcome(error is None, error, metrics, lines, out_dir, sim.table, sim.result, sim.interrupted)
 
 
 def _stale_note(ssp: SspSystem) -> str | None:
@@ -251,28 +423,30 @@ def _stale_note(ssp: SspSystem) -> str | None:
             "sys.modules), so the run may differ from other masters")
 
 
-def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
+def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True, what: str | None = None) -> Outcome:
     """Simulate an SSP archive with our master (Jacobi, the SSD's step size and stop time).
 
     Writes ``trajectories.csv`` with the SSD's recorded outputs
     (:func:`orchestrator.cosim.ssp.recorded_outputs`), and, when the archive carries
     its scenario (``resources/scenario.toml``) and the SSD is that scenario's
-    system, ``metrics.json`` and ``trajectory.png`` as :func:`run_scenario` does.
+    system, ``metrics.json`` and ``trajectory.png`` as :func:`run_scenario` does, into a
+    :class:`RunFolder`.
 
     Raises
     ------
     ValueError
-        If the archive, its SSD or its system is invalid (nothing is run).  An
-        invalid or mismatched embedded scenario only leaves the metrics out.
+        If the archive, its SSD, its FMUs, its bindings, its step or stop time or its system
+        is invalid (:func:`orchestrator.cosim.ssp.check_ssp`; nothing is created).  An invalid
+        or mismatched embedded scenario only leaves the metrics out.
+    UsageError, OutputError
+        As :func:`run_scenario`.
     """
     ssp_path = Path(ssp_path)
     out_dir = Path(out_dir)
-    with tempfile.TemporaryDirectory(prefix="formation_ssp_") as tmp:
-        ssp = read_ssp(ssp_path, Path(tmp))
-        if ssp.step_size is None:
-            raise ValueError(f"{ssp_path}: the SSD gives no step size (osp:FixedStepAlgorithm baseStepSize)")
-        if ssp.stop_time is None:
-            raise ValueError(f"{ssp_path}: the SSD gives no stop time (ssd:DefaultExperiment stopTime)")
+    tmp = make_temp_dir("ssp")
+    try:
+        ssp = read_ssp(ssp_path, tmp)
+        check_ssp(ssp, ssp_path)
         record = recorded_outputs(ssp)
         notes = []
         skipped = "metrics.json and trajectory.png not written"
@@ -295,17 +469,18 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True) -> Outcome:
         guards = [] if scenario is None else guards_for(scenario, [c.name for c in ssp.components])
         master = Master(ssp.components, ssp.connections, ssp.step_size, ssp.stop_time,
                         start_time=ssp.start_time, stepping="jacobi", record=record, guards=guards)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_started(scenario, out_dir, ssp.stop_time)
-        table, error, wall, log, result = _simulate(master, record, out_dir, progress)
+        run = new_run_record()
+        with RunFolder(out_dir, what or str(out_dir), run) as folder:
+            folder.write_started(scenario, ssp.stop_time)
+            sim, metrics, lines, error = _run(master, record, scenario, out_dir, progress=progress,
+                                              stop_time=ssp.stop_time, title=f"Scenario {ssp_path.name}", run=run)
+    finally:
+        remove_temp_dir(tmp)
     if scenario is not None:
-        metrics, lines = _results(table, scenario, out_dir, wall=wall, error=error, stop_time=ssp.stop_time,
-                                  title=f"Scenario {ssp_path.name}", log=log)
-        lines.append(f"results in {out_dir}/: trajectories.csv, metrics.json, trajectory.png")
+        lines.append(f"results in {out_dir}/: {', '.join(RUN_FILES)}")
     else:
-        metrics = {}
-        steps = max(len(table.time) - 1, 0)
+        steps = max(len(sim.table.time) - 1, 0)
         lines = [f"{'completed' if error is None else 'stopped after'} {steps} steps "
-                 f"({steps * ssp.step_size:g} s simulated) in {wall:.1f} s wall time",
-                 f"results in {out_dir}/: trajectories.csv"]
-    return Outcome(error is None, error, metrics, notes + lines, out_dir, table, result)
+                 f"({steps * ssp.step_size:g} s simulated) in {sim.wall:.1f} s wall time",
+                 f"results in {out_dir}/: {CSV_FILE}"]
+    return Outcome(error is None, error, metrics, notes + lines, out_dir, sim.table, sim.result, sim.interrupted)

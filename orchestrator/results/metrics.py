@@ -18,13 +18,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
 import numpy as np
 
+from orchestrator.outputs import replacing
 from orchestrator.results.contact import chord_approach, chords
 from orchestrator.scenario import Scenario
 from wmr.formation import pair_position_errors, tracking_error
@@ -630,9 +630,8 @@ def write_metrics(metrics: dict, path: str | PathLike) -> Path:
     """
     path = Path(path)
     text = json.dumps(to_json_value(metrics), indent=2, allow_nan=False) + "\n"
-    partial = path.with_name(f".{path.name}.partial")  # then renamed: a kill never leaves half a file
-    partial.write_text(text, encoding="utf-8")
-    os.replace(partial, path)
+    with replacing(path) as partial:  # then renamed: a kill never leaves half a file
+        partial.write_text(text, encoding="utf-8")
     return path
 
 
