@@ -1,10 +1,12 @@
 """Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep`` and ``bench``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
-are kept on disk), 2 bad input (one line naming the file, the key and what was
-expected; no traceback).  Anything else that goes wrong is reported on one line
-as an internal error with status 1 (``FORMATION_DEBUG=1`` shows the traceback).
-See docs/robustness.md.
+are kept on disk) or results that could not be written (a full disk), 2 bad
+input (one line naming the file or option, the key and what was expected; no
+traceback; nothing created), 130 / 143 ended by SIGINT / SIGTERM (the run stops
+at its next step and says so in its files), 141 standard output closed (``| head``).
+Anything else that goes wrong is reported on one line as an internal error with
+status 1 (``FORMATION_DEBUG=1`` shows the traceback).  See docs/robustness.md.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import json
 import math
 import os
 import re
+import signal
 import sys
 import time
 from dataclasses import replace
@@ -20,13 +23,16 @@ from pathlib import Path
 
 from controllers.registry import kind_names as controller_kinds
 
+from . import signals
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
 from .cosim.ssp import check_exportable, write_scenario_ssp
-from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, UsageError, one_line
+from .errors import (EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, OutputError, UsageError,
+                     describe_os_error, one_line, single_line)
+from .outputs import check_dir, check_file, replacing
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
-from .scenario import ScenarioError, load_scenario
+from .scenario import ScenarioError, read_scenario
 from .studies.report.report import make_report
 from .studies.report.study import STUDY_KINDS
 from .studies.sweep.run import connect, run_sweep
@@ -155,14 +161,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_build(args) -> int:
-    paths = build(args.out, args.force)
+    check_dir(args.out, "--out")
+    paths = build(args.out, args.force, what=f"--out {args.out}")
     for name, path in sorted(paths.items()):
         print(f"{name}: {path}")
     return 0
 
 
 def _scenario(args):
-    s = load_scenario(args.scenario or "paper")
+    return _scenario_and_text(args)[0]
+
+
+def _scenario_and_text(args):
+    """The scenario of ``--scenario`` with the options applied, and the file's text (read once)."""
+    s, text = read_scenario(getattr(args, "scenario", None) or "paper")
     overrides = {}
     if getattr(args, "controller", None):
         overrides["controller_kind"] = args.controller
@@ -183,18 +195,7 @@ def _scenario(args):
                              f"expected {exc.expected} (it sets {exc.key} of {exc.file})") from None
     if getattr(args, "stepping", None):
         s = replace(s, simulation=replace(s.simulation, stepping=args.stepping))
-    return s
-
-
-def _writable_dir(path: Path, option: str) -> None:
-    """Create the directory ``path`` (and its parents), or raise UsageError naming ``option``."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"formation: {option} {path}: expected a directory that can be created or written to "
-                         f"({exc.strerror or exc})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise UsageError(f"formation: {option} {path}: expected a directory that can be written to (permission denied)")
+    return s, text
 
 
 _SCENARIO_OPTIONS = (("scenario", "--scenario"), ("controller", "--controller"),
@@ -209,37 +210,53 @@ def _run_system(args):
                          "(the SSP fixes the system, step size and stop time; see --help)")
     if not args.system.is_file():
         raise UsageError(f"formation run: --system {args.system}: no such file")
+    check_dir(args.out, "--out")
     try:
-        return run_ssp(args.system, args.out, progress=not args.quiet)
-    except ValueError as exc:  # a bad archive or SSD: nothing was run
+        return run_ssp(args.system, args.out, progress=not args.quiet, what=f"--out {args.out}")
+    except ValueError as exc:  # a bad archive, SSD, FMU, binding, step or stop time: nothing was run
         raise UsageError(f"formation: {one_line(exc)}") from None
 
 
-def cmd_run(args) -> int:
-    if args.system is not None:
-        outcome = _run_system(args)
-    else:
-        s = _scenario(args)
-        stop = stop_time_for(s, plan_scenario(s))  # bad input found before anything is created
-        fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
-        _writable_dir(args.out, "--out")
-        _writable_dir(fmu_dir, "--fmu-dir")
-        fmus = build(fmu_dir, quiet=args.quiet)
-        outcome = run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet)
+def _exit_status(outcome) -> int:
+    """Print the outcome's summary and its error; the exit status of the run."""
     for line in outcome.summary:
         print(line)
+    if outcome.interrupted:
+        where = f"; what it did is in {outcome.out_dir}/" if outcome.out_dir is not None else ""
+        print(f"formation: {outcome.error}{where}", file=sys.stderr)
+        signum = getattr(signal.Signals, outcome.interrupted, None)
+        return 128 + int(signum) if signum is not None else EXIT_FAILED
     if not outcome.completed:
         print(f"formation: run failed: {outcome.error}", file=sys.stderr)
         return EXIT_FAILED
     return 0
 
 
-def cmd_system(args) -> int:
+def cmd_run(args) -> int:
+    if args.system is not None:
+        return _exit_status(_run_system(args))
     s = _scenario(args)
+    stop = stop_time_for(s, plan_scenario(s))  # bad input found before anything is created
+    fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
+    check_dir(args.out, "--out")
+    check_dir(fmu_dir, "--fmu-dir")
+    fmus = build(fmu_dir, quiet=args.quiet)
+    return _exit_status(run_scenario(s, fmus, args.out, stop_time=stop, progress=not args.quiet,
+                                     what=f"--out {args.out}"))
+
+
+def cmd_system(args) -> int:
+    s, text = _scenario_and_text(args)
     check_exportable(s)
     stop = stop_time_for(s, plan_scenario(s))
-    fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
-    path = write_scenario_ssp(args.out, s, fmus, stop)
+    fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
+    check_file(args.out, "--out")
+    check_dir(fmu_dir, "--fmu-dir")
+    fmus = build(fmu_dir, quiet=args.quiet)
+    try:
+        path = write_scenario_ssp(args.out, s, fmus, stop, scenario_text=text)
+    except OSError as exc:
+        raise OutputError(f"formation: cannot write {single_line(args.out)} ({describe_os_error(exc)})") from None
     print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
           f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
     return 0
@@ -249,6 +266,8 @@ def cmd_report(args) -> int:
     start = time.perf_counter()
     s = _scenario(args)
     stop = stop_time_for(s)  # bad input found before any run starts
+    check_dir(args.out, "--out")
+    check_dir(args.fmu_dir, "--fmu-dir")
     fmus = build(args.fmu_dir, quiet=args.quiet)
     result = make_report(s, args.out, fmus=fmus, controllers=args.controllers, workers=args.workers,
                          stop_time=stop, progress=not args.quiet)
@@ -266,16 +285,18 @@ def cmd_sweep(args) -> int:
     """``formation sweep``: 0 every run ok, 1 some run failed, 2 bad input (raised)."""
     sweep = load_sweep(args.file)
     out = args.out if args.out is not None else Path("sweeps") / args.file.stem
+    check_dir(out, "--out")
+    check_dir(args.fmu_dir or DEFAULT_FMU_DIR, "--fmu-dir")
     for note in sweep.warnings:
         print(f"formation sweep: note: {note}", file=sys.stderr)
     client = connect(args.scheduler) if args.scheduler else None  # a bad address fails before anything is written
     try:
         result = run_sweep(sweep, out, workers=args.workers, client=client, fmu_dir=args.fmu_dir,
                            retry_failed=args.retry_failed, progress=not args.quiet)
-    except KeyboardInterrupt:
-        print(f"formation sweep: interrupted; the finished runs are in {out}/results.csv and a rerun goes on "
-              "from there", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except (KeyboardInterrupt, signals.Interrupted) as exc:
+        print(f"formation sweep: {exc if str(exc) else 'interrupted'}; the finished runs are in {out}/results.csv "
+              "and a rerun goes on from there", file=sys.stderr)
+        return getattr(exc, "exit_status", EXIT_INTERRUPTED)
     finally:
         if client is not None:
             client.close()
@@ -291,11 +312,18 @@ def cmd_sweep(args) -> int:
 
 def cmd_bench(args) -> int:
     skip = bench.check_sections(args.skip, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps)
+    _scenario(args)  # a --stop-time the paper's scenario refuses (off its step grid) is bad input, found first
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    check_file(args.out, "--out")
+    check_dir(args.fmu_dir or DEFAULT_FMU_DIR, "--fmu-dir")
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
     result = bench.run_bench(fmus, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps, skip=skip, say=say)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with replacing(args.out) as partial:
+            partial.write_text(json.dumps(result, indent=2) + "\n")
+    except OSError as exc:
+        raise OutputError(f"formation: cannot write {single_line(args.out)} ({describe_os_error(exc)})") from None
     for line in bench.table_lines(result):
         print(line)
     print(f"wrote {args.out}")
@@ -309,24 +337,51 @@ def _commands() -> dict:
 
 
 def main(argv=None) -> int:
+    """Run one command; its exit status (module docstring).  SIGINT and SIGTERM are handled
+    while it runs (:mod:`orchestrator.signals`); every error is one line on stderr."""
+    with signals.handled():
+        try:
+            args = _parser().parse_args(argv)
+            return _commands()[args.command](args)
+        except (UsageError, OutputError) as exc:
+            _error(exc)
+            return EXIT_BAD_INPUT if isinstance(exc, UsageError) else EXIT_FAILED
+        except ScenarioError as exc:
+            _error(f"formation: {exc}")
+            return EXIT_BAD_INPUT
+        except signals.Interrupted as exc:
+            _error(f"formation: {exc}")
+            return exc.exit_status
+        except KeyboardInterrupt:  # SIGINT where the handlers could not be installed (not the main thread)
+            _error("formation: interrupted")
+            return EXIT_INTERRUPTED
+        except BrokenPipeError:  # the reader of stdout went away (`formation ... | head`): end quietly
+            _drop_stdout()
+            return EXIT_BROKEN_PIPE
+        except Exception as exc:  # noqa: BLE001 -- never a traceback on the terminal (docs/robustness.md)
+            if os.environ.get("FORMATION_DEBUG"):
+                raise
+            text = one_line(f"{type(exc).__name__}: {exc}")
+            _error(f"formation: internal error: {text} (set FORMATION_DEBUG=1 to see the traceback)")
+            return EXIT_FAILED
+
+
+def _error(message: object) -> None:
+    """Write ``message`` to stderr on one line (a line break in a path written as ``\\n``)."""
     try:
-        args = _parser().parse_args(argv)
-        return _commands()[args.command](args)
-    except UsageError as exc:
-        print(exc, file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except ScenarioError as exc:
-        print(f"formation: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("formation: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception as exc:  # noqa: BLE001 -- never a traceback on the terminal (docs/robustness.md)
-        if os.environ.get("FORMATION_DEBUG"):
-            raise
-        text = one_line(f"{type(exc).__name__}: {exc}")
-        print(f"formation: internal error: {text} (set FORMATION_DEBUG=1 to see the traceback)", file=sys.stderr)
-        return EXIT_FAILED
+        print(single_line(message), file=sys.stderr)
+    except OSError:  # stderr closed as well: the exit status says it
+        pass
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush at exit does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":
