@@ -336,7 +336,7 @@ def test_results_file_streams_rows_resumes_and_locks(tmp_path):
         assert rows[0]["robots.robot1.tracking_iae.y"] == "2.0" and rows[0]["goal_reached"] == "false"
         assert "limits.max_torque" not in header and "noise_seed" in header and rows[0]["noise_seed"] == "1"
         results.append(second, {"status": "failed", "error": "boom\nsecond line", "metrics": None})
-        with pytest.raises(cli.UsageError, match="another sweep is writing"):
+        with pytest.raises(cli.UsageError, match=r"another formation command is writing into this folder \(process "):
             ResultsFile(out, sweep).__enter__()
     with open(out / "results.csv", "a") as f:
         f.write(third.run_id + ",ok,,3")  # a row cut short by a killed client

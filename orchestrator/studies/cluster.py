@@ -20,6 +20,7 @@ import hashlib
 import logging
 import os
 import shutil
+import signal
 import tempfile
 import threading
 import time
@@ -33,6 +34,7 @@ from distributed import Client, LocalCluster, as_completed
 from distributed.diagnostics.plugin import WorkerPlugin
 from distributed.scheduler import KilledWorker
 
+from .. import signals
 from ..errors import UsageError, one_line
 from ..results.metrics import RunTable, compute_metrics, to_json_value
 from .executor import SINGLE_THREAD_ENV, Job, run_job
@@ -66,14 +68,15 @@ def install_fmus(blobs: dict[str, bytes], key: str) -> dict[str, Path]:
     then prune the cache (:func:`prune_cache`).
 
     Every file is written under a temporary name and renamed, so workers of one host that
-    start together never see half a file.
+    start together never see half a file; a file already there is kept only when its bytes
+    are the FMU's (a cache entry corrupted on disk is written again).
     """
     folder = cache_dir(key)
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, data in blobs.items():
         path = folder / f"{name}.fmu"
-        if not path.is_file() or path.stat().st_size != len(data):
+        if not path.is_file() or path.read_bytes() != data:
             partial = folder / f".{name}.{os.getpid()}.{threading.get_ident()}.partial"
             partial.write_bytes(data)
             os.replace(partial, path)
@@ -130,8 +133,9 @@ class FmuCachePlugin(WorkerPlugin):
 
     idempotent = True
 
-    def __init__(self, blobs: dict[str, bytes]):
+    def __init__(self, blobs: dict[str, bytes], own_workers: bool = False):
         self.blobs = dict(blobs)
+        self.own_workers = own_workers
         digest = hashlib.sha256()
         for name in sorted(self.blobs):
             digest.update(name.encode("utf-8") + b"\0" + hashlib.sha256(self.blobs[name]).digest())
@@ -139,12 +143,24 @@ class FmuCachePlugin(WorkerPlugin):
         self.name = f"formation-fmus-{self.key[:16]}"
 
     @classmethod
-    def from_paths(cls, fmus: dict[str, Path]) -> FmuCachePlugin:
-        """The plugin for built FMUs ``name -> path``."""
-        return cls({name: Path(path).read_bytes() for name, path in fmus.items()})
+    def from_paths(cls, fmus: dict[str, Path], own_workers: bool = False) -> FmuCachePlugin:
+        """The plugin for built FMUs ``name -> path``; ``own_workers``: the workers of a
+        LocalCluster this process started (they then ignore SIGINT: a Ctrl-C reaches every
+        process of the terminal, and the client stops them)."""
+        return cls({name: Path(path).read_bytes() for name, path in fmus.items()}, own_workers)
 
     def setup(self, worker=None) -> None:
         install_fmus(self.blobs, self.key)
+        if self.own_workers:
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except ValueError:  # not the worker's main thread: leave its handlers alone
+                pass
+
+    def teardown(self, worker=None) -> None:
+        """The worker is closing: a run it is simulating stops at its next step, writes its files
+        and returns (as interrupted), so that the worker can close within its timeout."""
+        signals.request_stop("the closing of its Dask worker")
 
 
 class cluster:
@@ -210,15 +226,20 @@ def _run_cached(task: dict) -> dict:
     return run_job(task, _cached_task_fmus)
 
 
-def run_on_dask(client, jobs: Sequence[Job], fmus: dict, done: Callable[[Job, dict], None]) -> tuple[int, int]:
+def run_on_dask(client, jobs: Sequence[Job], fmus: dict, done: Callable[[Job, dict], None],
+                own_workers: bool = False) -> tuple[int, int]:
     """Submit ``jobs`` (dearest first is the caller's order; at most one per worker thread at a
     time) and call ``done(job, result)`` as each one ends; return (jobs ended, jobs not ended).
 
     A job whose worker dies ends as failed with :data:`KILLED` (and the metrics of what its
     ``trajectories.csv`` holds); one killed with another run's worker before it started is
-    submitted again, up to :data:`INNOCENT_RETRIES` times.
+    submitted again, up to :data:`INNOCENT_RETRIES` times.  A job that was interrupted (its
+    worker was closed or stopped) has not ended: ``done`` is not called for it.  When this
+    call is interrupted (a signal: :class:`orchestrator.signals.Interrupted`) with
+    ``own_workers`` (a LocalCluster of this process), the runs in flight are told to stop
+    at their next step, saying which signal, before the exception goes on.
     """
-    plugin = FmuCachePlugin.from_paths(fmus)
+    plugin = FmuCachePlugin.from_paths(fmus, own_workers)
     client.register_plugin(plugin)
     pending = deque(jobs)
     in_flight: dict = {}
@@ -262,13 +283,30 @@ def run_on_dask(client, jobs: Sequence[Job], fmus: dict, done: Callable[[Job, di
             except Exception as exc:  # noqa: BLE001  (e.g. the task could not be sent or unpickled)
                 outcome = {"status": FAILED, "error": f"{type(exc).__name__}: {exc}", "metrics": None}
             future.release()
+            if outcome.get("interrupted"):  # not a result: a rerun runs it
+                fill()
+                continue
             ended += 1
             done(job, outcome)
             fill()
+    except signals.Interrupted as exc:
+        if own_workers and in_flight:
+            _stop_runs(client, exc.name)
+        raise
     finally:
         for future in list(in_flight):
             future.cancel()
     return ended, len(jobs) - ended
+
+
+def _stop_runs(client, reason: str) -> None:
+    """Tell the runs on the cluster's workers to stop at their next step (they write their files
+    saying ``interrupted by <reason>``); a worker that does not answer is left to the cluster's
+    closing."""
+    try:
+        client.run(signals.request_stop, reason, wait=True, on_error="ignore")
+    except Exception:  # noqa: BLE001  (scheduler busy or gone: closing the cluster stops the runs too)
+        pass
 
 
 def _crashed(job: Job, info: dict | None) -> dict:

@@ -9,11 +9,18 @@ run never raises: its failure is its result.  :func:`run_local` runs jobs on a p
 Dask cluster (the sweep).  Both start the dearest runs first (:func:`by_cost`, the
 registry's relative cost per controller kind) and give every worker one BLAS thread
 (:data:`SINGLE_THREAD_ENV`).
+
+Signals (:mod:`orchestrator.signals`): a worker process only records SIGINT and SIGTERM; a
+run it is simulating stops at its next step and ends as interrupted (``interrupted`` in its
+result, ``error`` ``interrupted by SIGTERM at t = ... s`` in its files), and a job it is
+handed afterwards is not started.  When the parent is interrupted, :func:`run_local` passes
+the signal on to its workers, waits for them (at most :data:`STOP_GRACE_S`) and re-raises.
 """
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import socket
 import threading
 import time
@@ -27,6 +34,7 @@ from typing import Callable, Iterable, Sequence
 
 from controllers import registry
 
+from .. import signals
 from ..pipeline import run_scenario
 from ..planning import stop_time_for
 from ..results.metrics import to_json_value
@@ -39,6 +47,8 @@ SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_N
 #: sys.modules, and the planner's cache is per process (a worker with several threads
 #: runs its tasks one after the other)
 _RUN_LOCK = threading.Lock()
+#: how long interrupted workers get to stop their runs and exit before they are killed [s]
+STOP_GRACE_S = 10.0
 #: error of a run whose worker process died
 DIED = ("the worker process died during this run (crashed, killed, or could not start: a script "
         "that runs a study needs an `if __name__ == \"__main__\":` guard)")
@@ -101,10 +111,17 @@ def run_job(task: dict, resolve_fmus: Callable[[dict], dict] | None = None) -> d
     dict
         ``status`` (``ok`` or ``failed``), ``error``, ``traceback``, ``metrics`` (the run's
         metrics, also of a run that stopped early; None if it never started simulating),
-        ``stop_time`` [s], ``task_wall_s`` (whole task [s]), ``worker`` (``host:pid``).
+        ``stop_time`` [s], ``task_wall_s`` (whole task [s]), ``worker`` (``host:pid``),
+        ``interrupted`` (the signal or stop request that ended or prevented the run, or None:
+        an interrupted run is not a result).
     """
     folder = Path(task["folder"])
     with _RUN_LOCK:
+        reason = signals.stop_reason()
+        if reason:  # this process was told to stop: the job is not started, its folder is left alone
+            return {"status": FAILED, "error": f"not started: interrupted by {reason}", "traceback": None,
+                    "metrics": None, "stop_time": task["stop_time"], "task_wall_s": None,
+                    "worker": f"{socket.gethostname()}:{os.getpid()}", "interrupted": reason}
         start = time.perf_counter()
         fresh_folder(folder)
         info = {**task["info"], "status": RUNNING, "error": None, "traceback": None,
@@ -112,7 +129,8 @@ def run_job(task: dict, resolve_fmus: Callable[[dict], dict] | None = None) -> d
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "stop_time": task["stop_time"],
                 "task_wall_s": None}
         write_run_json(folder, info)
-        result = {"status": FAILED, "error": None, "traceback": None, "metrics": None, "stop_time": None}
+        result = {"status": FAILED, "error": None, "traceback": None, "metrics": None, "stop_time": None,
+                  "interrupted": None}
         try:
             scenario = task["scenario"]
             stop = task["stop_time"] if task["stop_time"] is not None else stop_time_for(scenario)
@@ -121,6 +139,7 @@ def run_job(task: dict, resolve_fmus: Callable[[dict], dict] | None = None) -> d
             fmus = task["fmus"] if task["fmus"] is not None else resolve_fmus(task)
             outcome = run_scenario(scenario, fmus, folder, stop_time=stop, progress=False)
             result["metrics"] = to_json_value(outcome.metrics)
+            result["interrupted"] = outcome.interrupted
             if outcome.completed:
                 result["status"] = OK
             else:
@@ -165,7 +184,9 @@ def single_threaded_numerics():
 def _pool(jobs: Sequence[Job], fmus: dict, workers: int, done: Callable) -> list[Job]:
     """Run ``jobs`` on a spawn-context pool; return the jobs whose worker died."""
     broken = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=signals.install)
+    try:
         futures = {pool.submit(run_job, job.task(fmus)): job for job in jobs}
         for future in as_completed(futures):
             job = futures[future]
@@ -177,7 +198,31 @@ def _pool(jobs: Sequence[Job], fmus: dict, workers: int, done: Callable) -> list
             except Exception as exc:  # noqa: BLE001  (e.g. arguments that could not be sent)
                 result = record_failure(job, f"{type(exc).__name__}: {exc}")
             done(job, result)
+    except BaseException as exc:  # Interrupted, KeyboardInterrupt, a failing callback: the workers stop first
+        _stop_workers(pool, getattr(exc, "signum", signal.SIGTERM))
+        raise
+    pool.shutdown(wait=True)
     return broken
+
+
+def _stop_workers(pool: ProcessPoolExecutor, signum: int) -> None:
+    """Cancel the jobs not started, pass ``signum`` on to the workers (their runs stop at their
+    next step, write their files and return), let them exit, kill those still alive after
+    :data:`STOP_GRACE_S`."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public list of the workers
+    for process in processes:
+        try:
+            os.kill(process.pid, signum)
+        except (OSError, TypeError):
+            pass
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+    for process in processes:
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 def run_local(jobs: Sequence[Job], fmus: dict, *, workers: int | None = None,

@@ -38,7 +38,9 @@ from tqdm import tqdm
 
 from wmr.formation import pair_position_errors
 
+from ... import signals
 from ...errors import shorten
+from ...outputs import FolderLock, clear
 from ...planning import stop_time_for
 from ...results.metrics import LIMIT_RTOL, RunTable, safety_problems, within_limit
 from ...scenario import Scenario, scenario_label
@@ -845,7 +847,7 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
 
     try:
         for run in runs:
-            folder = fresh_folder(runs_dir / run.name)  # no stale files of an earlier study
+            folder = fresh_folder(runs_dir / run.name)  # no stale files of an earlier attempt
             info = {"run": run.to_dict(), "description": run.describe(), **_scenario_facts(scenario)}
             try:
                 jobs.append(Job(run.name, folder, run.apply(scenario), info, stop_time))
@@ -853,6 +855,9 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
                 job = Job(run.name, folder, scenario, info, stop_time)
                 done(job, record_failure(job, f"{type(exc).__name__}: {exc}"))
         run_local(jobs, fmus, workers=workers, done=done)
+    except signals.Interrupted as exc:
+        raise signals.Interrupted(exc.signum, f"after {len(results)} of {len(runs)} runs (their folders are in "
+                                              f"{runs_dir}/; no report written)") from None
     finally:
         bar.close()
     return results
@@ -900,7 +905,30 @@ def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
     if duplicates:
         raise ValueError(f"study run names must be unique: {duplicates}")
     stop = stop_time if stop_time is not None else stop_time_for(scenario)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir, f"--out {out_dir}", "formation report"):  # one report at a time in a folder
+        clear_outputs(out_dir)
+        return _make_report(scenario, out_dir, runs, fmus=fmus, stop=stop, workers=workers, progress=progress,
+                            start=start)
+
+
+#: the files a report writes at the top of its folder (removed when a report starts there)
+REPORT_FILES = ("study.json", "claims.json", "report.md", "report.html", CHOICES_COPY)
+
+
+def clear_outputs(out_dir: Path) -> None:
+    """Remove what an earlier report left in ``out_dir``: :data:`REPORT_FILES`, the figures of
+    :data:`FIGURES` and the run folders (those holding a ``run.json``) in ``runs/``; whatever
+    else the folder holds is left alone."""
+    what = f"--out {out_dir}"
+    clear(out_dir, REPORT_FILES, what)
+    clear(out_dir / "figures", [f"{stem}.png" for stem in FIGURES], what)
+    for run_json in sorted((out_dir / "runs").glob("*/run.json")):
+        shutil.rmtree(run_json.parent)
+
+
+def _make_report(scenario: Scenario, out_dir: Path, runs: list, *, fmus: dict, stop: float, workers: int | None,
+                 progress: bool, start: float) -> ReportResult:
+    """:func:`make_report` in its locked, cleared folder."""
     n_workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(runs))))
     study_info = {"scenario": scenario.source, "scenario_label": scenario_label(scenario), "stop_time": stop,
                   "runs": [r.to_dict() for r in runs], "workers": n_workers,

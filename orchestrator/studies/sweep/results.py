@@ -31,7 +31,6 @@ sweep's results is refused rather than mixed.
 from __future__ import annotations
 
 import csv
-import fcntl
 import json
 import math
 import os
@@ -43,6 +42,7 @@ from controllers import registry
 from fmus.build import source_hash
 
 from ...errors import UsageError
+from ...outputs import FolderLock
 from ...results.metrics import FIRST_COLLISION_FIELDS, RunTable, compute_metrics
 from .spec import Sweep, SweepRun
 
@@ -142,8 +142,9 @@ def read_results(path: Path) -> tuple[list[str], list[dict]]:
 class ResultsFile:
     """``DIR/results.csv`` of one sweep, opened for appending (a context manager).
 
-    Entering takes an exclusive lock on ``DIR/.sweep.lock`` (a second ``formation
-    sweep`` into the same directory is refused), checks ``DIR/sweep.json`` against the
+    Entering takes an exclusive lock on the directory (:class:`orchestrator.outputs.FolderLock`:
+    a second ``formation sweep``, or any other command, into it is refused naming the
+    holder), checks ``DIR/sweep.json`` against the
     sweep's fingerprint, reads the rows already there and rewrites the file when its
     header is not the current one (rows kept, new columns empty) or its last line was cut
     short (dropped).
@@ -187,17 +188,12 @@ class ResultsFile:
 
     # ----------------------------------------------------------------- lock, fingerprint
     def _take_lock(self) -> None:
-        self._lock = open(self.out_dir / ".sweep.lock", "a+", encoding="utf-8")
-        try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lock.close()
-            self._lock = None
-            raise UsageError(f"formation sweep: {self.out_dir}: another sweep is writing into this directory") from None
+        self._lock = FolderLock(self.out_dir, f"--out {self.out_dir}", "formation sweep")
+        self._lock.acquire()
 
     def _release(self) -> None:
         if self._lock is not None:
-            self._lock.close()
+            self._lock.release()
             self._lock = None
 
     def _check_fingerprint(self) -> None:

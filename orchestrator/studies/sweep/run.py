@@ -142,7 +142,7 @@ def run_sweep(sweep: Sweep, out_dir: str | os.PathLike, *, workers: int | None =
             with cluster(client, scheduler, workers, len(runnable)) as c:
                 result.workers = len(c.nthreads())
                 result.executed, result.not_run = _execute(c, runnable, out_dir, fmus, results, progress,
-                                                           run_on_dask)
+                                                           run_on_dask, c is not client and scheduler is None)
         rows = results.current_rows()
     result.ok = sum(1 for r in rows.values() if r.get("status") == OK)
     result.failed = sum(1 for r in rows.values() if r.get("status") != OK)
@@ -171,9 +171,10 @@ def _summary_lines(sweep: Sweep, r: SweepResult) -> list[str]:
 
 
 def _execute(client, runs: list[SweepRun], out_dir: Path, fmus: dict, results, progress: bool,
-             run_on_dask) -> tuple[int, int]:
-    """Run ``runs`` on the cluster of ``client`` (dearest first), append every result to
-    ``results`` as it arrives; return (runs recorded, runs not finished)."""
+             run_on_dask, own_workers: bool) -> tuple[int, int]:
+    """Run ``runs`` on the cluster of ``client`` (dearest first; ``own_workers``: a LocalCluster
+    of this process), append every result to ``results`` as it arrives; return (runs
+    recorded, runs not finished)."""
     by_id = {r.run_id: r for r in runs}
     jobs = by_cost(Job(r.run_id, out_dir / "runs" / r.run_id, r.scenario, {"run_id": r.run_id, "params": r.params})
                    for r in runs)
@@ -190,7 +191,7 @@ def _execute(client, runs: list[SweepRun], out_dir: Path, fmus: dict, results, p
         bar.update()
 
     try:
-        return run_on_dask(client, jobs, fmus, done)
+        return run_on_dask(client, jobs, fmus, done, own_workers)
     finally:
         bar.close()
 
