@@ -296,7 +296,8 @@ def _write_failure(exc: OSError, csv: CsvRecorder, memory: MemoryRecorder) -> st
 def _results(sim: _Simulated, s: Scenario, out_dir: Path | None, *, stop_time: float,
              run: dict | None = None) -> tuple[dict, list[str], str | None]:
     """The metrics and the summary lines; with ``out_dir``, also ``metrics.json``.  The last
-    item says why ``metrics.json`` could not be written (a full disk), or is None."""
+    item says why ``metrics.json`` could not be written (a full disk: the folder is then left
+    without one), or is None."""
     metrics = compute_metrics(sim.table, s, wall_time_s=sim.wall, completed=sim.error is None, error=sim.error,
                               stop_time=stop_time)
     metrics["error_log"] = list(sim.log)
@@ -307,8 +308,10 @@ def _results(sim: _Simulated, s: Scenario, out_dir: Path | None, *, stop_time: f
         path = out_dir / METRICS_FILE
         try:
             write_metrics(metrics, path)
-        except OSError as exc:
-            failure = f"{single_line(path)} could not be written ({describe_os_error(exc)})"
+        except OSError as exc:  # the one written at the start would say "in progress": not left to mislead
+            path.unlink(missing_ok=True)
+            failure = (f"{single_line(path)} could not be written ({describe_os_error(exc)}; the one written when "
+                       "the run started is removed)")
     return metrics, summary_lines(metrics), failure
 
 
@@ -408,8 +411,14 @@ def run_scenario(s: Scenario, fmus: dict[str, Path], out_dir: Path | None, *, st
         folder.write_started(s, stop)
         sim, metrics, lines, error = _run(master, system.record, s, out_dir, progress=progress, stop_time=stop,
                                           title=title, run=run)
-    lines.append(f"results in {out_dir}/: {', '.join(RUN_FILES)}")
+    lines.append(_results_line(out_dir))
     return Outcome(error is None, error, metrics, lines, out_dir, sim.table, sim.result, sim.interrupted)
+
+
+def _results_line(out_dir: Path) -> str:
+    """``results in out/: trajectories.csv, metrics.json, trajectory.png`` (the files written)."""
+    written = [name for name in RUN_FILES if (out_dir / name).exists()]
+    return f"results in {out_dir}/: {', '.join(written) or 'nothing'}"
 
 
 def _stale_note(ssp: SspSystem) -> str | None:
@@ -477,7 +486,7 @@ def run_ssp(ssp_path: Path, out_dir: Path, *, progress: bool = True, what: str |
     finally:
         remove_temp_dir(tmp)
     if scenario is not None:
-        lines.append(f"results in {out_dir}/: {', '.join(RUN_FILES)}")
+        lines.append(_results_line(out_dir))
     else:
         steps = max(len(sim.table.time) - 1, 0)
         lines = [f"{'completed' if error is None else 'stopped after'} {steps} steps "

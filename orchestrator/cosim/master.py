@@ -64,6 +64,7 @@ _ERROR_STATUS = 3  # fmi2Error: from here on the instance may only be freed
 _FATAL_STATUS = 4  # fmi2Fatal: from here on no function of any instance of that FMU may be called
 _MAX_MESSAGES_SHOWN = 5
 _FATAL_NOTE = "[master] not terminated or freed: an instance of this FMU returned fmi2Fatal"
+_REBUILD = "rebuild it: formation build --force"
 _GRID_TOLERANCE = 1e-6  # in steps: how far (stop - start) / h may be from a whole number
 _TRACEBACK_HEAD = "Traceback (most recent call last):"
 _EXCEPTION_LINE = re.compile(r"^(?!During handling|The above exception)[A-Za-z_][\w.]*(: |:?$)")
@@ -305,9 +306,9 @@ def _check_archive(spec: ComponentSpec) -> None:
         with zipfile.ZipFile(spec.fmu) as archive:
             bad = archive.testzip()
     except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-        raise ValueError(f"component {spec.name!r}: {spec.fmu} is not a readable FMU ({exc})") from None
+        raise ValueError(f"component {spec.name!r}: {spec.fmu} is not a readable FMU ({exc}); {_REBUILD}") from None
     if bad is not None:
-        raise ValueError(f"component {spec.name!r}: {spec.fmu} is corrupted ({bad} does not match its CRC)")
+        raise ValueError(f"component {spec.name!r}: {spec.fmu} is corrupted ({bad} does not match its CRC); {_REBUILD}")
 
 
 def _variable(plan: _ComponentPlan, name: str, role: str, causality: str):
