@@ -2,13 +2,14 @@
 import orchestrator  # noqa: F401  (first: one BLAS thread per process, before NumPy is imported)
 import pytest
 
-from fmus.build import build_fmus
+from orchestrator.cosim.build import build
 
 
 @pytest.fixture(scope="session")
 def built_fmus(tmp_path_factory):
-    """Every FMU of the repository, built once per session: name -> Path."""
-    return build_fmus(tmp_path_factory.mktemp("fmus"))
+    """Every FMU of the repository, built once per session as ``formation build`` does (with
+    their digests, so that ``--fmu-dir`` finds them up to date): name -> Path."""
+    return build(tmp_path_factory.mktemp("fmus"), quiet=True)
 
 
 @pytest.fixture(scope="session")
