@@ -317,9 +317,12 @@ def _results(sim: _Simulated, s: Scenario, out_dir: Path | None, *, stop_time: f
 
 def _csv_record(csv: CsvRecorder | None) -> dict | None:
     """What ``metrics.json`` says of the CSV beside it: ``file``, ``rows``, ``last_time`` [s],
-    ``bytes``, ``sha256`` (of the file as the run left it)."""
+    ``bytes``, ``sha256`` (of the file as the run left it); ``file`` None when the run ended
+    before it wrote one (before its first communication point)."""
     if csv is None:
         return None
+    if not csv.opened:
+        return {"file": None, "rows": 0, "last_time": None, "bytes": 0, "sha256": None}
     return {"file": CSV_FILE, "rows": csv.rows_written, "last_time": csv.last_time_written,
             "bytes": csv.bytes_written, "sha256": csv.sha256}
 

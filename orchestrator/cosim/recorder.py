@@ -154,6 +154,8 @@ class CsvRecorder(Recorder):
         Time of the last row on disk [s].
     bytes_written : int
         Size of the file on disk [bytes].
+    opened : bool
+        Whether the file was created (:meth:`open` was called).
     """
 
     _MAX_BUFFERED_ROWS = 4096
@@ -173,6 +175,7 @@ class CsvRecorder(Recorder):
         self.last_time_written: float | None = None
         self.bytes_written = 0
         self.failed: OSError | None = None
+        self.opened = False
 
     @property
     def sha256(self) -> str:
@@ -182,6 +185,7 @@ class CsvRecorder(Recorder):
     def open(self, columns: Sequence[str]) -> None:
         """Create the file and write the header line (see `Recorder.open`)."""
         self._file = self.path.open("wb", buffering=0)
+        self.opened = True
         self._buffer = np.empty((self._MAX_BUFFERED_ROWS, len(columns)))
         self._count = 0
         self._row_format = ",".join(["%.17g"] * len(columns))

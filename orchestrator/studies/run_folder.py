@@ -14,7 +14,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
+from contextlib import contextmanager
 from pathlib import Path
+
+from ..errors import UsageError
+from ..outputs import FolderLock
 
 #: a run that reached its stop time, one that did not (or raised, or killed its worker), one
 #: that has not ended (or whose process died without a word)
@@ -22,13 +27,43 @@ OK, FAILED, RUNNING = "ok", "failed", "running"
 STATUSES = (OK, FAILED, RUNNING)
 
 
+#: how long :func:`fresh_folder` waits for the process still writing into a folder [s]
+OWNER_WAIT_S = 30.0
+
+
 def fresh_folder(folder: Path) -> Path:
-    """Create ``folder`` empty (nothing left of an earlier attempt)."""
+    """Create ``folder`` empty (nothing left of an earlier attempt).
+
+    A folder that a live process still holds (its :class:`orchestrator.outputs.FolderLock`:
+    the worker of a study whose client was killed, for the moment it outlives it) is waited
+    for, at most :data:`OWNER_WAIT_S`, before it is emptied: two runs never write into one
+    folder.
+    """
     folder = Path(folder)
     if folder.exists():
-        shutil.rmtree(folder)
+        with _unowned(folder):
+            shutil.rmtree(folder)
     folder.mkdir(parents=True)
     return folder
+
+
+@contextmanager
+def _unowned(folder: Path):
+    """Hold the lock of ``folder`` (waiting for its holder) for the duration of the block."""
+    lock = FolderLock(folder, str(folder), "a study (emptying the folder)")
+    deadline = time.monotonic() + OWNER_WAIT_S
+    while True:
+        try:
+            lock.acquire()
+            break
+        except UsageError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def write_run_json(folder: Path, info: dict) -> None:
