@@ -190,7 +190,7 @@ def test_a_damaged_or_foreign_fmu_is_rebuilt(fmu_copy, damage, capsys):
     out = capsys.readouterr().out
     assert f"Planner.fmu: it" in out and "rebuilding it" in out and "building Planner.fmu" in out
     assert integrity_problem(paths["Planner"]) is None
-    assert {p.name: p.stat().st_mtime_ns for p in fmu_copy.glob("*.fmu") if p.name != "Planner.fmu"} == untouched
+    assert {name: (fmu_copy / name).stat().st_mtime_ns for name in untouched} == untouched  # the others kept
     assert not [p.name for p in fmu_copy.iterdir() if "partial" in p.name or p.name == build_module.BUILD_TEMP]
 
 
@@ -205,6 +205,18 @@ def test_the_master_refuses_a_corrupted_fmu_naming_it(fmu_copy):
     planner.write_bytes(b"PK\x03\x04 cut")
     with pytest.raises(ValueError, match=r"component 'planner': .*Planner.fmu is not a readable FMU \("):
         Master([ComponentSpec("planner", planner)], [], H, 1.0)
+
+
+def test_a_damaged_entry_of_the_sweep_workers_fmu_cache_is_written_again(tmp_path, monkeypatch):
+    from orchestrator.studies import cluster
+
+    monkeypatch.setenv(cluster.CACHE_ENV, str(tmp_path / "cache"))
+    plugin = cluster.FmuCachePlugin({"Robot": b"robot bytes"})
+    plugin.setup()
+    path = cluster.cached_fmus(plugin.key, ["Robot"])["Robot"]
+    path.write_bytes(b"robot byteX")  # same size: the size check it had let this through
+    plugin.setup()  # a worker (re)starting
+    assert path.read_bytes() == b"robot bytes"
 
 
 @pytest.mark.slow
