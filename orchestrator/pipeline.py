@@ -358,6 +358,8 @@ def _run(master: Master, record: Sequence[tuple[str, str]], s: Scenario | None, 
         metrics, lines, failure = (_results(sim, s, out_dir, stop_time=stop_time, run=run) if s is not None
                                    else ({}, [], None))
     error = sim.error if failure is None else "; ".join(filter(None, [sim.error, failure]))
+    if sim.interrupted is None:  # a signal that came as the run ended: the command ends now
+        signals.raise_if_received(f"as the run ended ({'its files are whole' if out_dir else 'in memory'})")
     if s is not None and out_dir is not None and sim.interrupted is None and failure is None:
         note = _figure(sim.table, s, out_dir, title)
         if note:

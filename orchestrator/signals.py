@@ -25,7 +25,7 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["HANDLED", "RAISE", "RECORD", "Interrupted", "handled", "install", "deferred", "stop_reason",
-           "request_stop", "received_signal"]
+           "request_stop", "received_signal", "raise_if_received"]
 
 #: the signals handled
 HANDLED = (signal.SIGINT, signal.SIGTERM)
@@ -119,6 +119,18 @@ def deferred():
     finally:
         with _lock:
             _state["deferring"] -= 1
+
+
+def raise_if_received(detail: str = "") -> None:
+    """Raise :class:`Interrupted` (with ``detail``) when, in :data:`RAISE` mode, a signal was
+    recorded inside a deferred section and nothing acted on it yet (it came as a run ended)."""
+    with _lock:
+        signum = _state["signal"]
+        act = signum is not None and _state["mode"] == RAISE and not _state["raised"]
+        if act:
+            _state["raised"] = True
+    if act:
+        raise Interrupted(signum, detail)
 
 
 def received_signal() -> int | None:

@@ -390,6 +390,33 @@ def test_a_stop_request_ends_the_run_at_its_next_step_with_its_files_saying_so(b
     assert signals.stop_reason() is None  # handled() restores and clears on exit
 
 
+def _deliver(sig: int) -> None:
+    """Send ``sig`` to this process and let its handler run (it runs between bytecodes of the main thread)."""
+    os.kill(os.getpid(), sig)
+    for _ in range(100):
+        time.sleep(0.001)
+
+
+def test_the_signal_handlers_raise_outside_a_run_and_record_inside_one():
+    with signals.handled():
+        with pytest.raises(signals.Interrupted) as info:
+            _deliver(signal.SIGTERM)
+        assert info.value.exit_status == 143 and str(info.value) == "interrupted by SIGTERM"
+        _deliver(signal.SIGINT)  # a second signal during the cleanup is ignored
+        assert signals.stop_reason() == "SIGTERM"
+    with signals.handled():
+        with signals.deferred():
+            _deliver(signal.SIGINT)  # inside a co-simulation: only recorded, the master asks
+            assert signals.stop_reason() == "SIGINT"
+        with pytest.raises(signals.Interrupted, match="interrupted by SIGINT as the run ended"):
+            signals.raise_if_received("as the run ended")  # nothing acted on it: the command ends now
+    with signals.handled(signals.RECORD):  # a study worker: never raised, its parent decides
+        _deliver(signal.SIGTERM)
+        signals.raise_if_received()
+        assert signals.stop_reason() == "SIGTERM"
+    assert signals.stop_reason() is None and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
 def test_temporary_folders_of_dead_processes_are_removed_by_the_next_one(tmp_path, monkeypatch):
     monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
     child = subprocess.run([sys.executable, "-c", "import os\nfrom orchestrator.outputs import make_temp_dir\n"
