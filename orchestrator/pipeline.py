@@ -231,12 +231,6 @@ class RunFolder:
                               "nothing was run") from None
 
 
-def _write_started(s: Scenario | None, out_dir: Path, stop_time: float) -> None:
-    """The ``metrics.json`` a run starts with (:meth:`RunFolder.write_started`), in a folder
-    that is not locked (tests)."""
-    RunFolder(out_dir, str(out_dir), new_run_record()).write_started(s, stop_time)
-
-
 @dataclass
 class _Simulated:
     """What :func:`_simulate` returns."""

@@ -147,11 +147,12 @@ def test_a_run_killed_with_sigkill_leaves_readable_results(fmu_dir, tmp_path):
 def test_the_in_progress_metrics_have_every_key_of_a_finished_run(tmp_path):
     """Readers of metrics.json find the same keys in a killed run's file (values None)."""
     from orchestrator.results.metrics import compute_metrics
-    from orchestrator.pipeline import _write_started
+    from orchestrator.pipeline import RunFolder, new_run_record
     from orchestrator.scenario import load_scenario
 
     s = load_scenario("paper")
-    _write_started(s, tmp_path, 71.4)
+    with RunFolder(tmp_path, str(tmp_path), new_run_record()) as folder:
+        folder.write_started(s, 71.4)
     stub = metrics_of(tmp_path)
     rows = 3
     columns = [f"{r}.{v}" for r in ("robot1", "robot2", "robot3") for v in ("x", "y", "phi", "wR", "wL")]
