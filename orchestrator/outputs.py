@@ -30,7 +30,7 @@ from typing import Iterable, Iterator
 
 from .errors import UsageError, single_line
 
-__all__ = ["LOCK_FILE", "FolderLock", "clear", "partial_path", "replacing", "check_dir", "check_file", "make_dir",
+__all__ = ["LOCK_FILE", "FolderLock", "clear", "partial_path", "replacing", "check_dir", "check_file",
            "TEMP_PREFIX", "make_temp_dir", "remove_temp_dir", "purge_stale_temp_dirs"]
 
 #: the lock file inside a locked folder
@@ -114,7 +114,11 @@ class FolderLock:
         return False
 
     def acquire(self) -> None:
-        make_dir(self.folder, self.what)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"formation: {single_line(self.what)}: expected a directory that can be created or "
+                             f"written to ({exc.strerror or exc})") from None
         path = self.folder / LOCK_FILE
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -189,18 +193,6 @@ def _folder_problem(path: Path) -> str | None:
     if not os.access(base, os.W_OK | os.X_OK):
         return f"permission denied in {single_line(base)}"
     return None
-
-
-def make_dir(path: Path, option: str) -> Path:
-    """Create the directory ``path`` (and its parents), or raise UsageError naming ``option``."""
-    path = Path(path)
-    check_dir(path, option)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"formation: {option} {single_line(path)}: expected a directory that can be created "
-                         f"or written to ({exc.strerror or exc})") from None
-    return path
 
 
 def check_file(path: Path, option: str) -> None:
