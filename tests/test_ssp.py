@@ -127,7 +127,8 @@ def test_run_system_reproduces_run(paper_ssp, fmu_dir, tmp_path):
             assert np.array_equal(a.column(name), b.column(name)), name
     assert (via_ssp / "trajectory.png").is_file()
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (direct, via_ssp))
-    timing = {"wall_time_s", "real_time_factor", "controller_step_ms"}
+    timing = {"wall_time_s", "real_time_factor", "controller_step_ms",
+              "run", "trajectories"}  # which run wrote the file, and its CSV (with its wall-clock solve_time column)
     assert {k: v for k, v in ma.items() if k not in timing} == {k: v for k, v in mb.items() if k not in timing}
     assert mb["completed"] is True
 
