@@ -223,11 +223,11 @@ def _exit_status(outcome) -> int:
         print(line)
     if outcome.interrupted:
         where = f"; what it did is in {outcome.out_dir}/" if outcome.out_dir is not None else ""
-        print(f"formation: {outcome.error}{where}", file=sys.stderr)
+        _error(f"formation: {outcome.error}{where}")
         signum = getattr(signal.Signals, outcome.interrupted, None)
         return 128 + int(signum) if signum is not None else EXIT_FAILED
     if not outcome.completed:
-        print(f"formation: run failed: {outcome.error}", file=sys.stderr)
+        _error(f"formation: run failed: {outcome.error}")
         return EXIT_FAILED
     return 0
 
@@ -275,8 +275,7 @@ def cmd_report(args) -> int:
         print(line)
     print(f"total wall time: {time.perf_counter() - start:.1f} s")
     if result.failed:
-        print(f"formation: {len(result.failed)} of {len(result.records)} runs failed (see {result.markdown})",
-              file=sys.stderr)
+        _error(f"formation: {len(result.failed)} of {len(result.records)} runs failed (see {result.markdown})")
         return EXIT_FAILED
     return 0
 
@@ -288,14 +287,14 @@ def cmd_sweep(args) -> int:
     check_dir(out, "--out")
     check_dir(args.fmu_dir or DEFAULT_FMU_DIR, "--fmu-dir")
     for note in sweep.warnings:
-        print(f"formation sweep: note: {note}", file=sys.stderr)
+        _error(f"formation sweep: note: {note}")
     client = connect(args.scheduler) if args.scheduler else None  # a bad address fails before anything is written
     try:
         result = run_sweep(sweep, out, workers=args.workers, client=client, fmu_dir=args.fmu_dir,
                            retry_failed=args.retry_failed, progress=not args.quiet)
     except (KeyboardInterrupt, signals.Interrupted) as exc:
-        print(f"formation sweep: {exc if str(exc) else 'interrupted'}; the finished runs are in {out}/results.csv "
-              "and a rerun goes on from there", file=sys.stderr)
+        _error(f"formation sweep: {exc if str(exc) else 'interrupted'}; the finished runs are in {out}/results.csv "
+               "and a rerun goes on from there")
         return getattr(exc, "exit_status", EXIT_INTERRUPTED)
     finally:
         if client is not None:
@@ -303,9 +302,9 @@ def cmd_sweep(args) -> int:
     for line in result.summary:
         print(line)
     if result.failed or result.not_run:
-        print(f"formation: {result.failed} of {result.total} runs failed"
-              + (f", {result.not_run} did not finish" if result.not_run else "")
-              + f" (see {result.results_csv})", file=sys.stderr)
+        _error(f"formation: {result.failed} of {result.total} runs failed"
+               + (f", {result.not_run} did not finish" if result.not_run else "")
+               + f" (see {result.results_csv})")
         return EXIT_FAILED
     return 0
 
