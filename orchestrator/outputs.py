@@ -126,24 +126,33 @@ class FolderLock:
             raise UsageError(f"formation: {single_line(self.what)}: cannot create {LOCK_FILE} in it "
                              f"({exc.strerror or exc})") from None
         try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = _holder(fd)
-                if self.wait is None:
-                    raise UsageError(f"formation: {single_line(self.what)}: another formation command is writing "
-                                     f"into this folder ({holder}); wait for it to end or choose another folder"
-                                     ) from None
-                self.wait(holder)
-                fcntl.flock(fd, fcntl.LOCK_EX)
+            self._lock(fd)
         except BaseException:
             os.close(fd)
             raise
         info = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **self.details}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(info) + "\n").encode("utf-8"), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(info) + "\n").encode("utf-8"), 0)
+        except OSError:  # a full disk: the lock holds all the same, only its holder's details are missing
+            pass
         self._fd = fd
+
+    def _lock(self, fd: int) -> None:
+        """Take the lock on ``fd``: refuse (or wait for) a holder; refuse a file system without locks."""
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            if self.wait is None:
+                raise UsageError(f"formation: {single_line(self.what)}: another formation command is writing "
+                                 f"into this folder ({holder}); wait for it to end or choose another folder") from None
+            self.wait(holder)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:  # ENOLCK, EOPNOTSUPP: a file system that cannot lock
+            raise UsageError(f"formation: {single_line(self.what)}: cannot lock this folder ({exc.strerror or exc}: "
+                             "its file system does not support locks); choose a folder on another one") from None
 
     def release(self) -> None:
         """Release the lock (closing the file; the kernel does the same when the process dies)."""

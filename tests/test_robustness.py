@@ -113,6 +113,16 @@ def test_the_lock_dies_with_its_process(tmp_path):
         holder.kill()
 
 
+def test_a_folder_that_cannot_be_locked_is_refused(tmp_path):
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    with mock.patch("orchestrator.outputs.fcntl.flock", no_locks), pytest.raises(cli.UsageError) as info:
+        FolderLock(tmp_path, "--out x", "test").acquire()
+    assert str(info.value) == ("formation: --out x: cannot lock this folder (No locks available: its file system does "
+                               "not support locks); choose a folder on another one")
+
+
 def test_a_run_starts_by_removing_an_earlier_runs_files_and_nothing_else(tmp_path):
     """What a rerun killed right after its start leaves: its own in-progress metrics.json, and
     neither the old CSV nor the old figure; the user's own files stay."""
