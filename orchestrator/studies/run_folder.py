@@ -40,11 +40,18 @@ def fresh_folder(folder: Path) -> Path:
     folder.
     """
     folder = Path(folder)
+    remove_folder(folder)
+    folder.mkdir(parents=True)
+    return folder
+
+
+def remove_folder(folder: Path) -> None:
+    """Remove a run folder (if there), once no live process holds its lock (waiting at most
+    :data:`OWNER_WAIT_S`, as :func:`fresh_folder`)."""
+    folder = Path(folder)
     if folder.exists():
         with _unowned(folder):
             shutil.rmtree(folder)
-    folder.mkdir(parents=True)
-    return folder
 
 
 @contextmanager

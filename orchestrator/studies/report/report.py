@@ -45,7 +45,7 @@ from ...planning import stop_time_for
 from ...results.metrics import LIMIT_RTOL, RunTable, safety_problems, within_limit
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
-from ..run_folder import OK, RUNNING, fresh_folder
+from ..run_folder import OK, RUNNING, fresh_folder, remove_folder
 from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
                     ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
                     load_runs)
@@ -923,7 +923,7 @@ def clear_outputs(out_dir: Path) -> None:
     clear(out_dir, REPORT_FILES, what)
     clear(out_dir / "figures", [f"{stem}.png" for stem in FIGURES], what)
     for run_json in sorted((out_dir / "runs").glob("*/run.json")):
-        shutil.rmtree(run_json.parent)
+        remove_folder(run_json.parent)  # once a worker of a killed report has let go of it
 
 
 def _make_report(scenario: Scenario, out_dir: Path, runs: list, *, fmus: dict, stop: float, workers: int | None,
