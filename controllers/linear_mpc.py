@@ -27,14 +27,15 @@ from wmr.config import ConfigError
 from wmr.params import RobotParams
 
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, mpc_parameterisation
-from .settings import MPCSettings, setting
+from .settings import MPCSettings, Range, setting
 
 
 @dataclass(frozen=True)
 class LinearMPCSettings(MPCSettings):
     """The ``mpc`` kind's settings: the MPC weights and the control horizon."""
 
-    control_horizon: int = setting(5, None, "Control horizon Nc (1..horizon): free torque increments, later ones zero")
+    control_horizon: int = setting(5, None, "Control horizon Nc: free torque increments, later ones zero",
+                                   Range(rule="1 to horizon"))
 
     def check_horizon(self, horizon: int) -> None:
         """Nc must lie in 1..Np."""
@@ -72,7 +73,7 @@ class LinearMPC(IncrementalMPC):
 
 
 def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSettings, *, horizon: int,
-               formation_cost: bool, delay_steps: int) -> LinearMPC:
+               formation_cost: bool, delay_steps: int, resources: str | None = None) -> LinearMPC:
     """The ``mpc`` kind's factory (:mod:`controllers.registry`)."""
     return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                      control_horizon=settings.control_horizon, formation_cost=formation_cost,

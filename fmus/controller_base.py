@@ -161,7 +161,7 @@ class ControllerSlave(FormationSlave):
         if hasattr(settings, "check_horizon"):
             settings.check_horizon(horizon)
         return self._factory(params, step_size, settings, horizon=horizon, formation_cost=formation_cost,
-                             delay_steps=delay_steps)
+                             delay_steps=delay_steps, resources=self.resources)
 
     def setup(self) -> None:
         self.params = self.robot_params(self._robot)

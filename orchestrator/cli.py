@@ -1,4 +1,4 @@
-"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep`` and ``bench``.
+"""Command line: ``formation run``, ``system``, ``build``, ``report``, ``sweep``, ``bench``, ``scenario`` and ``animate``.
 
 Exit status: 0 success, 1 a run that failed while simulating (results so far
 are kept on disk) or results that could not be written (a full disk), 2 bad
@@ -23,16 +23,19 @@ from pathlib import Path
 
 from controllers.registry import kind_names as controller_kinds
 
-from . import signals
+from . import scenario_doc, signals
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
+from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
+from .cosim.container import ContainerUnavailable, write_container_fmu
 from .cosim.ssp import check_exportable, write_scenario_ssp
-from .errors import (EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, OutputError, UsageError,
-                     describe_os_error, one_line, single_line)
-from .outputs import check_dir, check_file, replacing
+from .errors import (EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, OneLineParser, OutputError,
+                     UsageError, describe_os_error, one_line, single_line)
+from .layouts import random_text
+from .outputs import check_dir, check_file, make_temp_dir, remove_temp_dir, replacing
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
-from .scenario import ScenarioError, read_scenario
+from .scenario import BUILTIN_DIR, MAX_OBSTACLES, MAX_ROBOTS, ScenarioError, builtin_scenarios, read_scenario, scenario_label
 from .studies.report.report import make_report
 from .studies.report.study import STUDY_KINDS
 from .studies.sweep.run import connect, run_sweep
@@ -76,13 +79,6 @@ def _address(text: str) -> str:
     if not _ADDRESS.match(text):
         raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://HOST:PORT, got {text!r}")
     return text
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with bad arguments reported on one line (exit status 2), like bad scenario files."""
-
-    def error(self, message: str):
-        raise UsageError(f"{self.prog}: {message} (see --help)")
 
 
 def _scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -132,9 +128,41 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
+def _count(lo: int, hi: int | None):
+    """argparse type: an integer from ``lo`` to ``hi`` (no upper bound for None)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            span = f">= {lo}" if hi is None else f"from {lo} to {hi}"
+            raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
+        return value
+    return parse
+
+
+def _scenario_command_arguments(parser: argparse.ArgumentParser) -> None:
+    """``formation scenario random|show`` and their options."""
+    sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="{random,show,doc}",
+                                parser_class=OneLineParser)
+    rand = sub.add_parser("random", help="a random obstacle layout as a scenario file (TOML)")
+    rand.add_argument("--seed", type=_count(0, None), required=True, help="seed of the layout (integer >= 0)")
+    rand.add_argument("--robots", type=_count(1, MAX_ROBOTS), default=3,
+                      help=f"number of robots, 1 to {MAX_ROBOTS} (default 3: the paper's formation)")
+    rand.add_argument("--obstacles", type=_count(0, MAX_OBSTACLES),
+                      help=f"number of obstacles, 0 to {MAX_OBSTACLES} (default: 2 to 6, drawn)")
+    rand.add_argument("--out", type=Path, metavar="FILE.toml", help="write here instead of stdout")
+    show = sub.add_parser("show", help="print a built-in scenario file (TOML)")
+    show.add_argument("name", help="built-in scenario: " + ", ".join(builtin_scenarios()))
+    doc = sub.add_parser("doc", help="the scenario file reference: every key, type, unit, default, range "
+                                     "(docs/scenario.md)")
+    doc.add_argument("--out", type=Path, metavar="FILE", help="write it into FILE (default: print it)")
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="formation", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    ap = OneLineParser(prog="formation", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     run = sub.add_parser("run", help="simulate a scenario (or an SSP file) as a co-simulation of FMUs")
     _scenario_arguments(run)
     run.add_argument("--system", type=Path, metavar="FILE.ssp",
@@ -143,10 +171,15 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     run.add_argument("--stepping", choices=("jacobi", "gauss-seidel"), help="master algorithm")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
-                                           "(for libcosim, ecos and `run --system`)")
+    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive (for libcosim, ecos "
+                                           "and `run --system`) or as one container FMU (for any FMI 2.0 tool)")
     _scenario_arguments(system)
-    system.add_argument("--out", type=Path, required=True, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--out", type=Path, metavar="FILE.ssp|FILE.fmu",
+                        help="the file to write; its suffix chooses: .ssp an SSP archive, .fmu a co-simulation "
+                             "container FMU of the whole system")
+    system.add_argument("--diagram", type=Path, metavar="FILE.svg",
+                        help="draw the system's block diagram (every instance and connection group) into this file "
+                             "(.svg, .png or .pdf)")
     system.add_argument("--quiet", action="store_true", help="no build messages")
     build_cmd = sub.add_parser("build", help="build the FMUs (only stale ones unless --force)")
     build_cmd.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help="destination (default build/fmus)")
@@ -157,6 +190,14 @@ def _parser() -> argparse.ArgumentParser:
                                                   "print a table, write JSON"))
     _sweep_arguments(sub.add_parser("sweep", help="run a batch study (Cartesian axes or Monte Carlo) on a Dask "
                                                   "cluster"))
+    _scenario_command_arguments(sub.add_parser("scenario", help="write scenario files: a random obstacle layout, "
+                                                                "or a built-in scenario"))
+    animate = sub.add_parser("animate", help="write an animation (GIF or MP4) of a run folder")
+    animate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (trajectories.csv, scenario.toml)")
+    animate.add_argument("--out", type=Path, metavar="FILE", help="run.gif or run.mp4 (default: RUN_DIR/run.gif)")
+    animate.add_argument("--fps", type=_positive, default=10.0, help="frames per second (default 10)")
+    animate.add_argument("--speed", type=_positive, default=5.0,
+                         help="simulated seconds per second of animation (default 5)")
     return ap
 
 
@@ -245,21 +286,73 @@ def cmd_run(args) -> int:
                                      what=f"--out {args.out}"))
 
 
+#: what ``formation system --out`` writes, by suffix
+SYSTEM_FORMATS = {".ssp": "an SSP archive", ".fmu": "a co-simulation container FMU of the whole system"}
+
+
 def cmd_system(args) -> int:
+    if args.out is None and args.diagram is None:
+        raise UsageError("formation system: give --out FILE.ssp|FILE.fmu, --diagram FILE.svg or both (see --help)")
+    if args.out is not None and args.out.suffix.lower() not in SYSTEM_FORMATS:
+        raise UsageError(f"formation system: --out {args.out}: expected a file name ending in "
+                         + " or ".join(f"{k} ({v})" for k, v in SYSTEM_FORMATS.items()))
+    if args.diagram is not None and args.diagram.suffix.lower().lstrip(".") not in DIAGRAM_FORMATS:
+        raise UsageError(f"formation system: --diagram {args.diagram}: expected a file name ending in "
+                         + ", ".join(f".{f}" for f in DIAGRAM_FORMATS))
     s, text = _scenario_and_text(args)
-    check_exportable(s)
-    stop = stop_time_for(s, plan_scenario(s))
     fmu_dir = args.fmu_dir or DEFAULT_FMU_DIR
-    check_file(args.out, "--out")
-    check_dir(fmu_dir, "--fmu-dir")
+    if args.out is not None:  # bad input found before anything is drawn, built or written
+        check_exportable(s)
+        stop = stop_time_for(s, plan_scenario(s))
+        check_file(args.out, "--out")
+        check_dir(fmu_dir, "--fmu-dir")
+    if args.diagram is not None:
+        check_file(args.diagram, "--diagram")
+        _write_diagram(s, args.diagram)
+    if args.out is None:
+        return 0
     fmus = build(fmu_dir, quiet=args.quiet)
+    what = (f"{len(s.robots)} robots, controller {s.controller.kind}, step {s.simulation.step_size:g} s, "
+            f"stop time {stop:g} s")
+    if args.out.suffix.lower() == ".ssp":
+        path = _writing(args.out, lambda: write_scenario_ssp(args.out, s, fmus, stop, scenario_text=text))
+        print(f"wrote {path}: {what}, parameter set 'initial'")
+        return 0
+    tmp = make_temp_dir("system")
     try:
-        path = write_scenario_ssp(args.out, s, fmus, stop, scenario_text=text)
-    except OSError as exc:
-        raise OutputError(f"formation: cannot write {single_line(args.out)} ({describe_os_error(exc)})") from None
-    print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
-          f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
+        ssp = write_scenario_ssp(tmp / "system.ssp", s, fmus, stop, scenario_text=text)
+        info = _writing(args.out, lambda: write_container_fmu(ssp, args.out))
+    except ContainerUnavailable as exc:
+        _error(f"formation system: {exc}")
+        return EXIT_FAILED
+    finally:
+        remove_temp_dir(tmp)
+    print(f"wrote {info.path}: {what}; {info.instances} FMU instances, {info.links} links, "
+          f"{info.start_values} start values, {info.outputs} outputs")
     return 0
+
+
+def _write_diagram(s, path: Path) -> None:
+    """Draw the block diagram of scenario ``s`` into ``path`` (under a partial name, renamed when whole)."""
+    diagram = scenario_diagram(s)
+
+    def draw():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with replacing(path) as partial:
+            draw_diagram(diagram, partial, title=f"Scenario {scenario_label(s)}: the system co-simulated")
+        return path
+
+    _writing(path, draw)
+    groups = ", ".join(f"{g} ({n})" for g, n in diagram.groups().items())
+    print(f"wrote {path}: {len(diagram.blocks)} blocks, {len(diagram.arrows)} arrows; connection groups {groups}")
+
+
+def _writing(path: Path, write):
+    """``write()``, with an OSError (a full disk) reported as an :class:`OutputError` naming ``path``."""
+    try:
+        return write()
+    except OSError as exc:
+        raise OutputError(f"formation: cannot write {single_line(path)} ({describe_os_error(exc)})") from None
 
 
 def cmd_report(args) -> int:
@@ -317,22 +410,67 @@ def cmd_bench(args) -> int:
     check_dir(args.fmu_dir or DEFAULT_FMU_DIR, "--fmu-dir")
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
     result = bench.run_bench(fmus, stop_time=args.stop_time, ipopt_steps=args.ipopt_steps, skip=skip, say=say)
-    try:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with replacing(args.out) as partial:
-            partial.write_text(json.dumps(result, indent=2) + "\n")
-    except OSError as exc:
-        raise OutputError(f"formation: cannot write {single_line(args.out)} ({describe_os_error(exc)})") from None
+    _writing(args.out, lambda: _write_text(args.out, json.dumps(result, indent=2) + "\n"))
     for line in bench.table_lines(result):
         print(line)
     print(f"wrote {args.out}")
     return 0
 
 
+def cmd_scenario(args) -> int:
+    """``formation scenario show NAME`` prints a built-in scenario file; ``random`` writes a random layout
+    (:func:`orchestrator.layouts.random_scenario`) to stdout or ``--out``; ``doc`` the scenario file
+    reference (:mod:`orchestrator.scenario_doc`, docs/scenario.md)."""
+    if args.scenario_command == "doc":
+        if args.out is None:
+            return scenario_doc.main([])
+        check_file(args.out, "--out")
+        _writing(args.out, lambda: _write_text(args.out, scenario_doc.scenario_reference()))
+        print(f"wrote {args.out}")
+        return 0
+    if args.scenario_command == "show":
+        if args.name not in builtin_scenarios():
+            raise UsageError(f"formation scenario show: unknown scenario {args.name!r} "
+                             f"(built-in: {', '.join(builtin_scenarios())})")
+        sys.stdout.write((BUILTIN_DIR / f"{args.name}.toml").read_text(encoding="utf-8"))
+        return 0
+    if args.out is not None:
+        check_file(args.out, "--out")
+    text = random_text(args.seed, args.robots, args.obstacles)
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    _writing(args.out, lambda: _write_text(args.out, text))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` into ``path`` (its folder created) under a partial name, renamed when whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(path) as partial:
+        partial.write_text(text, encoding="utf-8")
+
+
+def cmd_animate(args) -> int:
+    from .results.animation import AnimationInputError, animate_run  # matplotlib: only when drawing
+
+    start = time.perf_counter()
+    out = args.out if args.out is not None else args.run_dir / "run.gif"
+    if args.out is not None or args.run_dir.is_dir():  # a missing run folder is animate_run's to name
+        check_file(out, "--out" if args.out is not None else "--out (default RUN_DIR/run.gif)")
+    try:
+        path = _writing(out, lambda: animate_run(args.run_dir, args.out, fps=args.fps, speed=args.speed))
+    except AnimationInputError as exc:
+        raise UsageError(one_line(exc)) from None
+    print(f"wrote {path} ({time.perf_counter() - start:.1f} s)")
+    return 0
+
+
 def _commands() -> dict:
     """Command name -> its function (looked up when called)."""
     return {"run": cmd_run, "system": cmd_system, "build": cmd_build, "report": cmd_report,
-            "sweep": cmd_sweep, "bench": cmd_bench}
+            "sweep": cmd_sweep, "bench": cmd_bench, "scenario": cmd_scenario, "animate": cmd_animate}
 
 
 def main(argv=None) -> int:

@@ -12,6 +12,7 @@ as a tool killed by SIGPIPE).  Bad scenario and sweep files raise
 """
 from __future__ import annotations
 
+import argparse
 import errno
 
 EXIT_FAILED = 1
@@ -63,3 +64,11 @@ def describe_os_error(exc: OSError) -> str:
     text = f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None else str(exc)
     why = no_room(exc)
     return f"{text}: {why}" if why else text
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with bad arguments reported on one line (:class:`UsageError`, exit status 2), like bad
+    scenario files."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message} (see --help)")

@@ -18,6 +18,8 @@ Writes into the output directory:
   when the run starts, with ``completed: false`` and an ``error`` saying the
   run is in progress or was killed, and replaced (atomically) at the end;
 * ``trajectory.png`` -- paths, obstacles and virtual centre (paper Fig. 5).
+* ``scenario.toml`` -- the scenario that was run, every key with its value in force (written
+  when the run starts; ``formation animate`` reads the obstacles and bodies from it).
 
 One run owns its folder (docs/robustness.md, "Output folders"): it holds an exclusive
 lock on it for its whole life (:class:`orchestrator.outputs.FolderLock`; a second run into
@@ -49,8 +51,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from tqdm import tqdm
-
 from fmus.build import fmu_source_hash, source_hash
 
 from . import signals
@@ -61,14 +61,17 @@ from .cosim.system import build_system, controller_name
 from .errors import OutputError, describe_os_error, single_line
 from .outputs import FolderLock, clear, make_temp_dir, remove_temp_dir, replacing
 from .planning import plan_scenario, stop_time_for
+from .progress import progress_bar
 from .results.metrics import FALLBACK_STATUS, RunTable, compute_metrics, summary_lines, write_metrics
-from .scenario import Scenario, ScenarioError, bounding_box, scenario_label
+from .scenario import Scenario, ScenarioError, bounding_box, scenario_label, scenario_to_toml
 
+#: the scenario a run ran, written into its folder when it starts (:func:`orchestrator.scenario.scenario_to_toml`)
+SCENARIO_FILE = "scenario.toml"
 #: ``error`` of the ``metrics.json`` written when a run starts (replaced when it ends)
 IN_PROGRESS = "run in progress or killed"
 #: the files a run writes into its folder (removed when a run starts there)
 CSV_FILE, METRICS_FILE, FIGURE_FILE = "trajectories.csv", "metrics.json", "trajectory.png"
-RUN_FILES = (CSV_FILE, METRICS_FILE, FIGURE_FILE)
+RUN_FILES = (CSV_FILE, METRICS_FILE, FIGURE_FILE, SCENARIO_FILE)
 
 
 class ColumnFilter(Recorder):
@@ -128,8 +131,8 @@ class Outcome:
 
 
 def _progress_bar(n_steps: int, h: float):
-    bar = tqdm(total=n_steps, unit="step", desc="simulating", dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} steps [{elapsed}<{remaining}] {postfix}")
+    bar = progress_bar(n_steps, unit="step", desc="simulating",
+                       bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} steps [{elapsed}<{remaining}] {postfix}")
 
     def update(k: int, n: int) -> None:
         bar.update(k - bar.n)
@@ -214,8 +217,9 @@ class RunFolder:
         return False
 
     def write_started(self, s: Scenario | None, stop_time: float) -> None:
-        """``metrics.json`` with ``completed: false`` and an ``error`` saying the run is in
-        progress or was killed (nothing for an SSP run without its scenario)."""
+        """``scenario.toml`` (the scenario run, every key) and ``metrics.json`` with
+        ``completed: false`` and an ``error`` saying the run is in progress or was killed
+        (nothing for an SSP run without its scenario)."""
         if s is None:
             return
         error = (f"{IN_PROGRESS} (started {self.run['started']} by process {self.run['pid']}; trajectories.csv "
@@ -223,8 +227,11 @@ class RunFolder:
         metrics = compute_metrics(RunTable(time=[], columns=(), data=[]), s, wall_time_s=math.nan, completed=False,
                                   error=error, stop_time=stop_time)
         metrics.update(error_log=[], run=self.run, trajectories=None)
-        path = self.out_dir / METRICS_FILE
+        path = self.out_dir / SCENARIO_FILE
         try:
+            with replacing(path) as partial:
+                partial.write_text(scenario_to_toml(s), encoding="utf-8")
+            path = self.out_dir / METRICS_FILE
             write_metrics(metrics, path)
         except OSError as exc:
             raise OutputError(f"formation: cannot write {single_line(path)} ({describe_os_error(exc)}); "

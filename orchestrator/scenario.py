@@ -37,7 +37,8 @@ from os import PathLike
 from pathlib import Path
 
 from controllers.registry import ControllerConfig
-from wmr.config import ConfigError, PlannerConfig, check_positive, check_vector
+from wmr.config import (NON_NEGATIVE, POSITIVE, ConfigError, PlannerConfig, Range, check_positive, check_range,
+                         check_vector, range_of, ranged)
 from wmr.params import RobotParams
 
 #: most robots a scenario may hold (size of the planner FMU's offset arrays)
@@ -167,21 +168,22 @@ class SimulationConfig:
         than this.
     """
 
-    step_size: float = 0.05
-    stop_time: float | None = None
-    settle_time: float = 5.0
-    stepping: str = "jacobi"
-    bounding_box_margin: float = 50.0
-    max_fallback_time: float = 1.0
+    step_size: float = ranged(0.05, Range(MIN_STEP_SIZE, MAX_STEP_SIZE))
+    stop_time: float | None = ranged(None, Range(rule=f">= step_size, at most {MAX_STEPS} steps"))
+    settle_time: float = ranged(5.0, NON_NEGATIVE)
+    stepping: str = ranged("jacobi", Range(rule=", ".join(STEPPING_MODES)))
+    bounding_box_margin: float = ranged(50.0, POSITIVE)
+    max_fallback_time: float = ranged(1.0, POSITIVE)
 
     def __post_init__(self) -> None:
         check_positive("step_size", self.step_size)
+        steps = range_of(self, "step_size")
         if self.stop_time is not None and (not _is_number(self.stop_time) or not math.isfinite(self.stop_time)
                                            or self.stop_time < self.step_size):
             raise ConfigError("stop_time", f"a time >= step_size ({self.step_size:g} s), or no key for automatic",
                               self.stop_time)
-        if not MIN_STEP_SIZE <= self.step_size <= MAX_STEP_SIZE:
-            raise ConfigError("step_size", f"a step from {MIN_STEP_SIZE:g} s to {MAX_STEP_SIZE:g} s", self.step_size)
+        if not steps.contains(self.step_size):
+            raise ConfigError("step_size", f"a step from {steps.low:g} s to {steps.high:g} s", self.step_size)
         budget = MAX_STEPS * self.step_size
         if self.stop_time is not None:
             if self.stop_time > budget:
@@ -191,14 +193,14 @@ class SimulationConfig:
             if off_grid:
                 raise ConfigError("stop_time", off_grid, self.stop_time)
             object.__setattr__(self, "stop_time", float(self.stop_time))
-        check_positive("settle_time", self.settle_time, allow_zero=True)
+        check_range(self, "settle_time")
         if self.settle_time > budget:
             raise ConfigError("settle_time", f"a time of at most {MAX_STEPS} steps of {self.step_size:g} s "
                                              f"({budget:g} s)", self.settle_time)
         if self.stepping not in STEPPING_MODES:
             raise ConfigError("stepping", _one_of(STEPPING_MODES), self.stepping)
-        check_positive("bounding_box_margin", self.bounding_box_margin)
-        check_positive("max_fallback_time", self.max_fallback_time)
+        check_range(self, "bounding_box_margin")
+        check_range(self, "max_fallback_time")
         for name in ("step_size", "settle_time", "bounding_box_margin", "max_fallback_time"):
             object.__setattr__(self, name, float(getattr(self, name)))
 
@@ -217,9 +219,9 @@ class RobotSpec:
         Initial ``(x, y, phi)`` of the robot's centre of mass C [m, m, rad].
     """
 
-    name: str
-    offset: tuple[float, float]
-    initial_pose: tuple[float, float, float]
+    name: str = ranged(rng=Range(rule=f"matches {ROBOT_NAME_PATTERN}"))
+    offset: tuple[float, float] = ranged(rng=Range(rule="slots 2 body_radius + planner.margin apart"))
+    initial_pose: tuple[float, float, float] = ranged(rng=Range(rule="clear of the obstacles and the other robots"))
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not re.fullmatch(ROBOT_NAME_PATTERN, self.name):
@@ -242,11 +244,11 @@ class Obstacle:
     """
 
     center: tuple[float, float]
-    radius: float
+    radius: float = ranged(rng=POSITIVE)
 
     def __post_init__(self) -> None:
         _set_vector(self, "center", 2)
-        check_positive("radius", self.radius)
+        check_range(self, "radius")
         object.__setattr__(self, "radius", float(self.radius))
 
 
@@ -264,15 +266,15 @@ class Disturbance:
         Added ``(tauR, tauL)`` [N.m].
     """
 
-    robot: str
-    start: float
-    stop: float
-    torque: tuple[float, float]
+    robot: str = ranged(rng=Range(rule="a robot's name"))
+    start: float = ranged(rng=NON_NEGATIVE)
+    stop: float = ranged(rng=Range(rule="> start"))
+    torque: tuple[float, float] = ranged(rng=Range())
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot, str) or not self.robot:
             raise ConfigError("robot", "the name of a robot", self.robot)
-        check_positive("start", self.start, allow_zero=True)
+        check_range(self, "start")
         if not _is_number(self.stop) or not math.isfinite(self.stop) or self.stop <= self.start:
             raise ConfigError("stop", f"a time > start ({self.start:g} s)", self.stop)
         _set_vector(self, "torque", 2)
@@ -296,17 +298,18 @@ class NoiseConfig:
         Seed of the noise generators, 0 to 2**31 - 1.
     """
 
-    position_std: float = 0.0
-    heading_std: float = 0.0
-    wheel_speed_std: float = 0.0
-    seed: int = 0
+    position_std: float = ranged(0.0, NON_NEGATIVE)
+    heading_std: float = ranged(0.0, NON_NEGATIVE)
+    wheel_speed_std: float = ranged(0.0, NON_NEGATIVE)
+    seed: int = ranged(0, Range(0, MAX_SEED))
 
     def __post_init__(self) -> None:
         for name in ("position_std", "heading_std", "wheel_speed_std"):
-            check_positive(name, getattr(self, name), allow_zero=True)
+            check_range(self, name)
             object.__setattr__(self, name, float(getattr(self, name)))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ConfigError("seed", f"an integer from 0 to {MAX_SEED}", self.seed)
+        seeds = range_of(self, "seed")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not seeds.contains(self.seed):
+            raise ConfigError("seed", f"an integer from {int(seeds.low)} to {int(seeds.high)}", self.seed)
 
 
 @dataclass(frozen=True)
@@ -879,3 +882,57 @@ def scenario_label(s: Scenario) -> str:
     except OSError:
         pass
     return s.source
+
+
+# --------------------------------------------------------------------------- writing
+def _toml_value(value) -> str:
+    """One TOML value: bool, int, float (repr: reads back to the same double), str, or a list of them."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def _toml_table(header: str, values: dict) -> list[str]:
+    return [header] + [f"{_key_part(k)} = {_toml_value(v)}" for k, v in values.items() if v is not None] + [""]
+
+
+def _record_values(record) -> dict:
+    return {f.name: getattr(record, f.name) for f in table_fields(type(record)) if f.init}
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The scenario as a complete TOML scenario file: every table and key with the value in force.
+
+    :func:`scenario_from_dict` of the text gives back an equal scenario (``source`` aside):
+    ``formation run`` writes it into the run folder (``scenario.toml``), so that what a run
+    was is known without its original file.
+
+    Parameters
+    ----------
+    s : Scenario
+
+    Returns
+    -------
+    str
+    """
+    c = s.controller
+    lines = [f"# The scenario of this run, every key with its value (from {s.source})", ""]
+    lines += _toml_table("[simulation]", _record_values(s.simulation))
+    lines += _toml_table("[robot]", _record_values(s.robot))
+    for r in s.robots:
+        lines += _toml_table("[[robots]]", _record_values(r))
+    lines += _toml_table("[planner]", {f.name: getattr(s.planner, f.name) for f in dataclasses.fields(s.planner)})
+    for o in s.obstacles:
+        lines += _toml_table("[[obstacles]]", _record_values(o))
+    for d in s.disturbances:
+        lines += _toml_table("[[disturbances]]", _record_values(d))
+    lines += _toml_table("[noise]", _record_values(s.noise))
+    lines += _toml_table("[controller]", {"kind": c.kind, "horizon": c.horizon, "formation_cost": c.formation_cost,
+                                          **dict(c.tuning)})
+    return "\n".join(lines)

@@ -28,6 +28,7 @@ def run(argv, capsys):
     (GOOD + "[controller]\nkind = \"pid\"\n", "controller.kind"),              # unknown controller
     (GOOD + "[[obstacles]]\ncenter = [0.1, 0.0]\nradius = 0.5\n", "robots[1].initial_pose"),  # inside an obstacle
     (GOOD + "[simulation]\nstep_size = nan\n", "simulation.step_size"),
+    (GOOD + "vortex = 2.0\n", "planner.vortex"),                            # removed key (docs/choices.md)
 ])
 def test_bad_scenario_exits_2_with_one_line(tmp_path, capsys, text, key):
     f = tmp_path / "bad.toml"
@@ -60,6 +61,7 @@ def test_unreachable_goal_is_reported_as_bad_input(tmp_path, capsys):
     f.write_text(GOOD + ring)
     code, err = run(["run", "--scenario", str(f), "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and "planner" in err and len(err.strip().splitlines()) == 1
+    assert "the goal is enclosed by " + ", ".join(f"obstacles[{k}]" for k in range(1, 9)) in err
 
 
 def test_an_unexpected_error_is_one_line_not_a_traceback(monkeypatch, capsys):

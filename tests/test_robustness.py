@@ -13,6 +13,7 @@ import errno
 import io
 import json
 import os
+import re
 import resource
 import shutil
 import signal
@@ -124,8 +125,8 @@ def test_a_folder_that_cannot_be_locked_is_refused(tmp_path):
 
 
 def test_a_run_starts_by_removing_an_earlier_runs_files_and_nothing_else(tmp_path):
-    """What a rerun killed right after its start leaves: its own in-progress metrics.json, and
-    neither the old CSV nor the old figure; the user's own files stay."""
+    """What a rerun killed right after its start leaves: its own in-progress metrics.json and
+    scenario.toml, and neither the old CSV nor the old figure; the user's own files stay."""
     out = tmp_path / "out"
     out.mkdir()
     for name in RUN_FILES:
@@ -136,7 +137,8 @@ def test_a_run_starts_by_removing_an_earlier_runs_files_and_nothing_else(tmp_pat
     run = new_run_record()
     with RunFolder(out, "--out out", run) as folder:
         folder.write_started(load_scenario("paper"), 2.0)
-        assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, "metrics.json", "notes.txt", "old"]
+        assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, "metrics.json", "notes.txt", "old", "scenario.toml"]
+    assert load_scenario(out / "scenario.toml").robots == load_scenario("paper").robots
     m = metrics_of(out)
     assert m["completed"] is False and m["error"].startswith(IN_PROGRESS) and m["run"] == run
     assert m["trajectories"] is None
@@ -210,8 +212,8 @@ def test_the_master_refuses_a_corrupted_fmu_naming_it(fmu_copy):
     flip_a_byte(planner)
     with pytest.raises(ValueError) as info:
         Master([ComponentSpec("planner", planner)], [], H, 1.0)
-    assert str(info.value) == (f"component 'planner': {planner} is corrupted (resources/planner_fmu.py does not match "
-                               "its CRC); rebuild it: formation build --force")
+    assert re.fullmatch(rf"component 'planner': {re.escape(str(planner))} is corrupted \(resources/\S+ does not match "
+                        r"its CRC\); rebuild it: formation build --force", str(info.value)), str(info.value)
     planner.write_bytes(b"PK\x03\x04 cut")
     with pytest.raises(ValueError, match=r"component 'planner': .*Planner.fmu is not a readable FMU \("):
         Master([ComponentSpec("planner", planner)], [], H, 1.0)
@@ -251,13 +253,24 @@ def workdir(tmp_path, monkeypatch):
     (tmp_path / "afile").write_text("a file\n")
     (tmp_path / "sweep.toml").write_text('base = "paper"\n[axes]\nnoise_seed = [1, 2]\n')
     (tmp_path / "some.ssp").write_text("not read: --out is checked first\n")
+    (tmp_path / "adir.ssp").mkdir()
+    (tmp_path / "adir.fmu").mkdir()
+    (tmp_path / "adir.svg").mkdir()
     return tmp_path
 
 
 BAD_OUT = {
     "build": (["build", "--out", "{bad}"], "--out"),
     "system": (["system", "--quiet", "--out", "{bad}/x.ssp", "--fmu-dir", "f"], "--out"),
-    "system onto a folder": (["system", "--quiet", "--out", ".", "--fmu-dir", "f"], "--out"),
+    "system onto a folder": (["system", "--quiet", "--out", "adir.ssp", "--fmu-dir", "f"], "--out"),
+    "system --out X.fmu": (["system", "--quiet", "--out", "{bad}/x.fmu", "--fmu-dir", "f"], "--out"),
+    "system --out X.fmu onto a folder": (["system", "--quiet", "--out", "adir.fmu", "--fmu-dir", "f"], "--out"),
+    "system --fmu-dir": (["system", "--quiet", "--out", "x.fmu", "--fmu-dir", "{bad}"], "--fmu-dir"),
+    "system --diagram": (["system", "--quiet", "--diagram", "{bad}/d.svg"], "--diagram"),
+    "system --diagram onto a folder": (["system", "--quiet", "--diagram", "adir.svg"], "--diagram"),
+    "animate": (["animate", "run", "--out", "{bad}/run.gif"], "--out"),
+    "scenario random": (["scenario", "random", "--seed", "1", "--out", "{bad}/s.toml"], "--out"),
+    "scenario doc": (["scenario", "doc", "--out", "{bad}/scenario.md"], "--out"),
     "report": (["report", "--quiet", "--out", "{bad}", "--fmu-dir", "f"], "--out"),
     "report --fmu-dir": (["report", "--quiet", "--out", "r", "--fmu-dir", "{bad}"], "--fmu-dir"),
     "sweep": (["sweep", "sweep.toml", "--quiet", "--out", "{bad}", "--fmu-dir", "f"], "--out"),
@@ -528,7 +541,7 @@ def test_when_not_even_metrics_json_can_be_written_stderr_says_so(built_fmus, tm
     assert code == 1 and "the disk is full): the run stopped at t = " in line
     assert line.endswith(f"; {out / 'metrics.json'} could not be written ([Errno 28] No space left on device: the "
                          "disk is full; the one written when the run started is removed)")
-    assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, "trajectories.csv"]
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, "scenario.toml", "trajectories.csv"]
 
 
 @pytest.mark.slow
