@@ -97,6 +97,69 @@ def test_a_second_command_into_a_locked_folder_is_refused_naming_the_holder(buil
     assert (out / "trajectories.csv").read_text() == "time\n0\n"  # the holder's files are not touched
 
 
+def _wait_for_owner(out: Path, proc: subprocess.Popen, timeout: float = 180.0) -> dict:
+    """Wait until ``out/metrics.json`` is the one ``proc`` wrote when its run started (it holds
+    the folder's lock); return it."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            m = metrics_of(out)
+            if m["run"]["pid"] == proc.pid:
+                return m
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the run did not start"
+        time.sleep(0.02)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_two_runs_into_the_default_out_one_is_refused_and_a_killed_rerun_leaves_only_its_own_files(fmu_dir,
+                                                                                                  tmp_path):
+    """Case 1 of issue 14 as reported (two terminals in one folder, both with the default
+    ``--out out``: both exited 0 and the CSV mixed the runs with 86 638 NUL bytes), held
+    deterministic by stopping the first run (SIGSTOP) while the second starts; then case 2 (a
+    rerun killed early left its in-progress metrics.json beside the old CSV and figure)."""
+    out, env = tmp_path / "out", env_for(tmp_path / "tmp")
+    (tmp_path / "tmp").mkdir()
+    first = formation("run", "--quiet", "--stop-time", "5", "--fmu-dir", fmu_dir, cwd=tmp_path, env=env)
+    try:
+        _wait_for_owner(out, first)
+        os.kill(first.pid, signal.SIGSTOP)
+        second = subprocess.run([sys.executable, "-m", "orchestrator", "run", "--quiet", "--controller", "mpc",
+                                 "--stop-time", "3", "--fmu-dir", str(fmu_dir)], cwd=tmp_path, env=env,
+                                capture_output=True, text=True, timeout=300)
+        os.kill(first.pid, signal.SIGCONT)
+        _, err = first.communicate(timeout=300)
+    finally:
+        first.kill()
+    assert second.returncode == 2 and one_line(second.stderr).startswith(
+        f"formation: --out out: another formation command is writing into this folder (process {first.pid} on ")
+    assert first.returncode == 0, err
+    csv = out / "trajectories.csv"
+    assert b"\0" not in csv.read_bytes()
+    table, m = RunTable.from_csv(csv), metrics_of(out)
+    assert len(table) == 101 and table.time[-1] == pytest.approx(5.0)  # the first run's rows only
+    assert m["run"]["pid"] == first.pid and m["completed"] and m["stop_time"] == 5.0
+    assert m["trajectories"]["sha256"] == file_sha256(csv) and m["trajectories"]["rows"] == 101
+    old_csv = file_sha256(csv)
+
+    rerun = formation("run", "--quiet", "--controller", "mpc", "--stop-time", "60", "--fmu-dir", fmu_dir,
+                      cwd=tmp_path, env=env)
+    try:
+        _wait_for_owner(out, rerun)
+        rerun.kill()
+        rerun.wait(timeout=60)
+    finally:
+        rerun.kill()
+    m = metrics_of(out)
+    assert m["run"]["pid"] == rerun.pid and m["completed"] is False and m["error"].startswith(IN_PROGRESS)
+    assert not (out / "trajectory.png").exists()  # the old figure is gone
+    assert not csv.exists() or file_sha256(csv) != old_csv  # the old CSV is gone (or replaced by the rerun's)
+    assert load_scenario(out / "scenario.toml").controller.kind == "mpc"  # the rerun's scenario
+
+
 def test_the_lock_dies_with_its_process(tmp_path):
     """A killed command never leaves a stale lock: the kernel releases it."""
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom orchestrator.outputs import FolderLock\n"
@@ -164,7 +227,7 @@ def test_a_report_starts_by_removing_an_earlier_reports_files_and_nothing_else(t
     for name in ("study.json", "claims.json", "report.md", "report.html", "choices.md", "mine.md"):
         (tmp_path / name).write_text("x")
     (tmp_path / "figures").mkdir()
-    for name in ("fig05_paths_without_formation.png", "comparison.png", "my_plot.png"):
+    for name in ("fig05_paths_without_formation.png", "comparison.png", "system.svg", "run.gif", "my_plot.png"):
         (tmp_path / "figures" / name).write_text("x")
     for name, files in (("old_run", ("run.json", "metrics.json")), ("my_folder", ("data.csv",))):
         (tmp_path / "runs" / name).mkdir(parents=True)
@@ -640,6 +703,34 @@ def test_a_signal_ends_a_run_with_its_files_saying_so(fmu_dir, tmp_path, sig, st
     assert m["trajectories"]["sha256"] == file_sha256(out / "trajectories.csv")
     assert list(tmp.iterdir()) == []
     assert latency < 30  # a hang detector, not a measurement (the print above says how long it took)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_ctrl_c_while_the_fmus_load_is_not_blamed_on_an_fmu(fmu_dir, tmp_path):
+    """Ctrl-C while the master extracts and instantiates the FMUs used to end as "component
+    'planner' failed ... KeyboardInterrupt" or "fmi2Instantiate failed"."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "out"
+    proc = formation("run", "--quiet", "--stop-time", "60", "--out", out, "--fmu-dir", fmu_dir, env=env_for(tmp),
+                     cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 180
+        while not any(p.name.startswith(TEMP_PREFIX) for p in tmp.iterdir()):  # the first FMU is being extracted
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    line = one_line(err)
+    assert proc.returncode == 130, err
+    assert line.startswith("formation: interrupted by SIGINT"), line
+    assert not any(word in line for word in ("component", "fmi2", "KeyboardInterrupt", "failed")), line
+    m = metrics_of(out)
+    assert m["completed"] is False and m["error"].startswith("interrupted by SIGINT at t = 0 s"), m["error"]
+    assert list(tmp.iterdir()) == []
 
 
 @pytest.mark.slow

@@ -28,6 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from orchestrator.outputs import replacing  # noqa: E402
 from orchestrator.results.metrics import RunTable  # noqa: E402
 from orchestrator.results.plots import _draw_obstacles, _limits, controller_label  # noqa: E402
 from orchestrator.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
@@ -132,12 +133,8 @@ def animate_run(run_dir: str | PathLike, out: str | PathLike | None = None, *, f
     table, scenario = _read(run_dir)
     frames = _frames(table, scenario, frame_indices(table.time, fps, speed), dpi)
     out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.partial{out.suffix}")  # renamed when whole: never half a file
-    try:
+    with replacing(out) as partial:  # renamed when whole: never half a file
         (_write_gif if fmt == "gif" else _write_mp4)(frames, partial, fps)
-        partial.replace(out)
-    finally:
-        partial.unlink(missing_ok=True)
     return out
 
 

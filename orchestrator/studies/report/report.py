@@ -114,6 +114,8 @@ FIGURES = {
 CHOICES_FILE = Path(__file__).resolve().parent / "choices.md"
 #: the copy of it that a report writes beside report.md (so its link never points outside the report)
 CHOICES_COPY = "choices.md"
+#: the block diagram and the animation in ``figures/``, beside the figures of :data:`FIGURES`
+DIAGRAM_FILE, ANIMATION_FILE = "system.svg", "run.gif"
 
 
 # =========================================================================== claims
@@ -798,7 +800,7 @@ def _animation_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -
         doc.p("No completed run with the formation term to animate.")
         return
     try:
-        gif = animate_run(run.folder, out_dir / "figures" / "run.gif")
+        gif = animate_run(run.folder, out_dir / "figures" / ANIMATION_FILE)
     except AnimationInputError as exc:
         doc.p(f"Not animated: {exc}")
         return
@@ -877,7 +879,7 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
 
     doc.h(2, "The system")
     diagram = scenario_diagram(scenario)
-    picture = draw_diagram(diagram, out_dir / "figures" / "system.svg",
+    picture = draw_diagram(diagram, out_dir / "figures" / DIAGRAM_FILE,
                            title=f"Scenario {scenario_label(scenario)}, controller {scenario.controller.kind}")
     doc.image(_rel(picture, out_dir), f"**The block diagram** (`{picture.name}`; the paper's Simulink figure): every "
               f"FMU instance of a run as a block, every connection group as an arrow, drawn from the connection list "
@@ -1045,11 +1047,11 @@ REPORT_FILES = ("study.json", "claims.json", "report.md", "report.html", CHOICES
 
 def clear_outputs(out_dir: Path) -> None:
     """Remove what an earlier report left in ``out_dir``: :data:`REPORT_FILES`, the figures of
-    :data:`FIGURES` and the run folders (those holding a ``run.json``) in ``runs/``; whatever
-    else the folder holds is left alone."""
+    :data:`FIGURES`, the diagram and the animation, and the run folders (those holding a
+    ``run.json``) in ``runs/``; whatever else the folder holds is left alone."""
     what = f"--out {out_dir}"
     clear(out_dir, REPORT_FILES, what)
-    clear(out_dir / "figures", [f"{stem}.png" for stem in FIGURES], what)
+    clear(out_dir / "figures", [f"{stem}.png" for stem in FIGURES] + [DIAGRAM_FILE, ANIMATION_FILE], what)
     for run_json in sorted((out_dir / "runs").glob("*/run.json")):
         remove_folder(run_json.parent)  # once a worker of a killed report has let go of it
 
