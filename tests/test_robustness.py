@@ -97,20 +97,25 @@ def test_a_second_command_into_a_locked_folder_is_refused_naming_the_holder(buil
     assert (out / "trajectories.csv").read_text() == "time\n0\n"  # the holder's files are not touched
 
 
-def _wait_for_owner(out: Path, proc: subprocess.Popen, timeout: float = 180.0) -> dict:
-    """Wait until ``out/metrics.json`` is the one ``proc`` wrote when its run started (it holds
-    the folder's lock); return it."""
+def _wait_until(condition, proc: subprocess.Popen, what: str, timeout: float = 180.0) -> None:
+    """Poll ``condition()`` (an OSError, ValueError, KeyError or TypeError counts as not yet)
+    while ``proc`` lives, every 20 ms, failing with ``what`` after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
         try:
-            m = metrics_of(out)
-            if m["run"]["pid"] == proc.pid:
-                return m
+            if condition():
+                return
         except (OSError, ValueError, KeyError, TypeError):
             pass
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "the run did not start"
+        assert time.monotonic() < deadline, what
         time.sleep(0.02)
+
+
+def _wait_for_owner(out: Path, proc: subprocess.Popen) -> None:
+    """Wait until ``out/metrics.json`` is the one ``proc`` wrote when its run started (it holds
+    the folder's lock)."""
+    _wait_until(lambda: metrics_of(out)["run"]["pid"] == proc.pid, proc, "the run did not start")
 
 
 @pytest.mark.slow
@@ -657,17 +662,8 @@ def test_a_real_full_disk(fmu_dir, tmp_path):
 
 
 # =========================================================================== signals through real processes
-def _wait_for_rows(csv: Path, rows: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            if len(RunTable.from_csv(csv)) >= rows:
-                return
-        except (OSError, ValueError):
-            pass
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "the run did not get going"
-        time.sleep(0.02)
+def _wait_for_rows(csv: Path, rows: int, proc: subprocess.Popen) -> None:
+    _wait_until(lambda: len(RunTable.from_csv(csv)) >= rows, proc, "the run did not get going")
 
 
 @pytest.mark.slow
