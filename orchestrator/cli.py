@@ -424,7 +424,7 @@ def cmd_scenario(args) -> int:
     if args.scenario_command == "doc":
         if args.out is None:
             return scenario_doc.main([])
-        check_file(args.out, "--out")
+        check_file(args.out, "--out", new_folder=False)
         _writing(args.out, lambda: _write_text(args.out, scenario_doc.scenario_reference()))
         print(f"wrote {args.out}")
         return 0
@@ -435,7 +435,7 @@ def cmd_scenario(args) -> int:
         sys.stdout.write((BUILTIN_DIR / f"{args.name}.toml").read_text(encoding="utf-8"))
         return 0
     if args.out is not None:
-        check_file(args.out, "--out")
+        check_file(args.out, "--out", new_folder=False)
     text = random_text(args.seed, args.robots, args.obstacles)
     if args.out is None:
         sys.stdout.write(text)

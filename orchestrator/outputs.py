@@ -204,14 +204,18 @@ def _folder_problem(path: Path) -> str | None:
     return None
 
 
-def check_file(path: Path, option: str) -> None:
+def check_file(path: Path, option: str, new_folder: bool = True) -> None:
     """Raise UsageError naming ``option`` unless ``path`` can be written as a file (not a
-    directory; its folder exists or can be created, and can be written into); creates nothing."""
+    directory; its folder exists, or can be created when ``new_folder``, and can be written
+    into); creates nothing."""
     path = Path(path)
     where = f"formation: {option} {single_line(path)}: expected a file that can be written"
     if path.is_dir():
         raise UsageError(f"{where} (it is a directory)")
-    problem = _folder_problem(Path(os.path.abspath(path)).parent)
+    folder = Path(os.path.abspath(path)).parent
+    if not new_folder and not folder.is_dir():
+        raise UsageError(f"{where} (no folder {single_line(path.parent)})")
+    problem = _folder_problem(folder)
     if problem:
         raise UsageError(f"{where} ({problem})")
 
