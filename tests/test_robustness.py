@@ -69,15 +69,18 @@ def metrics_of(folder: Path) -> dict:
     return json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
 
 
-def flip_a_byte(fmu: Path, member_suffix: str = "_fmu.py") -> None:
-    """Flip one byte in the middle of the compressed data of the FMU member ending in ``member_suffix``
-    (the zip directory stays readable: only the member's CRC tells)."""
+def flip_a_byte(fmu: Path, member_suffix: str = "_fmu.py", member_prefix: str = "") -> str:
+    """Flip one byte in the middle of the compressed data of the FMU member whose name starts with
+    ``member_prefix`` and ends in ``member_suffix`` (the zip directory stays readable: only the
+    member's CRC tells); return the member's name."""
     with zipfile.ZipFile(fmu) as z:
-        info = next(i for i in z.infolist() if i.filename.endswith(member_suffix))
+        info = next(i for i in z.infolist() if i.filename.startswith(member_prefix)
+                    and i.filename.endswith(member_suffix))
     data = bytearray(fmu.read_bytes())
     offset = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + info.compress_size // 2
     data[offset] ^= 0xFF
     fmu.write_bytes(bytes(data))
+    return info.filename
 
 
 # =========================================================================== one run folder, one owner
@@ -285,6 +288,51 @@ def test_the_master_refuses_a_corrupted_fmu_naming_it(fmu_copy):
     planner.write_bytes(b"PK\x03\x04 cut")
     with pytest.raises(ValueError, match=r"component 'planner': .*Planner.fmu is not a readable FMU \("):
         Master([ComponentSpec("planner", planner)], [], H, 1.0)
+
+
+#: where the NonlinearMPC FMU holds its generated library (fmus.build.ARTEFACTS)
+NMPC_LIBRARY = "resources/formation_nmpc_"
+
+
+@pytest.mark.integration
+def test_a_damaged_generated_nmpc_library_inside_its_fmu_is_found(fmu_copy, capsys):
+    """The NMPC's compiled library is a member of NonlinearMPC.fmu like any other: the digest and
+    the CRCs cover it (build rebuilds the FMU, the master refuses it naming the member)."""
+    nmpc = fmu_copy / "NonlinearMPC.fmu"
+    with zipfile.ZipFile(nmpc) as z:
+        if not any(n.startswith(NMPC_LIBRARY) for n in z.namelist()):
+            pytest.skip("the NonlinearMPC FMU was built without its generated library (no C compiler)")
+    member = flip_a_byte(nmpc, ".so", NMPC_LIBRARY)
+    assert integrity_problem(nmpc).startswith("its bytes differ from its NonlinearMPC.fmu.sha256")
+    with pytest.raises(ValueError) as info:
+        Master([ComponentSpec("nmpc", nmpc)], [], H, 1.0)
+    assert str(info.value) == (f"component 'nmpc': {nmpc} is corrupted ({member} does not match its CRC); "
+                               "rebuild it: formation build --force")
+    paths = build(fmu_copy)
+    assert "NonlinearMPC.fmu: its bytes differ" in capsys.readouterr().out
+    assert integrity_problem(paths["NonlinearMPC"]) is None
+    with zipfile.ZipFile(paths["NonlinearMPC"]) as z:
+        assert z.testzip() is None and any(n.startswith(NMPC_LIBRARY) for n in z.namelist())
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_system_rebuilds_a_damaged_fmu_before_packing_it_into_a_container(fmu_copy, tmp_path, capsys):
+    """``formation system --out X.fmu`` embeds the FMUs of --fmu-dir: a damaged one is rebuilt
+    first, never packed."""
+    planner = fmu_copy / "Planner.fmu"
+    flip_a_byte(planner)
+    damaged = planner.read_bytes()
+    container = tmp_path / "paper.fmu"
+    assert cli.main(["system", "--stop-time", "1", "--fmu-dir", str(fmu_copy), "--out", str(container)]) == 0
+    assert "Planner.fmu: its bytes differ" in capsys.readouterr().out
+    assert integrity_problem(planner) is None and planner.read_bytes() != damaged
+    with zipfile.ZipFile(container) as z, zipfile.ZipFile(planner) as rebuilt:
+        assert z.testzip() is None
+        folder = next(n.split("binaries/")[0] for n in z.namelist() if n.endswith("binaries/linux64/Planner.so"))
+        for member in rebuilt.namelist():  # embedded unpacked, member by member, as rebuilt
+            assert z.read(folder + member) == rebuilt.read(member), member
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "fmus") == ["paper.fmu"]  # no partial file
 
 
 def test_a_damaged_entry_of_the_sweep_workers_fmu_cache_is_written_again(tmp_path, monkeypatch):
