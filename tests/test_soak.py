@@ -16,7 +16,9 @@ random moment with SIGTERM or SIGKILL; then every folder left is checked (docs/r
   and every sweep holds each of its runs exactly once.
 
 Seeded (``SOAK_SEED``, default 14): the same commands, targets and kill times each time.  It
-prints its counts.  About 3-5 minutes on 2 cores.
+prints its counts (commands started by kind, signalled, ended by their signal, refused, run
+folders checked by what they held, times) and, when ``SOAK_RECORD`` names a file, appends them
+to it as one JSON line.  About 3-5 minutes on 2 cores.
 """
 from __future__ import annotations
 
@@ -59,6 +61,12 @@ wheel_speed_std = 0.05
 """
 
 
+#: how many commands of each kind the soak starts (40 in all)
+KINDS = {"run": 32, "sweep": 5, "report": 3}
+#: what a checked run folder held (:func:`_check_folder`)
+STATES = ("completed", "interrupted", "killed", "empty")
+
+
 @dataclass
 class Command:
     kind: str  #: run, sweep or report
@@ -79,7 +87,7 @@ def _commands(root: Path, rng: random.Random) -> list[Command]:
     outs = [root / f"out{k}" for k in range(N_OUTS)]
     sweeps = [root / f"sweep{k}" for k in range(2)]
     reports = [root / f"report{k}" for k in range(2)]
-    kinds = ["run"] * 32 + ["sweep"] * 5 + ["report"] * 3
+    kinds = [kind for kind, n in KINDS.items() for _ in range(n)]
     rng.shuffle(kinds)
     commands = []
     for kind in kinds:
@@ -212,9 +220,12 @@ def test_soak(tmp_path):
     root = tmp_path
     (root / "tmp").mkdir()
     (root / "soak_sweep.toml").write_text(SWEEP)
+    build_start = time.monotonic()
     subprocess.run([sys.executable, "-m", "orchestrator", "build", "--out", str(root / "fmus_shared")], cwd=root,
                    env=_env(root), check=True, capture_output=True)
-    rng = random.Random(int(os.environ.get("SOAK_SEED", "14")))
+    build_s = time.monotonic() - build_start
+    seed = int(os.environ.get("SOAK_SEED", "14"))
+    rng = random.Random(seed)
     commands = _commands(root, rng)
     assert len(commands) == 40
     started = time.monotonic()
@@ -246,13 +257,22 @@ def test_soak(tmp_path):
         assert fmus and all(integrity_problem(f) is None for f in fmus), fmu_dir
     assert not list((root / "dask").glob("*/worker-*")), "Dask worker folders left"
 
-    killed = {name: sum(c.kill == sig for c in commands) for name, sig in (("SIGTERM", signal.SIGTERM),
-                                                                           ("SIGKILL", signal.SIGKILL))}
-    refused = sum(c.status == 2 for c in commands)
-    print(f"\nsoak: {len(commands)} commands started ({sum(c.kind == 'run' for c in commands)} runs, "
-          f"{sum(c.kind == 'sweep' for c in commands)} sweeps, {sum(c.kind == 'report' for c in commands)} reports) "
-          f"in {chaos_s:.0f} s; signalled {killed['SIGTERM']} SIGTERM, {killed['SIGKILL']} SIGKILL "
-          f"(ended by them: {sum(c.status in (143, -9) for c in commands)}); refused (folder held): {refused}; "
-          f"run folders checked: {len(states)} ({states.count('completed')} completed, {states.count('interrupted')} "
-          f"interrupted, {states.count('killed')} killed, {states.count('empty')} empty); "
-          f"sweeps resumed: {len(list(root.glob('sweep*')))}")
+    counts = {
+        "seed": seed, "started": len(commands), **{f"{k}s": sum(c.kind == k for c in commands) for k in KINDS},
+        "sigterm_sent": sum(c.kill == signal.SIGTERM for c in commands),
+        "sigkill_sent": sum(c.kill == signal.SIGKILL for c in commands),
+        "ended_by_sigterm": sum(c.status == 128 + signal.SIGTERM for c in commands),
+        "ended_by_sigkill": sum(c.status == -signal.SIGKILL for c in commands),
+        "refused": sum(c.status == 2 for c in commands), "exit_0": sum(c.status == 0 for c in commands),
+        "folders_checked": len(states), **{state: states.count(state) for state in STATES},
+        "sweeps_resumed": len(list(root.glob("sweep*"))), "build_s": round(build_s, 1), "chaos_s": round(chaos_s, 1),
+        "total_s": round(time.monotonic() - started, 1)}
+    print(f"\nsoak: {counts['started']} commands started ({counts['runs']} runs, {counts['sweeps']} sweeps, "
+          f"{counts['reports']} reports) in {counts['chaos_s']:.0f} s; signalled {counts['sigterm_sent']} SIGTERM, "
+          f"{counts['sigkill_sent']} SIGKILL (ended by them: {counts['ended_by_sigterm']} + "
+          f"{counts['ended_by_sigkill']}); refused (folder held): {counts['refused']}; run folders checked: "
+          f"{counts['folders_checked']} (" + ", ".join(f"{counts[s]} {s}" for s in STATES) + "); "
+          f"sweeps resumed: {counts['sweeps_resumed']}; {counts['total_s']:.0f} s after a {counts['build_s']:.0f} s build")
+    if os.environ.get("SOAK_RECORD"):
+        with open(os.environ["SOAK_RECORD"], "a", encoding="utf-8") as f:
+            f.write(json.dumps(counts) + "\n")
