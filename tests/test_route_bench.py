@@ -61,6 +61,19 @@ def test_bad_options_exit_2(capsys):
     assert route_bench.main(["--robots", "9"]) == 2
 
 
+@pytest.mark.parametrize("argv, option", [(["--json", "{f}/r.json"], "--json"), (["--json", "{d}"], "--json"),
+                                          (["--simulate", "fl", "--out", "{f}/runs"], "--out"),
+                                          (["--simulate", "fl", "--fmu-dir", "{f}"], "--fmu-dir")])
+def test_bad_outputs_exit_2_before_anything_is_planned(tmp_path, capsys, argv, option):
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    argv = [a.format(f=tmp_path / "afile", d=tmp_path / "adir") for a in argv]
+    assert route_bench.main(["--seeds", "3", *argv]) == 2
+    out, err = capsys.readouterr()
+    assert err.startswith(f"formation: {option} ") and len(err.strip().splitlines()) == 1 and out == "", err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
 @pytest.mark.slow
 @pytest.mark.integration
 def test_simulate_runs_every_planned_layout_in_closed_loop(built_fmus, tmp_path):

@@ -46,6 +46,7 @@ from controllers.registry import kind_names
 from ..cosim.build import DEFAULT_FMU_DIR, build
 from ..errors import EXIT_BAD_INPUT, OneLineParser, UsageError
 from ..layouts import OBSTACLE_COUNT, random_scenario
+from ..outputs import check_dir, check_file, replacing
 from ..scenario import scenario_from_dict
 from ..studies.executor import Job, run_local
 from ..studies.run_folder import OK
@@ -200,6 +201,11 @@ def main(argv=None) -> int:
                     help=f"with --simulate: where FMUs are built (default {DEFAULT_FMU_DIR})")
     try:
         args = ap.parse_args(argv)
+        if args.json is not None:  # bad outputs refused before the layouts are planned
+            check_file(args.json, "--json")
+        if args.simulate:
+            check_dir(args.out, "--out")
+            check_dir(args.fmu_dir, "--fmu-dir")
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -215,7 +221,9 @@ def main(argv=None) -> int:
     for line in summary(records):
         print(line)
     if args.json is not None:
-        args.json.write_text(json.dumps(records, indent=1), encoding="utf-8")
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        with replacing(args.json) as partial:
+            partial.write_text(json.dumps(records, indent=1), encoding="utf-8")
     return 0
 
 
