@@ -4,6 +4,8 @@ random moment with SIGTERM or SIGKILL; then every folder left is checked (docs/r
 "Soak test"):
 
 * every ``trajectories.csv`` reads back (:meth:`RunTable.from_csv`);
+* every run folder a signalled command leaves is checked as soon as it ends (when no process
+  writes into it: the test holds its lock while it looks), and every folder again at the end;
 * every ``metrics.json`` describes the CSV beside it: it names the run that holds the folder's
   lock file last, and a run that ended says the CSV's rows, last time, size and SHA-256; a run
   killed with SIGKILL says it is in progress, and its CSV lies on the step grid up to its stop
@@ -22,6 +24,7 @@ to it as one JSON line.  About 3-5 minutes on 2 cores.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -126,23 +129,57 @@ def _start(command: Command, root: Path) -> None:
     command.started = time.monotonic()
 
 
-def _drive(commands: list[Command], root: Path) -> None:
-    """Run the commands, at most AT_ONCE at a time, sending each its signal when due."""
-    waiting, running = list(commands), []
-    while waiting or running:
-        while waiting and len(running) < AT_ONCE:
-            command = waiting.pop(0)
-            _start(command, root)
-            running.append(command)
-        time.sleep(0.05)
-        for command in list(running):
-            if command.kill is not None and command.proc.poll() is None and _due(command):
-                command.proc.send_signal(command.kill)
-                command.delay = float("inf")  # sent once
-            if command.proc.poll() is not None:
-                command.status = command.proc.returncode
-                command.err = command.proc.stderr.read()
-                running.remove(command)
+def _drive(commands: list[Command], root: Path) -> list[str]:
+    """Run the commands, at most AT_ONCE at a time, sending each its signal when due; return what
+    the folders a signalled command left held, checked as it ended (:func:`_check_left`)."""
+    waiting, running, states = list(commands), [], []
+    try:
+        while waiting or running:
+            while waiting and len(running) < AT_ONCE:
+                command = waiting.pop(0)
+                _start(command, root)
+                running.append(command)
+            time.sleep(0.05)
+            for command in list(running):
+                if command.kill is not None and command.proc.poll() is None and _due(command):
+                    command.proc.send_signal(command.kill)
+                    command.delay = float("inf")  # sent once
+                if command.proc.poll() is not None:
+                    command.status = command.proc.returncode
+                    command.err = command.proc.stderr.read()
+                    running.remove(command)
+                    if command.kill is not None:
+                        states += _check_left(command, commands)
+    finally:  # a failed check: no command is left running
+        for command in running:
+            command.proc.kill()
+            command.proc.wait()
+    return states
+
+
+def _check_left(command: Command, commands: list[Command]) -> list[str]:
+    """Check the run folders ``command`` (just ended) wrote into that no process writes into
+    now: the test takes each one's lock (without writing into the lock file) while it looks; a
+    folder whose lock is held (another command took it over, a study worker still ending) is
+    left to the final check."""
+    folders = [command.target] if command.kind == "run" else sorted((command.target / "runs").glob("*"))
+    by_pid = {c.proc.pid: c for c in commands if c.proc is not None}
+    states = []
+    for folder in folders:
+        try:
+            fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CLOEXEC)
+        except OSError:  # never locked: nothing was run there
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        try:
+            states.append(_check_folder(folder, by_pid))
+        finally:
+            os.close(fd)
+    return states
 
 
 def _due(command: Command) -> bool:
@@ -229,7 +266,7 @@ def test_soak(tmp_path):
     commands = _commands(root, rng)
     assert len(commands) == 40
     started = time.monotonic()
-    _drive(commands, root)
+    early = _drive(commands, root)
     chaos_s = time.monotonic() - started
 
     for command in commands:
@@ -265,13 +302,16 @@ def test_soak(tmp_path):
         "ended_by_sigkill": sum(c.status == -signal.SIGKILL for c in commands),
         "refused": sum(c.status == 2 for c in commands), "exit_0": sum(c.status == 0 for c in commands),
         "folders_checked": len(states), **{state: states.count(state) for state in STATES},
+        "checked_as_left": len(early), **{f"{state}_as_left": early.count(state) for state in STATES},
         "sweeps_resumed": len(list(root.glob("sweep*"))), "build_s": round(build_s, 1), "chaos_s": round(chaos_s, 1),
         "total_s": round(time.monotonic() - started, 1)}
     print(f"\nsoak: {counts['started']} commands started ({counts['runs']} runs, {counts['sweeps']} sweeps, "
           f"{counts['reports']} reports) in {counts['chaos_s']:.0f} s; signalled {counts['sigterm_sent']} SIGTERM, "
           f"{counts['sigkill_sent']} SIGKILL (ended by them: {counts['ended_by_sigterm']} + "
           f"{counts['ended_by_sigkill']}); refused (folder held): {counts['refused']}; run folders checked: "
-          f"{counts['folders_checked']} (" + ", ".join(f"{counts[s]} {s}" for s in STATES) + "); "
+          f"{counts['folders_checked']} at the end (" + ", ".join(f"{counts[s]} {s}" for s in STATES) + "), "
+          f"{counts['checked_as_left']} as a signalled command left them ("
+          + ", ".join(f"{counts[s + '_as_left']} {s}" for s in STATES) + "); "
           f"sweeps resumed: {counts['sweeps_resumed']}; {counts['total_s']:.0f} s after a {counts['build_s']:.0f} s build")
     if os.environ.get("SOAK_RECORD"):
         with open(os.environ["SOAK_RECORD"], "a", encoding="utf-8") as f:
