@@ -66,6 +66,9 @@ wheel_speed_std = 0.05
 
 #: how many commands of each kind the soak starts (40 in all)
 KINDS = {"run": 32, "sweep": 5, "report": 3}
+#: how long a run's signal waits for its run to start [s]: a first build of the FMUs takes
+#: 30-60 s at a load of 15-20 (with 20 s every run signalled was still waiting for a build)
+START_WAIT_S = 180.0
 #: what a checked run folder held (:func:`_check_folder`)
 STATES = ("completed", "interrupted", "killed", "empty")
 
@@ -184,7 +187,8 @@ def _check_left(command: Command, commands: list[Command]) -> list[str]:
 
 def _due(command: Command) -> bool:
     """Whether the command's signal is due: ``delay`` after its run started simulating (its
-    ``metrics.json`` names its process), after 20 s if it never does; a study's ``delay``
+    ``metrics.json`` names its process), after :data:`START_WAIT_S` if it never does (refused,
+    or still waiting for a build); a study's ``delay``
     after its start."""
     now = time.monotonic()
     if command.kind != "run":
@@ -196,7 +200,7 @@ def _due(command: Command) -> bool:
             pid = None
         if pid == command.proc.pid:
             command.simulating = now
-        elif now - command.started < 20.0:
+        elif now - command.started < START_WAIT_S:
             return False
         else:
             command.simulating = now
