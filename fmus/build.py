@@ -38,6 +38,7 @@ import os
 import shutil
 import sys
 import tempfile
+import uuid
 import zipfile
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -330,7 +331,7 @@ def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = 
     directory on ``sys.path`` and leaves both behind; they are undone here (modules this
     process had loaded before, e.g. from an FMU of the same build, are kept).
     """
-    partial = target.with_name(f".{target.stem}.partial.fmu")
+    partial = target.with_name(f".{target.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial.fmu")  # one per builder
     digest = digest or source_hash(stage)
     folder = stage / f".{target.stem}"
     folder.mkdir(exist_ok=True)

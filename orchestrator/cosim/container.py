@@ -28,7 +28,6 @@ import contextlib
 import logging
 import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from xml.etree import ElementTree
 from fmus.describe import (DOCUMENTATION_FILE, REQUIREMENTS_FILE, Requirement, documentation_page, fmu_requirements,
                            host_sentence, merge, requirements_text)
 
+from ..outputs import make_temp_dir, remove_temp_dir
 from .ssp import SspSystem, read_ssp, recorded_outputs
 
 #: the distribution that builds containers, and the versions whose naming :func:`_finish` knows
@@ -77,7 +77,8 @@ def write_container_fmu(ssp_path: Path, out: Path) -> ContainerInfo:
         raise ContainerUnavailable(f"writing a container FMU needs the package {TOOLBOX} "
                                    f"(python -m pip install '{TOOLBOX}{TOOLBOX_SPECIFIER}')") from None
     out = Path(out)
-    with tempfile.TemporaryDirectory(prefix="formation_container_") as tmp:
+    tmp = make_temp_dir("container")  # removed at the end; by the next command if this one is killed
+    try:
         ssp = read_ssp(ssp_path, Path(tmp) / "ssp")
         if ssp.step_size is None or ssp.stop_time is None:
             raise ValueError(f"{ssp_path}: the SSD gives no step size or no stop time")
@@ -96,6 +97,8 @@ def write_container_fmu(ssp_path: Path, out: Path) -> ContainerInfo:
             os.replace(partial, out)
         finally:
             partial.unlink(missing_ok=True)
+    finally:
+        remove_temp_dir(tmp)
     return ContainerInfo(out, len(ssp.components), len(ssp.connections),
                          sum(len(c.parameters) for c in ssp.components), outputs, ssp.step_size, ssp.stop_time)
 

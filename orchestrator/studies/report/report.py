@@ -39,15 +39,17 @@ from markdown_it import MarkdownIt
 
 from wmr.formation import pair_position_errors
 
+from ... import signals
 from ...errors import shorten
 from ...cosim.diagram import draw_diagram, scenario_diagram
+from ...outputs import FolderLock, clear
 from ...planning import stop_time_for
 from ...progress import progress_bar
 from ...results.metrics import (EFFORT_COMPONENTS, LIMIT_RTOL, TRACKING_COMPONENTS, RunTable, safety_problems,
                                 within_limit)
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
-from ..run_folder import OK, RUNNING, fresh_folder
+from ..run_folder import OK, RUNNING, fresh_folder, remove_folder
 from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
                     ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
                     load_runs)
@@ -112,6 +114,8 @@ FIGURES = {
 CHOICES_FILE = Path(__file__).resolve().parent / "choices.md"
 #: the copy of it that a report writes beside report.md (so its link never points outside the report)
 CHOICES_COPY = "choices.md"
+#: the block diagram and the animation in ``figures/``, beside the figures of :data:`FIGURES`
+DIAGRAM_FILE, ANIMATION_FILE = "system.svg", "run.gif"
 
 
 # =========================================================================== claims
@@ -798,7 +802,7 @@ def _animation_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -
         doc.p("No completed run with the formation term to animate.")
         return
     try:
-        gif = animate_run(run.folder, out_dir / "figures" / "run.gif")
+        gif = animate_run(run.folder, out_dir / "figures" / ANIMATION_FILE)
     except AnimationInputError as exc:
         doc.p(f"Not animated: {exc}")
         return
@@ -877,7 +881,7 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
 
     doc.h(2, "The system")
     diagram = scenario_diagram(scenario)
-    picture = draw_diagram(diagram, out_dir / "figures" / "system.svg",
+    picture = draw_diagram(diagram, out_dir / "figures" / DIAGRAM_FILE,
                            title=f"Scenario {scenario_label(scenario)}, controller {scenario.controller.kind}")
     doc.image(_rel(picture, out_dir), f"**The block diagram** (`{picture.name}`; the paper's Simulink figure): every "
               f"FMU instance of a run as a block, every connection group as an arrow, drawn from the connection list "
@@ -974,7 +978,7 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
 
     try:
         for run in runs:
-            folder = fresh_folder(runs_dir / run.name)  # no stale files of an earlier study
+            folder = fresh_folder(runs_dir / run.name)  # no stale files of an earlier attempt
             info = {"run": run.to_dict(), "description": run.describe(), **_scenario_facts(scenario)}
             try:
                 jobs.append(Job(run.name, folder, run.apply(scenario), info, stop_time))
@@ -982,6 +986,9 @@ def run_study(scenario: Scenario, runs: Sequence[StudyRun], out_dir: str | PathL
                 job = Job(run.name, folder, scenario, info, stop_time)
                 done(job, record_failure(job, f"{type(exc).__name__}: {exc}"))
         run_local(jobs, fmus, workers=workers, done=done)
+    except signals.Interrupted as exc:
+        raise signals.Interrupted(exc.signum, f"after {len(results)} of {len(runs)} runs (their folders are in "
+                                              f"{runs_dir}/; no report written)") from None
     finally:
         bar.close()
     return results
@@ -1030,7 +1037,30 @@ def make_report(scenario: Scenario, out_dir: str | PathLike, *, fmus: dict,
     if duplicates:
         raise ValueError(f"study run names must be unique: {duplicates}")
     stop = stop_time if stop_time is not None else stop_time_for(scenario)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir, f"--out {out_dir}", "formation report"):  # one report at a time in a folder
+        clear_outputs(out_dir)
+        return _make_report(scenario, out_dir, runs, fmus=fmus, stop=stop, workers=workers, progress=progress,
+                            start=start)
+
+
+#: the files a report writes at the top of its folder (removed when a report starts there)
+REPORT_FILES = ("study.json", "claims.json", "report.md", "report.html", CHOICES_COPY)
+
+
+def clear_outputs(out_dir: Path) -> None:
+    """Remove what an earlier report left in ``out_dir``: :data:`REPORT_FILES`, the figures of
+    :data:`FIGURES`, the diagram and the animation, and the run folders (those holding a
+    ``run.json``) in ``runs/``; whatever else the folder holds is left alone."""
+    what = f"--out {out_dir}"
+    clear(out_dir, REPORT_FILES, what)
+    clear(out_dir / "figures", [f"{stem}.png" for stem in FIGURES] + [DIAGRAM_FILE, ANIMATION_FILE], what)
+    for run_json in sorted((out_dir / "runs").glob("*/run.json")):
+        remove_folder(run_json.parent)  # once a worker of a killed report has let go of it
+
+
+def _make_report(scenario: Scenario, out_dir: Path, runs: list, *, fmus: dict, stop: float, workers: int | None,
+                 progress: bool, start: float) -> ReportResult:
+    """:func:`make_report` in its locked, cleared folder."""
     n_workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(runs))))
     study_info = {"scenario": scenario.source, "scenario_label": scenario_label(scenario), "stop_time": stop,
                   "runs": [r.to_dict() for r in runs], "workers": n_workers,
