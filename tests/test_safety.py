@@ -238,3 +238,10 @@ def test_first_line_when_the_goal_is_not_reached_or_the_run_failed(scenario):
     stopped = metrics_of(make_table(scenario, robot1__x=0.9), scenario, completed=False, error="guard")
     assert summary_lines(stopped)[0] == ("RUN FAILED at t = 2.00 s; NOT SAFE before it stopped: robot1 hit robot2 "
                                          "at t = 0.00 s")
+
+
+def test_the_goal_line_states_the_tolerance_as_a_requirement(scenario):
+    """A goal not reached reads as one: the error beside what it needs, never 'error <= tolerance'."""
+    m = dict(metrics_of(make_table(scenario), scenario), goal_reached=False, goal_error=6.768)
+    line = next(s for s in summary_lines(m) if s.startswith("goal reached:"))
+    assert "NO (goal error 6.768 m, needs <= 0.05 m;" in line

@@ -718,8 +718,8 @@ def _goal_line(m: dict) -> str:
         text = f"goal reached:          yes, from t = {_fmt(m.get('time_to_goal'), 's', 2)}"
     else:
         text = "goal reached:          NO"
-    return (f"{text} (goal error {_fmt(m.get('goal_error'), 'm')} <= {GOAL_TOLERANCE:g} m, "
-            f"final slot error {_fmt(m.get('final_slot_error'), 'm')} <= {SLOT_TOLERANCE:g} m)")
+    return (f"{text} (goal error {_fmt(m.get('goal_error'), 'm')}, needs <= {GOAL_TOLERANCE:g} m; "
+            f"final slot error {_fmt(m.get('final_slot_error'), 'm')}, needs <= {SLOT_TOLERANCE:g} m)")
 
 
 def _missing(m: dict, reason: str) -> str:
