@@ -19,8 +19,11 @@ zero dynamics, stable for forward motion because C lies ahead of the axle.
 
 The command is then limited: wheel accelerations are clipped so that the wheel
 speeds stay within ``max_wheel_speed`` one step ahead, and torques are clipped
-to ``max_torque``.  Under Jacobi stepping (``delay_steps = 1``) the state is
-first predicted one step ahead with the torque already being applied.
+to ``max_torque``.  On an estimated state the wheel-speed limit is tightened by
+``margin_sigmas`` standard deviations of the estimate, sample by sample
+(:func:`controllers.interface.tightened_wheel_speed_limit`).  Under Jacobi
+stepping (``delay_steps = 1``) the state is first predicted one step ahead with
+the torque already being applied.
 """
 from __future__ import annotations
 
@@ -35,7 +38,8 @@ from wmr.formation import tracking_error
 from wmr.params import RobotParams
 
 from . import state as st
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .interface import (DEFAULT_MARGIN_SIGMAS, PREVIEW, ControllerInputs, ControllerOutputs, Status,
+                        check_common_arguments, check_margin, tightened_wheel_speed_limit)
 from .settings import gain, setting
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
@@ -120,6 +124,7 @@ class FeedbackLinearization:
     formation_cost : bool  include the formation coupling
     delay_steps : int  0 (Gauss-Seidel) or 1 (Jacobi: command applies one step later)
     horizon : int  length of the published plan (samples), <= PREVIEW - 1
+    margin_sigmas : float  wheel-speed limit margin in standard deviations of the state estimate
 
     One robot's law, limit and prediction run on Python floats through
     :class:`wmr.robot.ScalarModel` (NumPy's overhead on 2-vectors would dominate);
@@ -128,14 +133,17 @@ class FeedbackLinearization:
     """
 
     def __init__(self, params: RobotParams, step_size: float, gains: FLGains = FLGains(),
-                 formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10):
+                 formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
+                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
         check_common_arguments(step_size, horizon, delay_steps)
+        check_margin(margin_sigmas)
         self.p = params
         self.ts = float(step_size)
         self.gains = gains
         self.formation_cost = bool(formation_cost)
         self.delay = int(delay_steps)
         self.horizon = int(horizon)
+        self.margin = float(margin_sigmas)
         self.u_prev = np.zeros(2)
         # constants of the float path
         self._model = robot.scalar_model(params)
@@ -144,7 +152,7 @@ class FeedbackLinearization:
         det = g11 * g22 - g12 * g21
         self._g = (g11, g12, g21, g22)
         self._g_inv = (g22 / det, -g12 / det, -g21 / det, g11 / det)
-        self._w_lim = WHEEL_SPEED_GUARD * params.max_wheel_speed
+        self._w_lim = WHEEL_SPEED_GUARD * params.max_wheel_speed  #: of the last sample (tightened)
         self._tau_max = float(params.max_torque)
 
     # -- hidden state (FMU get/set state) ----------------------------------------
@@ -239,7 +247,8 @@ class FeedbackLinearization:
 
     def limit(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, bool]:
         """Clip wheel accelerations so the wheel speeds stay within their limit one
-        step ahead, then torques to their limit.  Returns (tau, saturated)."""
+        step ahead (the last sample's, tightened by its estimate's uncertainty), then
+        torques to their limit.  Returns (tau, saturated)."""
         x = np.asarray(x, float)
         t0, t1 = np.asarray(tau, float).tolist()
         o0, o1, saturated = self._limit(float(x[3]), float(x[4]), t0, t1)
@@ -262,6 +271,8 @@ class FeedbackLinearization:
 
     # -- one sampling instant ----------------------------------------------------
     def compute(self, inp: ControllerInputs) -> ControllerOutputs:
+        self._w_lim = WHEEL_SPEED_GUARD * tightened_wheel_speed_limit(self.p.max_wheel_speed, inp.state_std,
+                                                                      self.margin)
         x = tuple(np.asarray(inp.state, float).tolist())
         ref_arr = np.asarray(inp.ref, float)
         rows = ref_arr.tolist()
@@ -287,6 +298,7 @@ class FeedbackLinearization:
 
 
 def feedback_linearization(params: RobotParams, step_size: float, settings: FLGains, *, horizon: int,
-                           formation_cost: bool, delay_steps: int, resources: str | None = None) -> FeedbackLinearization:
+                           formation_cost: bool, delay_steps: int, margin_sigmas: float = DEFAULT_MARGIN_SIGMAS,
+                           resources: str | None = None) -> FeedbackLinearization:
     """The ``fl`` kind's factory (:mod:`controllers.registry`)."""
-    return FeedbackLinearization(params, step_size, settings, formation_cost, delay_steps, horizon)
+    return FeedbackLinearization(params, step_size, settings, formation_cost, delay_steps, horizon, margin_sigmas)

@@ -62,6 +62,7 @@ class HoldTorque:
 
 
 def hold_torque(params: RobotParams, step_size: float, settings: HoldSettings, *, horizon: int,
-                formation_cost: bool, delay_steps: int, resources: str | None = None) -> HoldTorque:
-    """Factory of the HoldTorque FMU (the formation term does not apply)."""
+                formation_cost: bool, delay_steps: int, margin_sigmas: float = 0.0,
+                resources: str | None = None) -> HoldTorque:
+    """Factory of the HoldTorque FMU (neither the formation term nor the wheel-speed margin applies)."""
     return HoldTorque(params, step_size, (settings.hold_tauR, settings.hold_tauL), delay_steps, horizon)

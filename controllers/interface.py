@@ -10,7 +10,9 @@ index ``[k+1]`` holds preview sample ``k`` (``k = 0`` is "now").
 
 Inputs
 ------
-- own measured state ``x, y, phi, wR, wL`` [m, m, rad, rad/s, rad/s];
+- own measured (or estimated) state ``x, y, phi, wR, wL`` [m, m, rad, rad/s, rad/s]
+  and the standard deviations of its estimate ``x_std .. wL_std`` (:func:`std_port`;
+  unconnected, 0, without an estimator: the state is taken as exact);
 - own reference and preview ``ref_<s>[k+1]`` for ``s`` in :data:`REF_SIGNALS`
   and ``k = 0..PREVIEW-1``, sampled every ``step_size`` seconds from now;
 - for each neighbour slot ``j = 1..MAX_NEIGHBOURS``:
@@ -29,10 +31,13 @@ diagnostics ``solve_time`` [s], ``iterations``, ``status`` (see
 Parameters common to all controllers: robot parameters, ``step_size`` [s],
 ``horizon`` (Np), ``n_neighbours``, ``formation_cost`` (Boolean),
 ``delay_steps`` (0 under Gauss-Seidel stepping, 1 under Jacobi: the torque
-computed from the state at t is applied from t + step_size on).
+computed from the state at t is applied from t + step_size on), ``margin_sigmas``
+(the wheel-speed limit is kept on the state minus this many standard deviations of its
+estimate, :func:`tightened_wheel_speed_limit`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -51,6 +56,12 @@ STATE_SIGNALS = ("x", "y", "phi", "wR", "wL")
 STATE_UNITS = ("m", "m", "rad", "rad/s", "rad/s")
 REF_SIGNALS = STATE_SIGNALS + ("tauR", "tauL")
 REF_UNITS = STATE_UNITS + ("N.m", "N.m")
+#: default of ``margin_sigmas``: the wheel-speed limit is kept this many standard deviations of
+#: the wheel-speed estimate inside the limit (docs/choices.md, "Constraint tightening")
+DEFAULT_MARGIN_SIGMAS = 3.0
+#: the tightened wheel-speed limit is never below this fraction of the limit (an estimator whose
+#: uncertainty is that large is not one to drive on; the controllers stay feasible)
+MIN_LIMIT_FRACTION = 0.5
 
 
 class Status(IntEnum):
@@ -79,6 +90,28 @@ TORQUES = ("tauR", "tauL")
 PLAN_T0 = "plan_t0"
 #: diagnostic outputs: solve_time [s], status (Status), iterations, saturated (Boolean)
 DIAGNOSTICS = ("solve_time", "status", "iterations", "saturated")
+
+
+def tightened_wheel_speed_limit(max_wheel_speed: float, state_std, margin_sigmas: float) -> float:
+    """The wheel-speed limit [rad/s] a controller keeps its (estimated) wheel speeds within, so
+    that the true ones stay within ``max_wheel_speed``: ``max_wheel_speed - margin_sigmas *
+    max(std_wR, std_wL)`` (``state_std`` (5,) the estimate's standard deviations [m, m, rad,
+    rad/s, rad/s]; a negative one counts as 0), at least :data:`MIN_LIMIT_FRACTION` of the limit.
+    With exact states (``state_std`` 0) it is ``max_wheel_speed`` itself, bit for bit."""
+    std = max(float(state_std[3]), float(state_std[4]), 0.0)
+    return max(max_wheel_speed - margin_sigmas * std, MIN_LIMIT_FRACTION * max_wheel_speed)
+
+
+def check_margin(margin_sigmas: float) -> None:
+    """Raise ValueError unless ``margin_sigmas`` is a finite number >= 0."""
+    if not (isinstance(margin_sigmas, (int, float)) and math.isfinite(margin_sigmas) and margin_sigmas >= 0):
+        raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
+
+
+def std_port(signal: str) -> str:
+    """Standard deviation of the own state estimate in ``signal``: an estimator's output and a
+    controller's input (``wR_std``)."""
+    return f"{signal}_std"
 
 
 def element(array: str, k: int) -> str:
@@ -159,6 +192,9 @@ class ControllerInputs:
         (FMI values must be finite, so "no plan" is :data:`NO_PLAN`).
     nb_plan : (M, PREVIEW, 5) array
         Neighbours' predicted tracking errors.
+    state_std : (5,) array
+        Standard deviations of the own state's estimate [m, m, rad, rad/s, rad/s]; zeros
+        (the default) for an exact state.
     """
 
     t: float
@@ -168,6 +204,7 @@ class ControllerInputs:
     nb_ref: np.ndarray
     nb_plan_t0: np.ndarray
     nb_plan: np.ndarray
+    state_std: np.ndarray = field(default_factory=lambda: np.zeros(len(STATE_SIGNALS)))
 
 
 @dataclass

@@ -35,6 +35,7 @@ import numpy as np
 from wmr.config import ConfigError
 from wmr.params import RobotParams
 
+from .interface import DEFAULT_MARGIN_SIGMAS
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, laguerre_network, laguerre_parameterisation
 from .settings import MPCSettings, check_integer, finite, setting
 
@@ -73,7 +74,8 @@ class LaguerreMPC(IncrementalMPC):
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, pole: float = 0.5, terms: int = 3, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
-                 du_max: float | None = None, solver_settings: dict | None = None):
+                 du_max: float | None = None, solver_settings: dict | None = None,
+                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
         if not (np.isfinite(pole) and 0.0 <= float(pole) < 1.0):
             raise ValueError(f"pole must be in [0, 1), got {pole!r}")
         if int(terms) < 1:
@@ -83,7 +85,7 @@ class LaguerreMPC(IncrementalMPC):
         self._np_init = int(horizon)
         self.a_l, _ = laguerre_network(self.pole, self.terms)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings)
+                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas)
 
     def parameterisation(self) -> np.ndarray:
         return laguerre_parameterisation(self.pole, self.terms, self._np_init)
@@ -95,8 +97,10 @@ class LaguerreMPC(IncrementalMPC):
 
 
 def laguerre_mpc(params: RobotParams, step_size: float, settings: LaguerreSettings, *, horizon: int,
-                 formation_cost: bool, delay_steps: int, resources: str | None = None) -> LaguerreMPC:
+                 formation_cost: bool, delay_steps: int, margin_sigmas: float = DEFAULT_MARGIN_SIGMAS,
+                 resources: str | None = None) -> LaguerreMPC:
     """The ``laguerre`` kind's factory (:mod:`controllers.registry`)."""
     return LaguerreMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                        pole=settings.laguerre_pole, terms=settings.laguerre_terms, formation_cost=formation_cost,
-                       delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)
+                       delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
+                       margin_sigmas=margin_sigmas)

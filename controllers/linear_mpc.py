@@ -26,6 +26,7 @@ import numpy as np
 from wmr.config import ConfigError
 from wmr.params import RobotParams
 
+from .interface import DEFAULT_MARGIN_SIGMAS
 from .linear_prediction import NU, IncrementalMPC, MPCWeights, mpc_parameterisation
 from .settings import MPCSettings, setting
 
@@ -53,13 +54,14 @@ class LinearMPC(IncrementalMPC):
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, control_horizon: int = 5, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
-                 du_max: float | None = None, solver_settings: dict | None = None):
+                 du_max: float | None = None, solver_settings: dict | None = None,
+                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
         if not 1 <= int(control_horizon) <= int(horizon):
             raise ValueError(f"control_horizon must be 1..horizon ({horizon}), got {control_horizon!r}")
         self.nc = int(control_horizon)
         self._np_init = int(horizon)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings)
+                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas)
 
     def parameterisation(self) -> np.ndarray:
         return mpc_parameterisation(self._np_init, self.nc)
@@ -72,8 +74,10 @@ class LinearMPC(IncrementalMPC):
 
 
 def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSettings, *, horizon: int,
-               formation_cost: bool, delay_steps: int, resources: str | None = None) -> LinearMPC:
+               formation_cost: bool, delay_steps: int, margin_sigmas: float = DEFAULT_MARGIN_SIGMAS,
+               resources: str | None = None) -> LinearMPC:
     """The ``mpc`` kind's factory (:mod:`controllers.registry`)."""
     return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                      control_horizon=settings.control_horizon, formation_cost=formation_cost,
-                     delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)
+                     delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
+                     margin_sigmas=margin_sigmas)

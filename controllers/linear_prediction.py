@@ -60,6 +60,9 @@ the first sample rising to 0.995 on the last) leaves room for the
 linearisation error; the applied command is finally checked against the
 nonlinear model one step ahead (:func:`limit_wheel_speeds`), so the plant's
 wheel speeds stay within the limit even where the linear prediction is off.
+On an estimated state ``max_wheel_speed`` in both is replaced, sample by
+sample, by the limit tightened by ``margin_sigmas`` standard deviations of the
+estimate (:func:`controllers.interface.tightened_wheel_speed_limit`).
 
 Delay compensation (``delay_steps = 1``, Jacobi stepping): as in feedback
 linearisation, the state is predicted one sample ahead with the command being
@@ -111,7 +114,8 @@ from wmr.params import RobotParams
 
 from . import qp as qp_solver
 from . import state as st
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .interface import (DEFAULT_MARGIN_SIGMAS, PREVIEW, ControllerInputs, ControllerOutputs, Status,
+                        check_common_arguments, check_margin, tightened_wheel_speed_limit)
 
 NX = robot.NX  #: error states
 NU = robot.NU  #: inputs
@@ -389,13 +393,15 @@ def shift_duals(y: np.ndarray, kinds) -> np.ndarray:
 
 
 def limit_wheel_speeds(x0: np.ndarray, tau: np.ndarray, p: RobotParams, ts: float,
-                       fraction: float = WHEEL_SPEED_CHECK, iterations: int = 3) -> tuple[np.ndarray, bool]:
+                       fraction: float = WHEEL_SPEED_CHECK, iterations: int = 3,
+                       max_wheel_speed: float | None = None) -> tuple[np.ndarray, bool]:
     """Keep the nonlinear one-step wheel speeds from ``x0`` under ``tau`` within
-    ``fraction * max_wheel_speed`` (Newton on the torque, then torque clipping).
+    ``fraction * max_wheel_speed`` (Newton on the torque, then torque clipping);
+    ``max_wheel_speed`` [rad/s] defaults to the robot's.
 
     Returns (tau, changed).
     """
-    lim = fraction * p.max_wheel_speed
+    lim = fraction * (p.max_wheel_speed if max_wheel_speed is None else max_wheel_speed)
     g = ts * robot.input_matrix(p)[3:5]
     tau = np.clip(tau, -p.max_torque, p.max_torque)
     changed = False
@@ -610,14 +616,17 @@ class IncrementalMPC:
     wheel_speed_constraint : bool  constrain the predicted wheel speeds
     du_max : float or None  bound on each increment [N.m] (default max_torque)
     solver_settings : dict or None  OSQP settings (default :data:`OSQP_SETTINGS`)
+    margin_sigmas : float  wheel-speed limit margin in standard deviations of the state estimate
     """
 
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, formation_cost: bool = True, delay_steps: int = 1,
                  wheel_speed_constraint: bool = True, du_max: float | None = None,
-                 solver_settings: dict | None = None):
+                 solver_settings: dict | None = None, margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
         check_common_arguments(step_size, horizon, delay_steps)
+        check_margin(margin_sigmas)
         self.p = params
+        self.margin = float(margin_sigmas)
         self.ts = float(step_size)
         self.weights = weights
         self.np_ = int(horizon)
@@ -636,7 +645,9 @@ class IncrementalMPC:
         self._r_diag = np.tile(np.asarray(weights.r), self.np_)
         s_mask = self.s != 0.0
         self.u_groups = row_groups(self.t_s)
-        self._w_max = wheel_speed_guards(self.np_) * params.max_wheel_speed
+        self._guards = wheel_speed_guards(self.np_)
+        self._w_lim = float(params.max_wheel_speed)  #: the wheel-speed limit of the current sample (tightened)
+        self._w_max = self._guards * self._w_lim  #: its bounds on the predicted samples
         a_masks = [self.s_du != 0.0, self.t_s[[g[0] for g in self.u_groups]] != 0.0]
         if self.wheel_speed_constraint:
             phi_w_mask = phi_pattern(self.np_)[self._wheel_rows]
@@ -745,6 +756,9 @@ class IncrementalMPC:
         """One sampling instant: torques, plan and diagnostics; never raises on a
         solver problem (status FALLBACK instead)."""
         t_first = inp.t + self.delay * self.ts
+        w_lim = tightened_wheel_speed_limit(self.p.max_wheel_speed, inp.state_std, self.margin)
+        if w_lim != self._w_lim:
+            self._w_lim, self._w_max = w_lim, self._guards * w_lim
         x0, refh, xi0, u_tilde_prev = self.initial_state(inp)
         error = None
         try:
@@ -797,7 +811,7 @@ class IncrementalMPC:
         self.last.theta, self.last.du = theta, du
         u_plan = refh[:n, NX:NX + NU] + u_tilde_prev + np.cumsum(du.reshape(n, NU), axis=0)
         tau_raw = u_plan[0]
-        tau, changed = limit_wheel_speeds(x0, tau_raw, p, self.ts)
+        tau, changed = limit_wheel_speeds(x0, tau_raw, p, self.ts, max_wheel_speed=self._w_lim)
         y = (free + phi @ du).reshape(n, NX)
         plan = np.empty((PREVIEW, NX))
         plan[0] = xi0[NX:]
@@ -825,7 +839,7 @@ class IncrementalMPC:
         else:
             tau = self.u_prev
         tau = np.clip(np.nan_to_num(tau), -p.max_torque, p.max_torque)
-        tau, _ = limit_wheel_speeds(x0, tau, p, self.ts)
+        tau, _ = limit_wheel_speeds(x0, tau, p, self.ts, max_wheel_speed=self._w_lim)
         if self._plan is not None:
             rows = np.minimum(np.arange(PREVIEW) + k, PREVIEW - 1)
             plan = self._plan[rows]

@@ -106,7 +106,12 @@ plant's integration differences) they are brought back by a few Newton
 corrections of the torque within the torque box (wheel-speed guard, run only
 when the QP's prediction is within 0.2 rad/s of the limit).  ``status`` is
 SATURATED when the command is at a limit (torque at its bound, a wheel at its
-speed limit one sample ahead, or the guard acted).
+speed limit one sample ahead, or the guard acted).  On an estimated state the
+wheel-speed limit of the QP rows and of the guard is tightened, sample by
+sample, by ``margin_sigmas`` standard deviations of the estimate
+(:func:`controllers.interface.tightened_wheel_speed_limit`): on both paths it
+is an input (the generated functions read it from ``lim``, the NumPy path from
+its bound vector), so nothing is generated again.
 
 Failures never raise: if DAQP does not return "optimal" (an infeasible QP,
 cycling, its iteration limit), or the result is not finite, the controller applies the shifted
@@ -161,7 +166,8 @@ from wmr.params import RobotParams
 from . import nmpc_codegen
 from . import state as st
 from .discretisation import NU, NX, RK4Map
-from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .interface import (DEFAULT_MARGIN_SIGMAS, PREVIEW, ControllerInputs, ControllerOutputs, Status,
+                        check_common_arguments, check_margin, tightened_wheel_speed_limit)
 from .settings import MPCSettings, check_bool, check_integer, setting
 
 #: run-to-convergence: stop when max |dz| is below this, or after CONVERGE_MAX_ITER iterations
@@ -367,6 +373,7 @@ class NonlinearMPC:
     delay_steps : int  0 (Gauss-Seidel) or 1 (Jacobi: command applies one sample later)
     horizon : int  Np, 1..PREVIEW-1
     substeps : int  RK4 steps per sample of the prediction model
+    margin_sigmas : float  wheel-speed limit margin in standard deviations of the state estimate
     codegen : "auto", "off" or a folder
         Where the generated C library of the hot path comes from
         (:mod:`controllers.nmpc_codegen`): "auto" its cache (generated and compiled on
@@ -378,8 +385,9 @@ class NonlinearMPC:
 
     def __init__(self, params: RobotParams, step_size: float, tuning: NMPCTuning = NMPCTuning(),
                  formation_cost: bool = True, delay_steps: int = 1, horizon: int = 10,
-                 substeps: int = SQP_SUBSTEPS, codegen="auto"):
+                 substeps: int = SQP_SUBSTEPS, codegen="auto", margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
         check_common_arguments(step_size, horizon, delay_steps)
+        check_margin(margin_sigmas)
         tuning.check_selected(horizon)
         self.p = params
         self.ts = float(step_size)
@@ -397,8 +405,10 @@ class NonlinearMPC:
         self._shift = np.minimum(np.arange(1, n + 1), n - 1)
         #: (delay + k) Ts for k = 1..N: times of x_1..x_N after the measurement [s]
         self._step_times = (self.delay + np.arange(1, n + 1)) * self.ts
+        self.margin = float(margin_sigmas)
         self._lim_u = np.full(NU * n, params.max_torque)
-        self._lim_w = np.full(2 * n, params.max_wheel_speed)
+        self._lim_w = np.full(2 * n, params.max_wheel_speed)  #: the wheel-speed bounds (tightened per sample)
+        self._w_max = float(params.max_wheel_speed)  #: the wheel-speed limit of the current sample
         self._rotation = np.eye(NX)  # the terminal weight's rotation (workspace)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         self._gen = self._load_generated(codegen, substeps)
@@ -649,9 +659,20 @@ class NonlinearMPC:
         fn()
         return fn.res["a"].copy(), fn.res["b"].copy()
 
+    def _set_wheel_limit(self, inp: ControllerInputs) -> None:
+        """The wheel-speed limit of this sample, tightened by the estimate's uncertainty, into the
+        bounds of both paths."""
+        w_max = tightened_wheel_speed_limit(self.p.max_wheel_speed, inp.state_std, self.margin)
+        if w_max != self._w_max:
+            self._w_max = w_max
+            self._lim_w[:] = w_max
+            if self._gen is not None:
+                self._gen.qp.arg["lim"][1] = w_max
+
     def _compute(self, inp: ControllerInputs) -> ControllerOutputs:
         n = self.horizon
         ref = np.asarray(inp.ref, float)
+        self._set_wheel_limit(inp)
         x0 = self._x0(inp)
         if not (np.isfinite(x0).all() and np.isfinite(ref).all()):
             return self._fallback(inp, "non-finite state or reference")
@@ -844,7 +865,7 @@ class NonlinearMPC:
         nonlinear model (Newton corrections with ``bw`` (2, 2), the sensitivity of the first
         wheel speeds to the first torques).  Returns (tau, saturated, guard_acted)."""
         p = self.p
-        tmax, wmax = p.max_torque, p.max_wheel_speed
+        tmax, wmax = p.max_torque, self._w_max
         tau = np.array([min(max(t, -tmax), tmax) for t in tau.tolist()])  # np.clip, without its dispatch
         guarded = False
         w_first = self.xbar[0, 3:5].tolist()
@@ -901,8 +922,10 @@ class NonlinearMPC:
 
 
 def nonlinear_mpc(params: RobotParams, step_size: float, settings: NMPCTuning, *, horizon: int,
-                  formation_cost: bool, delay_steps: int, resources: str | None = None) -> NonlinearMPC:
+                  formation_cost: bool, delay_steps: int, margin_sigmas: float = DEFAULT_MARGIN_SIGMAS,
+                  resources: str | None = None) -> NonlinearMPC:
     """The ``nmpc`` kind's factory (:mod:`controllers.registry`): in an FMU (``resources`` its
     resources folder) the generated library bundled there, in-process the cached one."""
     codegen = "auto" if resources is None else Path(resources)
-    return NonlinearMPC(params, step_size, settings, formation_cost, delay_steps, horizon, codegen=codegen)
+    return NonlinearMPC(params, step_size, settings, formation_cost, delay_steps, horizon, codegen=codegen,
+                        margin_sigmas=margin_sigmas)

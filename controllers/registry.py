@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from wmr.config import ConfigError
+from wmr.config import ConfigError, check_positive
 
 from .feedback_linearization import FLGains, feedback_linearization
-from .interface import MAX_HORIZON
+from .interface import DEFAULT_MARGIN_SIGMAS, MAX_HORIZON
 from .laguerre_mpc import LaguerreSettings, laguerre_mpc
 from .linear_mpc import LinearMPCSettings, linear_mpc
 from .nmpc import NMPCTuning, nonlinear_mpc
@@ -50,8 +50,8 @@ class ControllerKind:
     settings : type
         Frozen dataclass of its tuning, every field made with :func:`controllers.settings.setting`.
     factory : callable
-        ``factory(params, step_size, settings, *, horizon, formation_cost, delay_steps, resources)``
-        -> the algorithm (``compute(ControllerInputs) -> ControllerOutputs``, ``get_state``,
+        ``factory(params, step_size, settings, *, horizon, formation_cost, delay_steps, margin_sigmas,
+        resources)`` -> the algorithm (``compute(ControllerInputs) -> ControllerOutputs``, ``get_state``,
         ``set_state``); ``resources`` is the FMU's resources folder (None in-process).
     cost : float
         Relative wall time of one run (``fl`` = 1): batch runs start with the dearest.
@@ -150,10 +150,18 @@ class _Common:
     horizon: int = setting(10, None, f"Prediction horizon Np (paper, simulation section: Np = 10); "
                                      f"1..{MAX_HORIZON}")
     formation_cost: bool = setting(True, None, "Include the formation term (eqs. 56, 70) / formation coupling")
+    margin_sigmas: float = setting(DEFAULT_MARGIN_SIGMAS, "1", "Constraint tightening: the wheel-speed limit is kept "
+                                   "on the state estimate minus this many of its standard deviations (no effect "
+                                   "without an [estimator])")
 
 
 #: the common keys of the ``[controller]`` table besides ``kind``
-COMMON_FIELDS = ("horizon", "formation_cost")
+COMMON_FIELDS = ("horizon", "formation_cost", "margin_sigmas")
+
+
+def common_setting(name: str) -> dataclasses.Field:
+    """The field of the common ``[controller]`` key ``name`` (its default, unit and description)."""
+    return next(f for f in dataclasses.fields(_Common) if f.name == name)
 
 
 @dataclass(frozen=True)
@@ -168,6 +176,9 @@ class ControllerConfig:
         Prediction horizon Np, 1..20.
     formation_cost : bool
         Add the formation term (eqs. 56, 70) / formation coupling.
+    margin_sigmas : float
+        Constraint tightening (>= 0): the wheel-speed limit is kept on the state estimate minus
+        this many of its standard deviations (:func:`controllers.interface.tightened_wheel_speed_limit`).
     tuning : tuple of (str, value)
         Every registered kind's tuning key with its value (given or default), in
         registry order; read them as attributes (``config.kp``) or per kind with
@@ -180,6 +191,7 @@ class ControllerConfig:
     kind: str = "fl"
     horizon: int = 10
     formation_cost: bool = True
+    margin_sigmas: float = DEFAULT_MARGIN_SIGMAS
     tuning: tuple = ()
 
     def __post_init__(self) -> None:
@@ -187,6 +199,8 @@ class ControllerConfig:
             raise ConfigError("kind", "one of " + ", ".join(_KINDS), self.kind)
         check_integer("horizon", self.horizon, 1, MAX_HORIZON)
         check_bool("formation_cost", self.formation_cost)
+        check_positive("margin_sigmas", self.margin_sigmas, allow_zero=True)
+        object.__setattr__(self, "margin_sigmas", float(self.margin_sigmas))
         given = dict(self.tuning)
         owners = _tuning_owners()
         unknown = [k for k in given if k not in owners]
@@ -218,7 +232,7 @@ class ControllerConfig:
     def with_values(self, **changes) -> ControllerConfig:
         """A copy with any keys replaced (validated again)."""
         values = {"kind": self.kind, "horizon": self.horizon, "formation_cost": self.formation_cost,
-                  **dict(self.tuning)}
+                  "margin_sigmas": self.margin_sigmas, **dict(self.tuning)}
         values.update(changes)
         return ControllerConfig.from_values(**values)
 

@@ -11,13 +11,11 @@ get/set state, ``get_state() -> dict`` / ``set_state(dict)`` covering all its hi
 ``settings`` and ``factory`` itself.
 
 A controller samples once per communication step: ``fmi2DoStep`` with a step size other
-than its ``step_size`` parameter (up to :data:`STEP_RTOL`) is refused (fmi2Discard, logged).
+than its ``step_size`` parameter (up to :data:`fmus.sampling.STEP_RTOL`) is refused (fmi2Discard, logged).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
-import typing
 
 import numpy as np
 
@@ -25,16 +23,12 @@ from controllers import registry
 from controllers.interface import (DIAGNOSTICS, MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PLAN_T0, PREVIEW,
                                    REF_SIGNALS, REF_UNITS, STATE_SIGNALS, STATE_UNITS, TORQUES, ControllerInputs,
                                    nb_plan_array, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_array,
-                                   ref_array)
+                                   ref_array, std_port)
 from controllers.settings import DESCRIPTION, UNIT
 from fmus.base import FormationSlave
+from fmus.sampling import STATE_DESCRIPTIONS, add_settings, refuse_other_step, settings_values
 from wmr.params import RobotParams
 
-#: a step size within this relative distance of ``step_size`` is the sampling time (rounding)
-STEP_RTOL = 1e-9
-
-_STATE_DESC = ("x position of the centre of mass", "y position of the centre of mass", "heading",
-               "right wheel speed", "left wheel speed")
 _SIDES = ("right", "left")
 
 
@@ -68,23 +62,31 @@ class ControllerSlave(FormationSlave):
                          "Jacobi stepping, 0 under Gauss-Seidel", start=1)
         self.add_boolean("formation_cost", "parameter",
                          "Include the formation term (eqs. 56, 70) / formation coupling", start=True)
+        margin = registry.common_setting("margin_sigmas")
+        self._margin = self.add_real(margin.name, "parameter", margin.metadata[UNIT],
+                                     f"{margin.metadata[DESCRIPTION]} (inputs *_std) [{margin.metadata[UNIT]}]",
+                                     margin.default)
         entry = registry.get(self.kind) if self.kind is not None else None
         self._settings_cls = entry.settings if entry is not None else type(self).settings
         self._factory = entry.factory if entry is not None else type(self).factory
         self._tuning = self.add_settings(self._settings_cls)
         # inputs: own state, own reference preview, neighbours
-        self._state = np.array([self.add_real(s, "input", u, f"Measured {d} [{u}]")
-                                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)])
+        self._state = np.array([self.add_real(s, "input", u, f"Measured (or estimated) {d} [{u}]")
+                                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, STATE_DESCRIPTIONS)])
+        self._state_std = np.array([
+            self.add_real(std_port(s), "input", u, f"Standard deviation of the estimated {d}; 0 (unconnected): "
+                                                   f"exact [{u}]")
+            for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, STATE_DESCRIPTIONS)])
         self._ref = _block(self, [ref_array(s) for s in REF_SIGNALS], PREVIEW, "input", REF_UNITS,
                            [f"Reference {s}, sample k+1 at t + k*step_size" for s in REF_SIGNALS])
         self._nb_state, self._nb_ref, self._nb_t0, self._nb_plan = [], [], [], []
         for j in range(MAX_NEIGHBOURS):
             self._nb_state.append(np.array([
                 self.add_real(nb_state_port(j, s), "input", u, f"Neighbour {j + 1} measured {d} [{u}]")
-                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)]))
+                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, STATE_DESCRIPTIONS)]))
             self._nb_ref.append(np.array([
                 self.add_real(nb_ref_port(j, s), "input", u, f"Neighbour {j + 1} current reference {d} [{u}]")
-                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, _STATE_DESC)]))
+                for s, u, d in zip(STATE_SIGNALS, STATE_UNITS, STATE_DESCRIPTIONS)]))
             self._nb_t0.append(self.add_real(nb_plan_t0_port(j), "input", "s",
                                              f"Time of neighbour {j + 1}'s plan sample [1]; negative: no plan [s]",
                                              start=NO_PLAN))
@@ -118,41 +120,13 @@ class ControllerSlave(FormationSlave):
         self.n_nb = 0
 
     def add_settings(self, cls) -> dict[str, tuple[str, object]]:
-        """Register one parameter per field of the settings dataclass ``cls`` (a tuple of n
-        numbers as ``name[1..n]``), with the field's default, unit and description; returns
-        name -> (type, buffer index, slice or None for Integer and Boolean)."""
-        registered = {}
-        hints = typing.get_type_hints(cls)
-        for f in dataclasses.fields(cls):
-            unit, text = f.metadata[UNIT], f.metadata[DESCRIPTION]
-            hint = hints[f.name]
-            if hint is bool:
-                self.add_boolean(f.name, "parameter", text, start=f.default)
-                registered[f.name] = ("bool", None)
-            elif hint is int:
-                self.add_integer(f.name, "parameter", text, start=f.default)
-                registered[f.name] = ("int", None)
-            elif isinstance(f.default, tuple):
-                registered[f.name] = ("tuple", self.add_real_array(f.name, len(f.default), "parameter", unit,
-                                                                   f"{text} [{unit}]", f.default))
-            else:
-                registered[f.name] = ("float", self.add_real(f.name, "parameter", unit, f"{text} [{unit}]",
-                                                             f.default))
-        return registered
+        """Register one parameter per field of the settings dataclass ``cls``
+        (:func:`fmus.sampling.add_settings`)."""
+        return add_settings(self, cls)
 
     def settings_values(self):
         """The settings dataclass built from the current values of its parameters."""
-        values = {}
-        for name, (kind, where) in self._tuning.items():
-            if kind == "bool":
-                values[name] = bool(self.iv[name])
-            elif kind == "int":
-                values[name] = int(self.iv[name])
-            elif kind == "tuple":
-                values[name] = tuple(float(v) for v in self.r[where])
-            else:
-                values[name] = float(self.r[where])
-        return self._settings_cls(**values)
+        return settings_values(self, self._settings_cls, self._tuning)
 
     def make_controller(self, params: RobotParams, step_size: float, horizon: int,
                         formation_cost: bool, delay_steps: int):
@@ -161,7 +135,8 @@ class ControllerSlave(FormationSlave):
         if hasattr(settings, "check_horizon"):
             settings.check_horizon(horizon)
         return self._factory(params, step_size, settings, horizon=horizon, formation_cost=formation_cost,
-                             delay_steps=delay_steps, resources=self.resources)
+                             delay_steps=delay_steps, margin_sigmas=float(self.r[self._margin]),
+                             resources=self.resources)
 
     def setup(self) -> None:
         self.params = self.robot_params(self._robot)
@@ -178,12 +153,8 @@ class ControllerSlave(FormationSlave):
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
     def refuse_step(self, t: float, h: float) -> str | None:
-        """A step other than the sampling time ``step_size`` (up to :data:`STEP_RTOL`) is refused."""
-        ts = float(self.r[self._ts])
-        if abs(h - ts) > STEP_RTOL * ts:
-            return (f"step size h={h!r} s at t={t!r} s is not this controller's sampling time step_size = "
-                    f"{ts!r} s (it samples once per communication step)")
-        return None
+        """A step other than the sampling time ``step_size`` (up to :data:`fmus.sampling.STEP_RTOL`) is refused."""
+        return refuse_other_step(t, h, float(self.r[self._ts]), "controller")
 
     def get_hidden_state(self) -> dict:
         return {"controller": self.ctrl.get_state()}
@@ -202,6 +173,7 @@ class ControllerSlave(FormationSlave):
             nb_ref=self.r[self._nb_ref[:m]],
             nb_plan_t0=self.r[self._nb_t0[:m]],
             nb_plan=np.transpose(self.r[self._nb_plan[:m]], (0, 2, 1)),
+            state_std=self.r[self._state_std],
         )
 
     def step(self, t: float, h: float) -> None:

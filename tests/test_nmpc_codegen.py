@@ -79,6 +79,34 @@ def test_generated_path_equals_numpy_path_in_closed_loop(delay, tuning):
 
 
 @needs_compiler
+@pytest.mark.parametrize("delay", [0, 1])
+def test_tightened_wheel_speed_limit_reaches_both_paths_per_sample(delay):
+    """The state's estimate with a standard deviation that changes every sample (0 to 0.4 rad/s,
+    margin 3): the QP's wheel-speed bound and the guard follow the tightened limit on both paths,
+    which give the same outputs to 1e-12; the wheels stay within the tightened limit of each
+    sample and reach it (the limit binds)."""
+    ref_fn = lambda t: circle_reference(t, 0.5, 3.0, heading=0.3)  # noqa: E731
+    gen, num = pair(delay_steps=delay, horizon=10, margin_sigmas=3.0)
+    x, applied = np.array([-2.0, 1.5, 2.5, 0.0, 0.0]), np.zeros(2)
+    closest = np.inf
+    for k in range(100):
+        inp = neighbour_inputs(k * TS, x, ref_fn, k)
+        inp.state_std = np.array([0.01, 0.01, 0.01, 0.2 + 0.2 * np.sin(0.3 * k), 0.2 + 0.2 * np.cos(0.3 * k)])
+        limit = P.max_wheel_speed - 3.0 * max(inp.state_std[3:])
+        a, b = gen.compute(inp), num.compute(inp)
+        assert_same_output(a, b)
+        assert gen._w_max == num._w_max == limit and gen._gen.qp.arg["lim"][1] == limit
+        if delay == 0:
+            applied = b.tau
+        x_next = robot.step(x, applied, TS, P)
+        if delay == 0:  # the command computed now is applied now: the next wheel speeds obey this limit
+            assert np.max(np.abs(x_next[3:5])) <= limit + 1e-6
+            closest = min(closest, limit - np.max(np.abs(x_next[3:5])))
+        x, applied = x_next, b.tau
+    assert delay == 1 or closest < 1e-3
+
+
+@needs_compiler
 def test_converged_sqp_equal_on_both_paths():
     ref_fn = lambda t: circle_reference(t, 0.3, 2.0)  # noqa: E731
     gen, num = pair(tuning=NMPCTuning(sqp_converge=True), delay_steps=1, horizon=5)

@@ -46,7 +46,8 @@ class Proportional:
         return ControllerOutputs(tau=tau, plan_t0=inp.t, plan=plan, status=Status.OK)
 
 
-def proportional(params, step_size, settings, *, horizon, formation_cost, delay_steps, resources=None):
+def proportional(params, step_size, settings, *, horizon, formation_cost, delay_steps, margin_sigmas=0.0,
+                 resources=None):
     return Proportional(params, step_size, settings, horizon, delay_steps)
 
 
