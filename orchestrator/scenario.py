@@ -11,10 +11,12 @@ as default, except the ``[[robots]]`` entries and ``[planner] start / goal``)::
     [[obstacles]]    center = [x, y], radius                             (0 to 32)
     [[disturbances]] robot, start, stop, torque = [tauR, tauL]
     [noise]          position_std, heading_std, wheel_speed_std, seed
-    [controller]     kind, horizon, formation_cost and every controller kind's settings
-                     (controllers.registry.ControllerConfig)
+    [controller]     kind, horizon, formation_cost, margin_sigmas and every controller kind's
+                     settings (controllers.registry.ControllerConfig)
+    [estimator]      kind ("none" or "ekf") and the filter's noise model
+                     (controllers.estimation.EKFSettings)
 
-The ``[robot]``, ``[planner]`` and ``[controller]`` tables are read from the
+The ``[robot]``, ``[planner]``, ``[controller]`` and ``[estimator]`` tables are read from the
 fields of their dataclasses, so fields added to those records later are
 accepted without touching this module.  Every problem is reported as a
 :class:`ScenarioError` whose message is one line,
@@ -36,7 +38,10 @@ from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 
+from controllers.estimation import KINDS as ESTIMATOR_KINDS
+from controllers.estimation import NONE, EKFSettings
 from controllers.registry import ControllerConfig
+from controllers.settings import setting
 from wmr.config import ConfigError, PlannerConfig, check_positive, check_vector
 from wmr.params import RobotParams
 
@@ -293,6 +298,35 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig(EKFSettings):
+    """The ``[estimator]`` table: which state estimator stands between each robot's measured
+    outputs and its controller, and its noise model.
+
+    Attributes
+    ----------
+    kind : str
+        ``"none"`` (the default: the controllers read the measurements, as in the paper) or
+        ``"ekf"`` (an extended Kalman filter per robot, :mod:`controllers.estimation`; the
+        controllers read its estimate and keep their wheel-speed limit ``margin_sigmas``
+        of its standard deviations inside, ``[controller] margin_sigmas``).
+    position_std, heading_std, wheel_speed_std, torque_std : float
+        The filter's noise model (:class:`controllers.estimation.EKFSettings`) [m, rad,
+        rad/s, N.m]; not used with ``kind = "none"``.
+    """
+
+    kind: str = setting(NONE, None, "State estimator between each robot's measurements and its controller")
+
+    def __post_init__(self) -> None:
+        if self.kind not in ESTIMATOR_KINDS:
+            raise ConfigError("kind", _one_of(ESTIMATOR_KINDS), self.kind)
+        super().__post_init__()
+
+    def settings(self) -> EKFSettings:
+        """The filter's settings (the fields of :class:`controllers.estimation.EKFSettings`)."""
+        return EKFSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(EKFSettings)})
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario.
 
@@ -314,6 +348,7 @@ class Scenario:
     disturbances: tuple[Disturbance, ...]
     noise: NoiseConfig
     controller: ControllerConfig
+    estimator: EstimatorConfig
     source: str
 
     def __post_init__(self) -> None:
@@ -720,6 +755,7 @@ _TABLE_RECORDS = {
     "disturbances": Disturbance,
     "noise": NoiseConfig,
     "controller": ControllerConfig,
+    "estimator": EstimatorConfig,
 }
 _ARRAYS = ("robots", "obstacles", "disturbances")
 
@@ -772,6 +808,7 @@ def scenario_from_dict(data: dict, source: str) -> Scenario:
         disturbances=_parse_array(data, "disturbances", Disturbance, file),
         noise=_parse_table(data.get("noise", {}), NoiseConfig, "noise", file),
         controller=_parse_table(data.get("controller", {}), ControllerConfig, "controller", file),
+        estimator=_parse_table(data.get("estimator", {}), EstimatorConfig, "estimator", file),
         source=file,
     )
 

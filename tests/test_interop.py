@@ -15,16 +15,20 @@ runtime the ecos tests fail with a message naming the library.
 """
 from __future__ import annotations
 
+import tomllib
+
 import numpy as np
 import pytest
+import tomli_w
 
+from controllers.interface import std_port
 from orchestrator.cosim import interop
 from orchestrator.cosim.master import Master
 from orchestrator.results.metrics import RunTable
 from orchestrator.cosim.recorder import MemoryRecorder
-from orchestrator.scenario import load_scenario
+from orchestrator.scenario import BUILTIN_DIR, load_scenario, scenario_from_dict
 from orchestrator.cosim.ssp import write_scenario_ssp
-from orchestrator.cosim.system import build_system
+from orchestrator.cosim.system import build_system, estimator_name
 
 STOP = 14.0
 STEP = 0.05
@@ -81,6 +85,33 @@ def test_libcosim_matches_our_master(paper, kind):
     theirs = interop.run_libcosim(ssp, variables, STEP, STOP)
     worst, where = max_abs_difference(ours, theirs, first_row=1)
     print(f"libcosim {kind}: max abs difference {worst:.3g} ({where})")
+    assert worst <= IN_PROCESS_TOL, f"{where} differs by {worst:.3g}"
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_libcosim_runs_the_estimators_as_our_master(built_fmus, tmp_path):
+    """The paper scenario under measurement noise with an extended Kalman filter per robot
+    (``[estimator] kind = "ekf"``, NMPC with constraint tightening): from the SSP, libcosim gives
+    every robot's true state and every estimator's estimate and standard deviations as our
+    Jacobi master does, to 1e-9."""
+    data = tomllib.loads((BUILTIN_DIR / "paper.toml").read_text())
+    data["noise"] = {"position_std": 0.01, "heading_std": 0.01, "wheel_speed_std": 0.1, "seed": 1}
+    data["estimator"] = {"kind": "ekf"}
+    data["controller"]["kind"] = "nmpc"
+    path = tmp_path / "paper_ekf.toml"
+    path.write_text(tomli_w.dumps(data))
+    s = scenario_from_dict(data, str(path))
+    ssp = write_scenario_ssp(tmp_path / "paper_ekf.ssp", s, built_fmus, STOP)
+    system = build_system(s, built_fmus)
+    rec = MemoryRecorder()
+    Master(system.components, system.connections, STEP, STOP, record=system.record).run(rec)
+    ours = RunTable.from_recorder(rec)
+    variables = [(r.name, v) for r in s.robots for v in SIGNALS]
+    variables += [(estimator_name(r.name), v) for r in s.robots for v in SIGNALS + tuple(map(std_port, SIGNALS))]
+    theirs = interop.run_libcosim(ssp, variables, STEP, STOP)
+    worst, where = max_abs_difference(ours, theirs, first_row=1)
+    print(f"libcosim nmpc with estimators: max abs difference {worst:.3g} ({where})")
     assert worst <= IN_PROCESS_TOL, f"{where} differs by {worst:.3g}"
 
 

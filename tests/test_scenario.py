@@ -13,6 +13,7 @@ from orchestrator import scenario as scenario_module
 from orchestrator.scenario import (
     BUILTIN_DIR,
     Disturbance,
+    EstimatorConfig,
     NoiseConfig,
     Obstacle,
     RobotSpec,
@@ -162,7 +163,13 @@ seed = 42
 kind = "nmpc"
 horizon = 20
 formation_cost = false
+margin_sigmas = 2
 kp = 3.0
+
+[estimator]
+kind = "ekf"
+position_std = 0.02
+torque_std = 0.01
 
 [[disturbances]]
 robot = "a"
@@ -175,6 +182,8 @@ torque = [0.1, 0]
     assert s.noise == NoiseConfig(0.01, 0.02, 0.1, 42)
     assert (s.controller.kind, s.controller.horizon, s.controller.formation_cost, s.controller.kp) == \
         ("nmpc", 20, False, 3.0)
+    assert s.controller.margin_sigmas == 2.0
+    assert s.estimator == EstimatorConfig(kind="ekf", position_std=0.02, torque_std=0.01)
     assert s.disturbances == (Disturbance("a", 0.0, 1.5, (0.1, 0.0)),)
     assert len(s.obstacles) == 2
 
@@ -311,6 +320,7 @@ BAD = [
     (MINIMAL + table("robot", "masss = 4.5"), "robot.masss"),
     (MINIMAL + table("noise", "sed = 1"), "noise.sed"),
     (MINIMAL + table("controller", "kindd = 'fl'"), "controller.kindd"),
+    (MINIMAL + table("estimator", "torque = 0.1"), "estimator.torque"),
     (MINIMAL + "[[obstacles]]\ncentre = [3.0, 3.0]\nradius = 1.0\n", "obstacles[1].centre"),
     (MINIMAL + '[[disturbances]]\nrobot = "a"\nstart = 1\nstop = 2\ntorque = [0, 0]\nsize = 1\n',
      "disturbances[1].size"),
@@ -362,6 +372,13 @@ BAD = [
     (MINIMAL + table("controller", 'kind = "pid"'), "controller.kind"),
     (MINIMAL + table("controller", "q = [1, 1, 1, 1, -1]"), "controller.q"),
     (MINIMAL + table("controller", "kp = 0"), "controller.kp"),
+    (MINIMAL + table("controller", "margin_sigmas = -1"), "controller.margin_sigmas"),
+    (MINIMAL + table("controller", "margin_sigmas = nan"), "controller.margin_sigmas"),
+    (MINIMAL + table("estimator", 'kind = "kalman"'), "estimator.kind"),
+    (MINIMAL + table("estimator", "kind = true"), "estimator.kind"),
+    (MINIMAL + table("estimator", "torque_std = 0"), "estimator.torque_std"),
+    (MINIMAL + table("estimator", "wheel_speed_std = -0.1"), "estimator.wheel_speed_std"),
+    (MINIMAL + "[[estimator]]\nkind = 'ekf'\n", "estimator"),
     (MINIMAL + table("simulation", "step_size = 0"), "simulation.step_size"),
     (MINIMAL + table("simulation", "step_size = -0.05"), "simulation.step_size"),
     (MINIMAL + table("simulation", "stop_time = 0.01"), "simulation.stop_time"),

@@ -5,16 +5,24 @@ references); robot i -> controller i (measured state) and -> every other
 controller (neighbour state); controller i -> robot i (torques) and -> every
 other controller (its plan).  Instance names: ``planner``, the robots' names,
 ``<robot>_controller`` (docs/design.md).
+
+With a state estimator (``[estimator] kind = "ekf"``) an ``<robot>_estimator``
+stands between robot i and the controllers: robot i -> estimator i (measured
+state), controller i -> estimator i (the torques it commands, which robot i
+applies), estimator i -> controller i (estimate and its standard deviations) and
+-> every other controller (neighbour state).  Without one the controllers'
+standard-deviation inputs stay unconnected (0: exact state); the FMUs are the
+same files either way.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from controllers import registry
+from controllers import estimation, registry
 from controllers.interface import (DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS, TORQUES,
                                    nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
-                                   planner_ref_port, ref_port)
+                                   planner_ref_port, ref_port, std_port)
 from wmr.params import parameter_names
 
 from ..scenario import Scenario
@@ -27,6 +35,11 @@ ROBOT_PARAMETER_NAMES = parameter_names(limits=False)
 SHARED_ROBOT_NAMES = parameter_names()
 
 
+#: the recorded outputs of an estimator: the estimate, its standard deviations, the disturbance's estimate, the NIS
+ESTIMATOR_RECORD = (STATE_SIGNALS + tuple(map(std_port, STATE_SIGNALS)) + tuple(f"dist_{t}" for t in TORQUES)
+                    + ("nis",))
+
+
 def controller_parameters(kind: str) -> tuple[str, ...]:
     """The tuning keys a controller FMU of ``kind`` takes as parameters (its settings' fields)."""
     return tuple(f.name for f in registry.get(kind).tuning())
@@ -36,6 +49,15 @@ def controller_name(robot: str) -> str:
     return f"{robot}_controller"
 
 
+def estimator_name(robot: str) -> str:
+    return f"{robot}_estimator"
+
+
+def has_estimator(s: Scenario) -> bool:
+    """Whether the scenario puts a state estimator in front of every controller."""
+    return s.estimator.kind != estimation.NONE
+
+
 @dataclass(frozen=True)
 class System:
     """Components, connections and the signals to record for one run."""
@@ -43,7 +65,7 @@ class System:
     components: tuple[ComponentSpec, ...]
     connections: tuple[Connection, ...]
     record: tuple[tuple[str, str], ...]
-    order: tuple[str, ...]  #: Gauss-Seidel order: planner, controllers, robots
+    order: tuple[str, ...]  #: Gauss-Seidel order: planner, estimators, controllers, robots
 
 
 def _robot_parameters(s: Scenario, names) -> dict:
@@ -86,8 +108,7 @@ def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     c = s.controller
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
     par.update(step_size=s.simulation.step_size, horizon=c.horizon, n_neighbours=len(s.robots) - 1,
-               formation_cost=c.formation_cost,
-               delay_steps=1 if s.simulation.stepping == "jacobi" else 0)
+               formation_cost=c.formation_cost, margin_sigmas=c.margin_sigmas, delay_steps=_delay_steps(s))
     settings = c.settings_for(c.kind)
     for name in controller_parameters(c.kind):
         value = getattr(settings, name)
@@ -99,19 +120,52 @@ def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     return ComponentSpec(controller_name(s.robots[index].name), fmu, par)
 
 
+def _delay_steps(s: Scenario) -> int:
+    """Steps between measurement and application of a command: 1 under Jacobi stepping, 0 under Gauss-Seidel."""
+    return 1 if s.simulation.stepping == "jacobi" else 0
+
+
+def _estimator_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
+    rs = s.robots[index]
+    par = _robot_parameters(s, ROBOT_PARAMETER_NAMES)
+    par.update(step_size=s.simulation.step_size, delay_steps=_delay_steps(s))
+    par.update({f"{sig}0": v for sig, v in zip(STATE_SIGNALS, tuple(rs.initial_pose) + (0.0, 0.0))})
+    settings = s.estimator.settings()
+    par.update({f.name: float(getattr(settings, f.name)) for f in fields(settings)})
+    return ComponentSpec(estimator_name(rs.name), fmu, par)
+
+
+def _state_source(s: Scenario, robot: str) -> tuple[str, str]:
+    """The component and the output suffix the controllers read robot ``robot``'s state from:
+    its estimator's estimate, or its measurement."""
+    return (estimator_name(robot), "") if has_estimator(s) else (robot, "_meas")
+
+
+def _estimator_connections(s: Scenario, name: str) -> list[Connection]:
+    est, ctrl = estimator_name(name), controller_name(name)
+    conns = [Connection(name, f"{sig}_meas", est, f"{sig}_meas") for sig in STATE_SIGNALS]
+    conns += [Connection(ctrl, tau, est, tau) for tau in TORQUES]
+    conns += [Connection(est, std_port(sig), ctrl, std_port(sig)) for sig in STATE_SIGNALS]
+    return conns
+
+
 def _connections(s: Scenario) -> list[Connection]:
     names = [r.name for r in s.robots]
     conns: list[Connection] = []
     for i, name in enumerate(names):
         ctrl = controller_name(name)
+        src, suffix = _state_source(s, name)
         conns += [Connection(PLANNER, planner_ref_port(i, sig, k), ctrl, ref_port(sig, k))
                   for sig in REF_SIGNALS for k in range(PREVIEW)]
-        conns += [Connection(name, f"{sig}_meas", ctrl, sig) for sig in STATE_SIGNALS]
+        conns += [Connection(src, f"{sig}{suffix}", ctrl, sig) for sig in STATE_SIGNALS]
         conns += [Connection(ctrl, tau, name, tau) for tau in TORQUES]
+        if has_estimator(s):
+            conns += _estimator_connections(s, name)
         neighbours = [j for j in range(len(names)) if j != i]
         for m, j in enumerate(neighbours):
             other = controller_name(names[j])
-            conns += [Connection(names[j], f"{sig}_meas", ctrl, nb_state_port(m, sig)) for sig in STATE_SIGNALS]
+            nb_src, nb_suffix = _state_source(s, names[j])
+            conns += [Connection(nb_src, f"{sig}{nb_suffix}", ctrl, nb_state_port(m, sig)) for sig in STATE_SIGNALS]
             conns += [Connection(PLANNER, planner_ref_port(j, sig, 0), ctrl, nb_ref_port(m, sig))
                       for sig in STATE_SIGNALS]
             conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
@@ -130,6 +184,8 @@ def _record(s: Scenario) -> list[tuple[str, str]]:
         rec += [(rs.name, f"{v}_meas") for v in STATE_SIGNALS]
         ctrl = controller_name(rs.name)
         rec += [(ctrl, v) for v in TORQUES + DIAGNOSTICS]
+        if has_estimator(s):
+            rec += [(estimator_name(rs.name), v) for v in ESTIMATOR_RECORD]
     return rec
 
 
@@ -142,5 +198,13 @@ def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
     components = [_planner_component(s, fmus["Planner"])]
     components += [_robot_component(s, i, fmus["Robot"]) for i in range(len(s.robots))]
     components += [_controller_component(s, i, fmus[model]) for i in range(len(s.robots))]
-    order = (PLANNER,) + tuple(controller_name(r.name) for r in s.robots) + tuple(r.name for r in s.robots)
+    estimators: tuple[str, ...] = ()
+    if has_estimator(s):
+        est_model = estimation.MODELS[s.estimator.kind]
+        if est_model not in fmus:
+            raise ValueError(f"estimator {s.estimator.kind!r} needs the {est_model} FMU, which is not built")
+        components += [_estimator_component(s, i, fmus[est_model]) for i in range(len(s.robots))]
+        estimators = tuple(estimator_name(r.name) for r in s.robots)
+    order = ((PLANNER,) + estimators + tuple(controller_name(r.name) for r in s.robots)
+             + tuple(r.name for r in s.robots))
     return System(tuple(components), tuple(_connections(s)), tuple(_record(s)), order)
