@@ -236,6 +236,27 @@ def test_tightened_controllers_keep_the_true_wheel_speeds_within_the_limit(built
 
 @pytest.mark.slow
 @pytest.mark.integration
+def test_gauss_seidel_stepping_with_estimators(built_fmus):
+    """Gauss-Seidel (estimators step before the controllers, delay_steps 0): in the macro step from
+    t_k an estimator predicts and corrects with the measurement at t_k, so its output recorded at
+    t_k+1 is its estimate of x(t_k), which the controllers use in that step: against the true state
+    at t_k, within 5 mm and 0.02 rad after the first second; the run keeps the limits."""
+    base = load_scenario("paper")
+    s = _with_estimator(dataclasses.replace(base, simulation=dataclasses.replace(base.simulation,
+                                                                                 stepping="gauss-seidel")))
+    out = run_scenario(s.with_overrides(controller_kind="fl", stop_time=6.0), built_fmus, None, progress=False)
+    assert out.completed, out.error
+    assert out.metrics["limits_respected"] == {"torque": True, "wheel_speed": True}
+    late = out.table.time[:-1] > 1.0
+    for r in s.robots:
+        est = estimator_name(r.name)
+        err = np.array([out.table.column(f"{est}.{v}")[1:] - out.table.column(f"{r.name}.{v}")[:-1]
+                        for v in STATE_SIGNALS])
+        assert np.all(np.abs(err[:2, late]) < 0.005) and np.all(np.abs(err[2, late]) < 0.02), r.name
+
+
+@pytest.mark.slow
+@pytest.mark.integration
 def test_estimator_state_in_the_paper_system(built_fmus, tmp_path):
     """The whole system with estimators (noisy robots, NMPC) saved at 10.5 s and restored:
     every output of every instance, estimators included, is reproduced exactly."""

@@ -24,7 +24,7 @@ from orchestrator.studies import run_folder
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
 BAD = "fl_bad_horizon"
-FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constraint")
+FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_noise_ekf", "fl_no_wheel_constraint")
 
 
 @pytest.fixture(scope="module")
@@ -53,13 +53,18 @@ def test_default_study_covers_the_paper():
     names = {r.name for r in runs}
     for kind in STUDY_KINDS:
         assert {f"{kind}_formation", f"{kind}_no_formation"} <= names
-    assert {"nmpc_noise", "fl_noise", "nmpc_no_wheel_constraint"} <= names
-    assert len(runs) == 11 and len(names) == 11
+    assert {"nmpc_noise", "fl_noise", "nmpc_noise_ekf", "fl_noise_ekf", "nmpc_no_wheel_constraint"} <= names
+    assert len(runs) == 13 and len(names) == 13
     free = next(r for r in runs if r.name == "nmpc_no_wheel_constraint")
     assert free.apply(load_scenario("paper")).controller.wheel_speed_constraint is False
     noisy = next(r for r in runs if r.name == "fl_noise").apply(load_scenario("paper"))
-    assert noisy.noise.position_std > 0 and noisy.controller.formation_cost
-    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise"]
+    assert noisy.noise.position_std > 0 and noisy.controller.formation_cost and noisy.estimator.kind == "none"
+    estimated = next(r for r in runs if r.name == "fl_noise_ekf").apply(load_scenario("paper"))
+    assert estimated.noise == noisy.noise and estimated.estimator.kind == "ekf"
+    n = estimated.noise  # the filter is told the sensors' noise
+    assert (estimated.estimator.position_std, estimated.estimator.heading_std, estimated.estimator.wheel_speed_std) \
+        == (n.position_std, n.heading_std, n.wheel_speed_std)
+    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise", "fl_noise_ekf"]
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -165,7 +170,7 @@ def test_claims_follow_the_metrics(study, tmp_path):
     for kind in ("mpc", "laguerre", "nmpc"):
         assert claims[f"a.{kind}"].verdict == NOT_RUN
     assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
-    assert claims["e"].verdict == REPRODUCED and "collision-free in 4 of 4 completed runs" in claims["e"].evidence
+    assert claims["e"].verdict == REPRODUCED and "collision-free in 5 of 5 completed runs" in claims["e"].evidence
     assert "NOT SAFE" not in claims["a.fl"].evidence
 
     copy = tmp_path / "copy"
@@ -198,3 +203,21 @@ def test_claims_follow_the_metrics(study, tmp_path):
     # a run without metrics backs no claim
     (copy / "runs" / "fl_no_formation" / "metrics.json").unlink()
     assert {c.id: c for c in claims_from_runs(copy)}["a.fl"].verdict == NOT_RUN
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, tmp_path):
+    out, _, _ = study
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # claim b counts the noise run with the estimator, reports the one on raw measurements without counting it
+    for name, verdict in (("fl_noise", REPRODUCED), ("fl_noise_ekf", NOT_REPRODUCED)):
+        run = json.loads((out / "runs" / name / "metrics.json").read_text())
+        exceeded = dict(run, max_abs_wheel_speed=12.5, limits_respected={"torque": True, "wheel_speed": False})
+        (copy / "runs" / name / "metrics.json").write_text(json.dumps(exceeded))
+        b = {c.id: c for c in claims_from_runs(copy)}["b"]
+        assert b.verdict == verdict, b.evidence
+        assert "on raw noisy measurements (no estimator, not counted): fl_noise" in b.evidence
+        assert "fl_noise_ekf" in b.evidence
+    assert "fl_noise 12.5 rad/s (EXCEEDED)" in b.evidence and "EXCEEDED in fl_noise_ekf: wheel speed 12.5" in b.evidence

@@ -20,6 +20,8 @@ function                    what                                        paper
 :func:`plot_wheel_speeds`   wheel speeds with and without the           Fig. 13
                             wheel-speed constraint
 :func:`plot_wheel_speed_tracking`  actual against desired wheel speeds  Fig. 14
+:func:`plot_estimated_wheel_speeds`  true and estimated wheel speeds     (noise study)
+                            under noise, limit and tightened limit
 :func:`plot_comparison`     bar chart: formation error, tracking IAE,   (Table 5)
                             control effort per controller
 ==========================  =========================================  ===================
@@ -52,7 +54,7 @@ from wmr.formation import pair_position_errors, tracking_error  # noqa: E402
 __all__ = [
     "Trace", "kind_colour", "kind_style", "DPI", "shade_disturbances", "plot_paths", "plot_formation_errors",
     "plot_tracking_errors", "plot_torques", "plot_wheel_speeds", "plot_wheel_speed_tracking",
-    "plot_comparison", "tracking_total", "effort_total",
+    "plot_estimated_wheel_speeds", "plot_comparison", "tracking_total", "effort_total",
 ]
 
 #: resolution of the saved figures [dots per inch]
@@ -363,6 +365,53 @@ def plot_wheel_speed_tracking(unconstrained: Trace, constrained: Trace, scenario
     """Actual (solid) and desired (dashed, the planner's reference) wheel speeds [rad/s] of every robot,
     (a) without and (b) with the wheel-speed constraint (the paper's order)."""
     return _wheel_panels([unconstrained, constrained], scenario, path, title, desired=True)
+
+
+# --------------------------------------------------------------------------- the noise study
+def plot_estimated_wheel_speeds(columns: Sequence[Trace], scenario: Scenario, path: str | PathLike, title: str,
+                                margin_sigmas: float, until: float | None = None) -> Path:
+    """True (solid) and estimated (dashed, ``<robot>_estimator.wR``, ``.wL``) wheel speeds [rad/s] of
+    every robot (rows), a column per trace, with the limit and, where the run has an estimator, the
+    tightened limit ``max_wheel_speed - margin_sigmas * max(wR_std, wL_std)`` the controller keeps the
+    estimate within (controllers.interface.tightened_wheel_speed_limit); a run without an estimator
+    shows its true wheel speeds only.  ``until`` [s] ends the time axis (default: the whole run)."""
+    names = [r.name for r in scenario.robots]
+    limit = scenario.robot.max_wheel_speed
+    fig, axes = plt.subplots(len(names), len(columns), figsize=(4.2 * len(columns), 2.4 * len(names)),
+                             squeeze=False, sharex=True, sharey=True)
+    for c, trace in enumerate(columns):
+        for n, name in enumerate(names):
+            ax = axes[n, c]
+            shade_disturbances(ax, scenario)
+            ax.axhline(limit, **_LIMIT_STYLE, label=f"limit {limit:g} rad/s")
+            if trace.has_data:
+                t, table, est = trace.table.time, trace.table, f"{name}_estimator"
+                for wheel, colour, side in (("wR", "C0", "right"), ("wL", "C1", "left")):
+                    ax.plot(t, _column(table, f"{name}.{wheel}"), color=colour, linewidth=1.1,
+                            label=f"{side} wheel {wheel}, true")
+                    if table.has(f"{est}.{wheel}"):
+                        ax.plot(t, _column(table, f"{est}.{wheel}"), color=colour, linestyle="--", linewidth=0.9,
+                                alpha=0.85, label=f"{side} wheel {wheel}, estimated")
+                if table.has(f"{est}.wR_std"):
+                    std = np.maximum(_column(table, f"{est}.wR_std"), _column(table, f"{est}.wL_std"))
+                    ax.plot(t, limit - margin_sigmas * std, color=_LIMIT_STYLE["color"], linewidth=0.8,
+                            label=f"tightened limit (limit - {margin_sigmas:g} std)")
+                peak = np.nanmax(np.abs(np.stack([_column(table, f"{name}.{w}") for w in ("wR", "wL")])))
+                ax.text(0.99, 0.04, f"max |w| {peak:.3f} rad/s", transform=ax.transAxes, ha="right", fontsize=7)
+            else:
+                _not_run(ax, trace)
+            ax.grid(True, linewidth=0.5, alpha=0.6)
+            if until is not None:
+                ax.set_xlim(0.0, until)
+            if c == 0:
+                ax.set_ylabel(f"{name}\nwheel speed [rad/s]")
+            if n == 0:
+                ax.set_title(trace.legend, fontsize=9)
+            if n == len(names) - 1:
+                ax.set_xlabel("time [s]")
+    fig.suptitle(title)
+    _legend_below(fig, axes, ncol=3)
+    return _save(fig, path)
 
 
 # --------------------------------------------------------------------------- comparison

@@ -36,6 +36,7 @@ import markdown
 import numpy as np
 from tqdm import tqdm
 
+from controllers import registry
 from wmr.formation import pair_position_errors
 
 from ...errors import shorten
@@ -45,8 +46,8 @@ from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
 from ..run_folder import OK, RUNNING, fresh_folder
 from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
-                    ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
-                    load_runs)
+                    ROLE_NOISE_ESTIMATED, ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun,
+                    _read_json, default_study, load_runs)
 
 __all__ = [
     "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "RunRecord", "load_runs",
@@ -78,6 +79,11 @@ FIGURES = {
                                                  "wheel-speed constraint, with the limit."),
     "fig14_wheel_speeds_actual_vs_desired": ("Fig. 14", "Actual (solid) and desired (dashed) wheel speeds (a) "
                                                         "without and (b) with the wheel-speed constraint."),
+    "fig_noise_wheel_speeds": ("Noise study", "Under measurement noise, NMPC and FL on the raw measurements and "
+                                              "with the state estimator: true (solid) and estimated (dashed) wheel "
+                                              "speeds of every robot, the limit and the tightened limit the "
+                                              "controller keeps the estimate within (start-up, where the wheels "
+                                              "reach their limit)."),
     "comparison": ("Table 5", "The controllers compared: formation error RMS, tracking IAE (sum over robots of "
                               "E1 + E2 + E3) and control effort (sum over robots of U1 + U2)."),
 }
@@ -203,17 +209,21 @@ def _not_counted(records: Sequence[RunRecord]) -> list[str]:
 
 
 def _claim_limits(records) -> Claim:
-    base = dict(id="b", claim="Torque and wheel-speed limits are respected (limits_respected): max_abs_torque <= "
-                              "max_torque in every run, max_abs_wheel_speed <= max_wheel_speed in every run with the "
-                              "wheel-speed constraint",
+    base = dict(id="b", claim="Torque and wheel-speed limits are respected (limits_respected) where the controller "
+                              "acts on exact states or, under measurement noise, on the state estimator's estimate: "
+                              "max_abs_torque <= max_torque in every such run, max_abs_wheel_speed <= max_wheel_speed "
+                              "in those with the wheel-speed constraint (runs on raw noisy measurements are reported, "
+                              "not counted)",
                 paper="Fig. 8: torques \"bounded so that the constraints are satisfied\"; Fig. 13: \"the velocities "
                       "cannot exceed the limits\"")
     usable = [r for r in records if r.usable]
-    if not usable:
-        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records))
+    counted = [r for r in usable if r.run.role != ROLE_NOISE]
+    if not counted:
+        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records) if not usable else
+                     "no completed run on exact or estimated states; " + _raw_noise_limits(usable))
 
     violations, torques, speeds, unconstrained = [], [], [], []
-    for r in usable:
+    for r in counted:
         m, lim = r.metrics, r.metrics["limits"]
         tau, w = m.get("max_abs_torque"), m.get("max_abs_wheel_speed")
         if tau is not None:
@@ -236,12 +246,30 @@ def _claim_limits(records) -> Claim:
         w, name, lim = max(speeds)
         parts.append(f"max |wheel speed| {_g(w)} rad/s ({name}) over {len(speeds)} constrained runs, "
                      f"limit {_g(lim)} rad/s")
+    estimated = [f"{r.run.name} {_g(r.metrics.get('max_abs_wheel_speed'))} rad/s" for r in counted
+                 if r.run.role == ROLE_NOISE_ESTIMATED]
+    if estimated:
+        parts.append("under noise with the state estimator: " + ", ".join(estimated))
     if unconstrained:
         parts.append("without the constraint (not checked): " + ", ".join(unconstrained))
+    raw = [r for r in usable if r.run.role == ROLE_NOISE]
+    if raw:
+        parts.append(_raw_noise_limits(raw))
     parts += _not_counted(records)
     if violations:
         parts.insert(0, "EXCEEDED in " + "; ".join(violations))
     return Claim(**base, verdict=NOT_REPRODUCED if violations else REPRODUCED, evidence="; ".join(parts))
+
+
+def _raw_noise_limits(runs: Sequence[RunRecord]) -> str:
+    """The limit verdicts of the noise runs on raw measurements, for claim b's evidence."""
+    cells = []
+    for r in runs:
+        m = r.metrics
+        w, tau = m.get("max_abs_wheel_speed"), m.get("max_abs_torque")
+        ok = (m.get("limits_respected") or {}).get("wheel_speed")
+        cells.append(f"{r.run.name} {_g(w)} rad/s ({'within' if ok else 'EXCEEDED'}), {_g(tau)} N.m")
+    return "on raw noisy measurements (no estimator, not counted): " + ", ".join(cells)
 
 
 def _claim_collisions(records) -> Claim:
@@ -296,29 +324,44 @@ def _claim_nmpc_best(records) -> Claim:
 
 
 def _claim_noise(records) -> Claim:
-    base = dict(id="d", claim="Under measurement noise NMPC does better than feedback linearisation: smaller "
-                              "tracking IAE (sum over robots of E1 + E2 + E3) and smaller formation error RMS",
+    base = dict(id="d", claim="Under measurement noise NMPC does better than feedback linearisation, both acting on "
+                              "the state estimator's estimate: smaller tracking IAE (sum over robots of E1 + E2 + E3) "
+                              "and smaller formation error RMS",
                 paper="announced in the introduction (\"a comparison between the NMPC and feedback linearization "
                       "in the presence of noise\"); its results are not in the text: tested in the direction of the "
                       "conclusion (\"the nonlinear model predictive control gives better results\")")
-    nmpc, fl = _find(records, ROLE_NOISE, "nmpc"), _find(records, ROLE_NOISE, "fl")
-    why = _missing(records, {"nmpc noise": nmpc, "fl noise": fl})
+    nmpc, fl = _find(records, ROLE_NOISE_ESTIMATED, "nmpc"), _find(records, ROLE_NOISE_ESTIMATED, "fl")
+    why = _missing(records, {"nmpc noise with estimator": nmpc, "fl noise with estimator": fl})
     if why:
         return Claim(**base, verdict=NOT_RUN, evidence=why)
     tn, tf = _tracking(nmpc.metrics)[0], _tracking(fl.metrics)[0]
     fn, ff = nmpc.metrics["formation_error_rms"], fl.metrics["formation_error_rms"]
     better_t, better_f = tn < tf, fn < ff
     verdict = REPRODUCED if better_t and better_f else NOT_REPRODUCED
-    noise = nmpc.run.noise
-    text = (f"with noise {noise.position_std:g} m / {noise.heading_std:g} rad / {noise.wheel_speed_std:g} rad/s "
-            f"(seed {noise.seed}): tracking IAE NMPC {_g(tn)} vs FL {_g(tf)} ({'NMPC' if better_t else 'FL'} "
-            f"better); formation error RMS NMPC {_g(fn)} m vs FL {_g(ff)} m ({'NMPC' if better_f else 'FL'} better)")
+    text = (f"with noise {_noise_text(nmpc.run.noise)} and the {nmpc.run.estimator} estimator: "
+            + _versus(nmpc.metrics, fl.metrics))
+    raw_n, raw_f = _find(records, ROLE_NOISE, "nmpc"), _find(records, ROLE_NOISE, "fl")
+    if raw_n and raw_f and raw_n.usable and raw_f.usable:
+        text += "; on the raw measurements (no estimator): " + _versus(raw_n.metrics, raw_f.metrics)
     clean_n, clean_f = _find(records, ROLE_NOMINAL, "nmpc", True), _find(records, ROLE_NOMINAL, "fl", True)
     if clean_n and clean_f and clean_n.usable and clean_f.usable:
-        text += (f"; without noise: tracking IAE NMPC {_g(_tracking(clean_n.metrics)[0])} vs FL "
-                 f"{_g(_tracking(clean_f.metrics)[0])}, formation error RMS NMPC "
-                 f"{_g(clean_n.metrics['formation_error_rms'])} m vs FL {_g(clean_f.metrics['formation_error_rms'])} m")
+        text += "; without noise: " + _versus(clean_n.metrics, clean_f.metrics)
     return Claim(**base, verdict=verdict, evidence=text + _unsafe_note(nmpc, fl))
+
+
+def _noise_text(noise) -> str:
+    if noise is None:
+        return "of the scenario"
+    return (f"{noise.position_std:g} m / {noise.heading_std:g} rad / {noise.wheel_speed_std:g} rad/s "
+            f"(seed {noise.seed})")
+
+
+def _versus(nmpc: dict, fl: dict) -> str:
+    """``tracking IAE NMPC a vs FL b (X better), formation error RMS ... (Y better)``."""
+    tn, tf = _tracking(nmpc)[0], _tracking(fl)[0]
+    fn, ff = nmpc["formation_error_rms"], fl["formation_error_rms"]
+    return (f"tracking IAE NMPC {_g(tn)} vs FL {_g(tf)} ({'NMPC' if tn < tf else 'FL'} better), formation error "
+            f"RMS NMPC {_g(fn)} m vs FL {_g(ff)} m ({'NMPC' if fn < ff else 'FL'} better)")
 
 
 def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
@@ -539,6 +582,7 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
     n = next((r.run.noise for r in records if r.run.role == ROLE_NOISE and r.run.noise), None) or STUDY_NOISE
     free = next((r.run.kind for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), CONSTRAINT_KIND)
     free = KIND_LABELS.get(free, free)
+    margin = registry.common_setting("margin_sigmas").default
     doc.table(["what", "paper", "chosen", "why"], [
         ["runs", "each controller without and with formation control, disturbance on robot 1; NMPC with and "
                  "without the velocity constraint; NMPC against FL under noise",
@@ -548,6 +592,12 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
          f"position {n.position_std:g} m, heading {n.heading_std:g} rad, wheel speed {n.wheel_speed_std:g} rad/s, "
          f"seed {n.seed} (the same noise for FL and NMPC)", "about 1 cm and 0.6 degree on the pose, 1 % of the "
                                                             "wheel-speed limit: visible but far from the formation's size"],
+        ["noise runs with a state estimator", "not given (the controllers act on the noisy measurements)",
+         f"NMPC and FL under the same noise once on the raw measurements and once on the estimate of an extended "
+         f"Kalman filter per robot (`[estimator] kind = \"ekf\"`, told the noise), the wheel-speed limit kept "
+         f"`controller.margin_sigmas` (default {margin:g}) standard deviations of the estimate inside",
+         "a controller acting on raw noise lets the true wheel speed pass its limit; claims b and d are decided "
+         "on the estimator's runs (docs/choices.md, \"State estimator and constraint tightening\")"],
         ["control effort U1, U2 (Table 5)", "not defined", "integral of tauR^2 and tauL^2 over the run "
                                                             "[N^2.m^2.s] (`robots.<name>.control_effort`)",
          "the energy-like effort of each wheel"],
@@ -689,6 +739,7 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
                                                f"Wheel speeds, {label}, formation term on")
             out[tracking] = rf.plot_wheel_speed_tracking(off, on, scenario, fig_dir / f"{tracking}.png",
                                                          f"Actual and desired wheel speeds, {label}, formation term on")
+    out["fig_noise_wheel_speeds"] = _noise_wheel_speeds(records, scenario, tables, fig_dir, rf)
     groups = {}
     has_noise = any(r.run.role == ROLE_NOISE for r in records)
     for k in kinds:
@@ -701,6 +752,30 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
     out["comparison"] = rf.plot_comparison(groups, fig_dir / "comparison.png",
                                            "Controllers compared (disturbance on, completed runs only)")
     return out
+
+
+def _noise_wheel_speeds(records, scenario: Scenario, tables: dict, fig_dir: Path, rf) -> str | Path:
+    """The noise study's wheel-speed figure: a column per noise run (raw, then with the estimator, per
+    kind); the time axis ends 1 s after the last sample within 1 rad/s of the limit (at least 5 s)."""
+    stem = "fig_noise_wheel_speeds"
+    runs = [r for k in STUDY_KINDS for role in (ROLE_NOISE, ROLE_NOISE_ESTIMATED)
+            if (r := _find(records, role, k)) is not None]
+    if not runs:
+        return "not drawn: the study has no noise run"
+    columns = [_trace(r, f"{KIND_LABELS.get(r.run.kind, r.run.kind)}, "
+                         + ("estimator" if r.run.role == ROLE_NOISE_ESTIMATED else "raw measurements"),
+                      "C0", tables) for r in runs]
+    if not any(c.has_data for c in columns):
+        return "not drawn: no noise run recorded any data (see Runs)"
+    near = [c.table.time[np.any([np.abs(c.table.column(f"{rs.name}.{w}")) > scenario.robot.max_wheel_speed - 1.0
+                                 for rs in scenario.robots for w in ("wR", "wL")], axis=0)]
+            for c in columns if c.has_data]
+    last = max((float(t[-1]) for t in near if len(t)), default=4.0)
+    margin = next((r.run.apply(scenario).controller.margin_sigmas for r in runs if r.run.role == ROLE_NOISE_ESTIMATED),
+                  scenario.controller.margin_sigmas)
+    return rf.plot_estimated_wheel_speeds(columns, scenario, fig_dir / f"{stem}.png",
+                                          "Wheel speeds under measurement noise, formation term on", margin,
+                                          until=max(5.0, last + 1.0))
 
 
 def _claims_rows(claims: Sequence[Claim]):

@@ -15,7 +15,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from controllers import registry
+from controllers import estimation, registry
 
 from ...errors import shorten
 from ...scenario import NoiseConfig, Scenario
@@ -32,12 +32,15 @@ STUDY_NOISE = NoiseConfig(position_std=0.01, heading_std=0.01, wheel_speed_std=0
 CONSTRAINT_KIND = "nmpc"
 #: controllers compared under measurement noise (the paper: NMPC against feedback linearisation)
 NOISE_KINDS = ("nmpc", "fl")
+#: the state estimator of the noise runs that have one (controllers.estimation)
+STUDY_ESTIMATOR = "ekf"
 #: what a run stands for in the study
 ROLE_NOMINAL = "nominal"  # the scenario as given (disturbance on), formation term on or off
-ROLE_NOISE = "noise"  # formation term on, with STUDY_NOISE
+ROLE_NOISE = "noise"  # formation term on, with STUDY_NOISE, the controller on the raw measurements
+ROLE_NOISE_ESTIMATED = "noise_estimated"  # the same with the state estimator between robot and controller
 ROLE_NO_WHEEL_CONSTRAINT = "no_wheel_constraint"  # formation term on, wheel-speed constraint off
 ROLE_EXTRA = "extra"  # anything else: reported, used by no claim
-ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
+ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NOISE_ESTIMATED, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
 
 
 # =========================================================================== the study
@@ -57,6 +60,9 @@ class StudyRun:
         Measurement noise replacing the scenario's ``[noise]``; None keeps the scenario's.
     wheel_speed_constraint : bool
         ``controller.wheel_speed_constraint`` (the MPCs' |w| <= max_wheel_speed; FL ignores it).
+    estimator : str
+        ``estimator.kind`` (``"none"``: the scenario's estimator; ``"ekf"``: an extended Kalman
+        filter per robot, told the run's measurement noise).
     role : str
         One of :data:`ROLES`: which claims may use the run.
     overrides : tuple of (table, field, value)
@@ -69,6 +75,7 @@ class StudyRun:
     formation_cost: bool = True
     noise: NoiseConfig | None = None
     wheel_speed_constraint: bool = True
+    estimator: str = estimation.NONE
     role: str = ROLE_NOMINAL
     overrides: tuple = ()
 
@@ -77,6 +84,8 @@ class StudyRun:
             raise ValueError(f"study run name {self.name!r}: expected letters, digits, '_' or '-'")
         if self.role not in ROLES:
             raise ValueError(f"study run {self.name}: role {self.role!r} is not one of {ROLES}")
+        if self.estimator not in estimation.KINDS:
+            raise ValueError(f"study run {self.name}: estimator {self.estimator!r} is not one of {estimation.KINDS}")
         object.__setattr__(self, "overrides", tuple(tuple(o) for o in self.overrides))
 
     def apply(self, base: Scenario) -> Scenario:
@@ -85,6 +94,10 @@ class StudyRun:
         s = replace(s, controller=s.controller.with_values(wheel_speed_constraint=self.wheel_speed_constraint))
         if self.noise is not None:
             s = replace(s, noise=self.noise)
+        if self.estimator != estimation.NONE:
+            told = {f: getattr(s.noise, f) for f in ("position_std", "heading_std", "wheel_speed_std")
+                    if getattr(s.noise, f) > 0}  # the filter assumes the sensors' noise where there is any
+            s = replace(s, estimator=replace(s.estimator, kind=self.estimator, **told))
         for table, name, value in self.overrides:
             record = getattr(s, table)
             changed = record.with_values(**{name: value}) if table == "controller" else replace(record, **{name: value})
@@ -98,6 +111,8 @@ class StudyRun:
             n = self.noise
             parts.append(f"noise {n.position_std:g} m, {n.heading_std:g} rad, {n.wheel_speed_std:g} rad/s "
                          f"(seed {n.seed})")
+        if self.estimator != estimation.NONE:
+            parts.append(f"state estimator {self.estimator}")
         if not self.wheel_speed_constraint:
             parts.append("no wheel-speed constraint")
         parts += [f"{t}.{f} = {v!r}" for t, f, v in self.overrides]
@@ -133,13 +148,15 @@ def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfi
     constraint_kind : str
         Controller run again without the wheel-speed constraint (Figs. 13, 14).
     noise_kinds : sequence of str
-        Controllers run again under ``noise`` (the paper: NMPC and FL).
+        Controllers run again under ``noise`` (the paper: NMPC and FL), on the raw
+        measurements and with the state estimator :data:`STUDY_ESTIMATOR`.
 
     Returns
     -------
     list of StudyRun
         For every kind: ``<kind>_formation`` and ``<kind>_no_formation``; for the
-        noise kinds ``<kind>_noise``; for the constraint kind ``<kind>_no_wheel_constraint``.
+        noise kinds ``<kind>_noise`` and ``<kind>_noise_ekf``; for the constraint kind
+        ``<kind>_no_wheel_constraint``.
     """
     kinds = [k for k in STUDY_KINDS if k in set(controllers)]
     runs: list[StudyRun] = []
@@ -149,6 +166,8 @@ def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfi
     for kind in noise_kinds:
         if kind in kinds:
             runs.append(StudyRun(f"{kind}_noise", kind, noise=noise, role=ROLE_NOISE))
+            runs.append(StudyRun(f"{kind}_noise_{STUDY_ESTIMATOR}", kind, noise=noise, estimator=STUDY_ESTIMATOR,
+                                 role=ROLE_NOISE_ESTIMATED))
     if constraint_kind in kinds:
         runs.append(StudyRun(f"{constraint_kind}_no_wheel_constraint", constraint_kind,
                              wheel_speed_constraint=False, role=ROLE_NO_WHEEL_CONSTRAINT))
