@@ -70,7 +70,7 @@ from wmr.params import RobotParams
 
 from . import state as st
 from .discretisation import NU, NX, RK4Map
-from .settings import gain, setting
+from .settings import NON_NEGATIVE, POSITIVE, gain, setting
 
 #: largest RK4 sub-step [s] of the filter's prediction: one step per 0.05 s sample, whose
 #: map differs from the plant's (20 sub-steps) by 5e-7 in a wheel speed, far below any noise
@@ -94,21 +94,22 @@ class EKFSettings:
     """
 
     position_std: float = setting(0.01, "m", "Standard deviation of the x and y measurement noise the filter "
-                                             "assumes")
+                                             "assumes", POSITIVE)
     heading_std: float = setting(0.01, "rad", "Standard deviation of the heading measurement noise the filter "
-                                              "assumes")
+                                              "assumes", POSITIVE)
     wheel_speed_std: float = setting(0.1, "rad/s", "Standard deviation of the wheel-speed measurement noise the "
-                                                   "filter assumes")
+                                                   "filter assumes", POSITIVE)
     torque_std: float = setting(0.005, "N.m", "Process noise: standard deviation of an unknown torque on each "
-                                              "wheel, new every sample (unmodelled torques)")
+                                              "wheel, new every sample (unmodelled torques)", POSITIVE)
     disturbance_std: float = setting(0.03, "N.m", "Standard deviation of a persistent unknown torque on each wheel, "
-                                                  "estimated with the state (0: none)")
-    disturbance_time: float = setting(10.0, "s", "Correlation time of the persistent unknown torque")
+                                                  "estimated with the state (0: none)", NON_NEGATIVE)
+    disturbance_time: float = setting(10.0, "s", "Correlation time of the persistent unknown torque",
+                                       POSITIVE)
 
     def __post_init__(self) -> None:
-        for name in ("position_std", "heading_std", "wheel_speed_std", "torque_std", "disturbance_time"):
+        for name in ("position_std", "heading_std", "wheel_speed_std", "torque_std", "disturbance_std",
+                     "disturbance_time"):
             gain(self, name)
-        gain(self, "disturbance_std", allow_zero=True)
 
     def measurement_covariance(self) -> np.ndarray:
         """``R`` (5, 5) [m^2, m^2, rad^2, (rad/s)^2, (rad/s)^2], diagonal."""

@@ -23,14 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from wmr.config import ConfigError, check_positive
+from wmr.config import ConfigError, check_range, range_of
 
 from .feedback_linearization import FLGains, feedback_linearization
 from .interface import DEFAULT_MARGIN_SIGMAS, MAX_HORIZON
 from .laguerre_mpc import LaguerreSettings, laguerre_mpc
 from .linear_mpc import LinearMPCSettings, linear_mpc
 from .nmpc import NMPCTuning, nonlinear_mpc
-from .settings import check_bool, check_integer, setting
+from .settings import NON_NEGATIVE, Range, check_bool, check_integer, setting
 
 
 @dataclass(frozen=True)
@@ -147,12 +147,12 @@ class _Common:
     """The ``[controller]`` keys every kind shares."""
 
     kind: str = setting("fl", None, "Controller kind")
-    horizon: int = setting(10, None, f"Prediction horizon Np (paper, simulation section: Np = 10); "
-                                     f"1..{MAX_HORIZON}")
+    horizon: int = setting(10, None, "Prediction horizon Np (paper, simulation section: Np = 10)",
+                           Range(1, MAX_HORIZON))
     formation_cost: bool = setting(True, None, "Include the formation term (eqs. 56, 70) / formation coupling")
     margin_sigmas: float = setting(DEFAULT_MARGIN_SIGMAS, "1", "Constraint tightening: the wheel-speed limit is kept "
                                    "on the state estimate minus this many of its standard deviations (no effect "
-                                   "without an [estimator])")
+                                   "without an [estimator])", NON_NEGATIVE)
 
 
 #: the common keys of the ``[controller]`` table besides ``kind``
@@ -197,9 +197,10 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ConfigError("kind", "one of " + ", ".join(_KINDS), self.kind)
-        check_integer("horizon", self.horizon, 1, MAX_HORIZON)
+        bounds = range_of(_Common, "horizon")
+        check_integer("horizon", self.horizon, int(bounds.low), int(bounds.high))
         check_bool("formation_cost", self.formation_cost)
-        check_positive("margin_sigmas", self.margin_sigmas, allow_zero=True)
+        check_range(self, "margin_sigmas", range_of(_Common, "margin_sigmas"))
         object.__setattr__(self, "margin_sigmas", float(self.margin_sigmas))
         given = dict(self.tuning)
         owners = _tuning_owners()

@@ -20,6 +20,7 @@ from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
 from orchestrator.scenario import load_scenario
 from orchestrator.studies import run_folder
+from system_tools import require
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
@@ -150,8 +151,8 @@ def test_report_holds_table5_claims_and_figures(study):
         assert ("| yes |" in row) == run["safe"] and ("| **NO**: " in row) == (not run["safe"]), row
     # the Table 5 analogue holds the numbers of metrics.json
     m = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
-    u1 = m["robots"]["robot1"]["control_effort"][0]
-    e3 = m["robots"]["robot1"]["tracking_iae"][2]
+    u1 = m["robots"]["robot1"]["control_effort"]["tauR"]
+    e3 = m["robots"]["robot1"]["tracking_iae"]["phi"]
     assert f"| FL | robot1 | {u1:.4f} |" in md and f"{e3:.4f}" in md
 
 
@@ -164,9 +165,12 @@ def test_claims_follow_the_metrics(study, tmp_path):
         {k: c.verdict for k, c in claims.items()}
     on = json.loads((out / "runs" / "fl_formation" / "metrics.json").read_text())
     off = json.loads((out / "runs" / "fl_no_formation" / "metrics.json").read_text())
-    expected = REPRODUCED if on["formation_error_rms"] < off["formation_error_rms"] else NOT_REPRODUCED
-    assert claims["a.fl"].verdict == expected
-    assert f"{on['formation_error_rms']:.4g}" in claims["a.fl"].evidence
+    late_on, late_off = on["from_disturbance"], off["from_disturbance"]
+    expected = REPRODUCED if late_on["formation_error_rms"] < late_off["formation_error_rms"] else NOT_REPRODUCED
+    assert claims["a.fl"].verdict == expected  # decided from the disturbance on
+    assert f"decided from the disturbance's start (t = {late_on['start']:g} s) on" in claims["a.fl"].evidence
+    assert f"{late_on['formation_error_rms']:.4g}" in claims["a.fl"].evidence
+    assert f"{on['formation_error_rms']:.4g}" in claims["a.fl"].evidence  # the whole run is shown too
     for kind in ("mpc", "laguerre", "nmpc"):
         assert claims[f"a.{kind}"].verdict == NOT_RUN
     assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
@@ -176,11 +180,12 @@ def test_claims_follow_the_metrics(study, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     # the formation term now makes things worse, and one torque exceeds its limit
-    edited = dict(on, formation_error_rms=10 * off["formation_error_rms"], max_abs_torque=1.0)
+    worse = 10 * late_off["formation_error_rms"]
+    edited = dict(on, from_disturbance=dict(late_on, formation_error_rms=worse), max_abs_torque=1.0)
     (copy / "runs" / "fl_formation" / "metrics.json").write_text(json.dumps(edited))
     changed = {c.id: c for c in claims_from_runs(copy)}
     assert changed["a.fl"].verdict == NOT_REPRODUCED
-    assert f"{10 * off['formation_error_rms']:.4g}" in changed["a.fl"].evidence
+    assert f"{worse:.4g}" in changed["a.fl"].evidence
     assert changed["b"].verdict == NOT_REPRODUCED and "fl_formation" in changed["b"].evidence
     # and the regenerated report says so
     built = build_report(copy, load_scenario("paper"))
@@ -221,3 +226,43 @@ def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, t
         assert "on raw noisy measurements (no estimator, not counted): fl_noise" in b.evidence
         assert "fl_noise_ekf" in b.evidence
     assert "fl_noise 12.5 rad/s (EXCEEDED)" in b.evidence and "EXCEEDED in fl_noise_ekf: wheel speed 12.5" in b.evidence
+
+
+# --------------------------------------------------------------------------- the page in a browser
+def open_in_chromium(page, screenshot, user_data_dir):
+    """Load ``page`` in headless Chromium (Debian's, driven by its chromedriver) and save a screenshot;
+    return every image's (src, naturalWidth, complete)."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    chromium, chromedriver = require("chromium", "chromedriver")
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=1400,1000",
+                 f"--user-data-dir={user_data_dir}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(chromedriver), options=options)
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(page.resolve().as_uri())
+        driver.execute_script("return Promise.all(Array.from(document.images).map(i => i.decode().catch(() => 0)))")
+        assert driver.save_screenshot(str(screenshot))
+        return driver.execute_script(
+            "return Array.from(document.images).map(i => [i.getAttribute('src'), i.naturalWidth, i.complete])")
+    finally:
+        driver.quit()
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_report_page_loads_every_image_in_a_browser(study, tmp_path):
+    out, _, _ = study
+    images = open_in_chromium(out / "report.html", tmp_path / "report.png", tmp_path / "chromium-profile")
+    assert (tmp_path / "report.png").read_bytes()[:8] == PNG_SIGNATURE
+    sources = [src for src, _, _ in images]
+    for stem in FIGURES:
+        assert f"figures/{stem}.png" in sources, stem
+    assert "figures/system.svg" in sources and "figures/run.gif" in sources  # diagram and animation inline
+    broken = [src for src, width, complete in images if not (complete and width > 0)]
+    assert not broken, f"images that did not load: {broken}"
