@@ -939,5 +939,6 @@ def scenario_to_toml(s: Scenario) -> str:
         lines += _toml_table("[[disturbances]]", _record_values(d))
     lines += _toml_table("[noise]", _record_values(s.noise))
     lines += _toml_table("[controller]", {"kind": c.kind, "horizon": c.horizon, "formation_cost": c.formation_cost,
-                                          **dict(c.tuning)})
+                                          "margin_sigmas": c.margin_sigmas, **dict(c.tuning)})
+    lines += _toml_table("[estimator]", {"kind": s.estimator.kind, **_record_values(s.estimator.settings())})
     return "\n".join(lines)

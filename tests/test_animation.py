@@ -8,13 +8,18 @@ from PIL import Image
 
 from orchestrator import cli
 from orchestrator.results.animation import frame_indices
-from orchestrator.scenario import load_scenario, scenario_from_dict, scenario_to_toml
+from orchestrator.scenario import EstimatorConfig, load_scenario, scenario_from_dict, scenario_to_toml
 
 
-@pytest.mark.parametrize("name", ["paper", "five_robots"])
+@pytest.mark.parametrize("name", ["paper", "five_robots", "estimator"])
 def test_the_written_scenario_reads_back_equal(name):
-    s = load_scenario("paper") if name == "paper" else load_scenario("examples/five_robots.toml")
+    s = load_scenario("examples/five_robots.toml") if name == "five_robots" else load_scenario("paper")
     s = s.with_overrides(controller_kind="nmpc", formation_cost=False, stop_time=12.5)
+    if name == "estimator":  # every key of [estimator] and margin_sigmas away from their defaults
+        s = dataclasses.replace(s, controller=s.controller.with_values(margin_sigmas=2.5),
+                                estimator=EstimatorConfig(kind="ekf", position_std=0.02, heading_std=0.03,
+                                                          wheel_speed_std=0.2, torque_std=0.01, disturbance_std=0.0,
+                                                          disturbance_time=4.0))
     back = scenario_from_dict(tomllib.loads(scenario_to_toml(s)), "written")
     assert dataclasses.replace(back, source=s.source) == s
 

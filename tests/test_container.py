@@ -3,6 +3,7 @@ a tool that imports one FMU runs the complete system, as ``formation run --syste
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from fmpy.validation import validate_fmu
 from orchestrator import cli
 from orchestrator.cosim.ssp import read_ssp, recorded_outputs
 from orchestrator.results.metrics import RunTable
+from orchestrator.scenario import EstimatorConfig, load_scenario, scenario_to_toml
 
 pytestmark = pytest.mark.integration
 
@@ -77,6 +79,36 @@ def test_fmpy_simulate_of_the_container_equals_run_system(paper, tmp_path):
     compared = [c for c in ours.columns if not c.endswith(".solve_time")]
     assert len(ours) == len(theirs["time"]) == int(STOP) * 20 + 1 and len(compared) >= 70
     np.testing.assert_array_equal(theirs["time"], ours.time)
+    worst = max(float(np.abs(theirs[c] - ours.column(c)).max()) for c in compared)
+    assert worst <= 1e-12, worst
+
+
+@pytest.mark.slow
+def test_the_container_includes_the_estimators_and_equals_run_system(fmu_dir, tmp_path):
+    """A scenario with ``[estimator] kind = "ekf"`` under noise: the container embeds an Estimator per
+    robot (10 instances) and ``fmpy simulate`` of it equals ``formation run --system`` on the SSP in
+    every recorded signal, the estimators' included, to 1e-12 (3 s)."""
+    paper = load_scenario("paper")
+    noise = dataclasses.replace(paper.noise, position_std=0.01, heading_std=0.01, wheel_speed_std=0.1, seed=3)
+    toml = tmp_path / "estimated.toml"
+    toml.write_text(scenario_to_toml(dataclasses.replace(paper, noise=noise, estimator=EstimatorConfig(kind="ekf"))))
+    for suffix in ("ssp", "fmu"):
+        assert cli.main(["system", "--quiet", "--scenario", str(toml), "--stop-time", "3", "--fmu-dir", str(fmu_dir),
+                         "--out", str(tmp_path / f"estimated.{suffix}")]) == 0
+    system = read_ssp(tmp_path / "estimated.ssp")
+    estimators = [c for c in system.components if c.name.endswith("_estimator")]
+    assert len(estimators) == 3 and len(system.components) == 10
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "GLIBC_TUNABLES")}
+    fmpy = Path(sys.executable).parent / "fmpy"
+    done = subprocess.run([sys.executable, str(fmpy), "simulate", str(tmp_path / "estimated.fmu"), "--output-file",
+                           "estimated.csv"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    theirs = _read_fmpy_csv(tmp_path / "estimated.csv")
+    assert cli.main(["run", "--system", str(tmp_path / "estimated.ssp"), "--out", str(tmp_path / "ours"),
+                     "--quiet"]) == 0
+    ours = RunTable.from_csv(tmp_path / "ours" / "trajectories.csv")
+    compared = [c for c in ours.columns if not c.endswith(".solve_time")]
+    assert sum(c.startswith("robot2_estimator.") for c in compared) >= 13
     worst = max(float(np.abs(theirs[c] - ours.column(c)).max()) for c in compared)
     assert worst <= 1e-12, worst
 

@@ -228,6 +228,32 @@ def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, t
     assert "fl_noise 12.5 rad/s (EXCEEDED)" in b.evidence and "EXCEEDED in fl_noise_ekf: wheel speed 12.5" in b.evidence
 
 
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_noise_study_table_compares_raw_and_estimated_runs(study):
+    """The noise study's rows: FL on the raw measurements and with the estimator, the limit numbers of
+    metrics.json, and what the controller acts on against the true state: the estimate's wheel-speed
+    error RMS below the measurement's (the sensors' 0.1 rad/s), its position error below the sensors'
+    1 cm (sqrt(2) cm RMS over x and y)."""
+    out, _, _ = study
+    records = report.load_runs(out)
+    rows = report.noise_rows(records, ["robot1", "robot2", "robot3"])
+    assert [r[:2] for r in rows] == [["FL", "raw measurements"], ["FL", "state estimate (EKF)"]]
+    md = (out / "report.md").read_text()
+    assert "The noise study: raw measurements against the state estimator" in md
+    errors = {}
+    for row, name in zip(rows, ("fl_noise", "fl_noise_ekf")):
+        m = json.loads((out / "runs" / name / "metrics.json").read_text())
+        assert row[2] == f"{m['max_abs_wheel_speed']:.5g}"
+        assert row[3] == ("yes" if m["limits_respected"]["wheel_speed"] else "**NO**")
+        assert "| " + " | ".join(row) + " |" in md
+        rms, _ = row[7].split(" / ")
+        errors[name] = float(rms), float(row[8])
+    assert 0.08 < errors["fl_noise"][0] < 0.12 and 12.0 < errors["fl_noise"][1] < 16.0  # the sensors' noise
+    assert errors["fl_noise_ekf"][0] < 0.7 * errors["fl_noise"][0]
+    assert errors["fl_noise_ekf"][1] < 0.7 * errors["fl_noise"][1]
+
+
 # --------------------------------------------------------------------------- the page in a browser
 def open_in_chromium(page, screenshot, user_data_dir):
     """Load ``page`` in headless Chromium (Debian's, driven by its chromedriver) and save a screenshot;

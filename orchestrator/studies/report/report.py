@@ -432,6 +432,56 @@ def table5_rows(records: Sequence[RunRecord], robot_names: Sequence[str], format
     return rows
 
 
+# =========================================================================== the noise study
+NOISE_HEADER = ["controller", "acts on", "max true |wheel speed| [rad/s]", "wheel-speed limit kept",
+                "max |torque| [N.m]", "tracking IAE [m.s + rad.s]", "formation RMS [m]",
+                "what it acts on: wheel-speed error RMS / max [rad/s]", "position error RMS [mm]", "goal, safe"]
+
+
+def noise_rows(records: Sequence[RunRecord], robot_names: Sequence[str], kinds: Sequence[str] = STUDY_KINDS
+               ) -> list[list[str]]:
+    """Rows of the noise study: per noise kind, its run on the raw measurements and its run with the
+    state estimator.  The limit, tracking and formation numbers come from ``metrics.json``; the errors
+    of what the controller acts on against the true state from ``trajectories.csv``: the measurement
+    (``<robot>.wR_meas``) or the estimate (``<robot>_estimator.wR``) against ``<robot>.wR``."""
+    rows = []
+    for kind in kinds:
+        for role, acts_on in ((ROLE_NOISE, "raw measurements"), (ROLE_NOISE_ESTIMATED, "state estimate (EKF)")):
+            rec = _find(records, role, kind)
+            if rec is None:
+                continue
+            label = KIND_LABELS.get(kind, kind)
+            if not rec.usable:
+                rows.append([label, acts_on] + ["failed"] * (len(NOISE_HEADER) - 2))
+                continue
+            m = rec.metrics
+            kept = (m.get("limits_respected") or {}).get("wheel_speed")
+            seen = "{n}_estimator.{v}" if role == ROLE_NOISE_ESTIMATED else "{n}.{v}_meas"
+            rows.append([label, acts_on, _g(m.get("max_abs_wheel_speed"), 5), "yes" if kept else "**NO**",
+                         _g(m.get("max_abs_torque")), _g(_tracking(m)[0]), _g(m.get("formation_error_rms")),
+                         *_seen_errors(rec, robot_names, seen),
+                         f"{'yes' if m.get('goal_reached') else 'no'}, {'yes' if m.get('safe') else 'no'}"])
+    return rows
+
+
+def _seen_errors(rec: RunRecord, robot_names: Sequence[str], seen: str) -> tuple[str, str]:
+    """Table cells: the wheel-speed error RMS / max [rad/s] and the position error RMS [mm] (per robot,
+    over x and y) of the signals ``seen`` (``"{n}_estimator.{v}"``: robot ``n``'s variable ``v``) against
+    the true state, over every robot and sample; "n/a" when the trajectories cannot be read."""
+    try:
+        table = RunTable.from_csv(rec.folder / "trajectories.csv")
+
+        def error(n, v):
+            return table.column(seen.format(n=n, v=v)) - table.column(f"{n}.{v}")
+
+        w = np.concatenate([error(n, v) for n in robot_names for v in ("wR", "wL")])
+        p = np.concatenate([np.hypot(error(n, "x"), error(n, "y")) for n in robot_names])
+    except (OSError, ValueError, KeyError):
+        return "n/a", "n/a"
+    return (f"{_g(float(np.sqrt(np.mean(w ** 2))), 3)} / {_g(float(np.max(np.abs(w))), 3)}",
+            _g(1000.0 * float(np.sqrt(np.mean(p ** 2))), 3))
+
+
 # =========================================================================== a small document model
 @dataclass
 class _Doc:
@@ -949,6 +999,16 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
                      (False, "Without the formation term (case a)")):
         doc.h(3, what)
         doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
+
+    noise = noise_rows(records, names)
+    if noise:
+        doc.h(2, "The noise study: raw measurements against the state estimator")
+        doc.p("NMPC and FL under the same measurement noise, formation term on, disturbance on: once acting on the "
+              "raw measurements, once on the estimate of an extended Kalman filter per robot (`[estimator] kind = "
+              "\"ekf\"`, told the noise), whose standard deviations tighten the wheel-speed limit by "
+              "`controller.margin_sigmas` of them. The true wheel speeds are the robots' (`<robot>.wR`, `.wL`), not "
+              "what the controllers see. Tracking IAE: sum over robots of E1 + E2 + E3, whole run.")
+        doc.table(NOISE_HEADER, noise)
 
     doc.h(2, "The system")
     diagram = scenario_diagram(scenario)
