@@ -222,16 +222,39 @@ def test_noise_free_run_estimates_the_true_state_and_the_disturbance(built_fmus)
 @pytest.mark.integration
 @pytest.mark.parametrize("kind", registry.kind_names())
 def test_tightened_controllers_keep_the_true_wheel_speeds_within_the_limit(built_fmus, kind):
-    """Noise 1 cm / 0.01 rad / 0.1 rad/s, the estimator on, three noise seeds: over the start-up
+    """Noise 1 cm / 0.01 rad / 0.1 rad/s, the estimator on, five noise seeds: over the start-up
     (the first 4 s, when the wheels reach their limit) no true wheel speed exceeds 12 rad/s and
     no torque 0.25 N.m.  (The 50-seed sweep of the whole run is examples/sweep_estimator.toml.)"""
     base = load_scenario("paper").with_overrides(controller_kind=kind, stop_time=4.0)
-    for seed in (11, 12, 13):
+    for seed in (11, 12, 13, 14, 15):
         s = _with_estimator(base, seed=seed)
         out = run_scenario(s, built_fmus, None, progress=False)
         assert out.completed, out.error
         assert _max_true_wheel_speed(out.table, s) <= s.robot.max_wheel_speed
         assert out.metrics["limits_respected"] == {"torque": True, "wheel_speed": True}
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.parametrize("kind", registry.kind_names())
+def test_without_an_estimator_the_margin_changes_no_result(built_fmus, kind):
+    """The paper scenario (no [estimator]) through the FMUs, 3 s: margin_sigmas 0 and 5 give the
+    same trajectories as the default, bit for bit (the controllers' *_std inputs are unconnected,
+    0: the wheel-speed limit is the limit itself), so a scenario without an estimator runs as
+    before the estimator existed; solve times aside (wall clock)."""
+    base = load_scenario("paper").with_overrides(controller_kind=kind, stop_time=3.0)
+    tables = []
+    for margin in (base.controller.margin_sigmas, 0.0, 5.0):
+        s = dataclasses.replace(base, controller=base.controller.with_values(margin_sigmas=margin))
+        out = run_scenario(s, built_fmus, None, progress=False)
+        assert out.completed, out.error
+        tables.append(out.table)
+    columns = [c for c in tables[0].columns if not c.endswith(".solve_time")]
+    assert any(c.endswith("_controller.tauR") for c in columns)
+    for other in tables[1:]:
+        assert other.columns == tables[0].columns
+        for c in columns:
+            np.testing.assert_array_equal(other.column(c), tables[0].column(c), err_msg=c)
 
 
 @pytest.mark.slow
