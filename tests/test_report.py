@@ -232,9 +232,9 @@ def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, t
 @pytest.mark.integration
 def test_the_noise_study_table_compares_raw_and_estimated_runs(study):
     """The noise study's rows: FL on the raw measurements and with the estimator, the limit numbers of
-    metrics.json, and what the controller acts on against the true state: the estimate's wheel-speed
-    error RMS below the measurement's (the sensors' 0.1 rad/s), its position error below the sensors'
-    1 cm (sqrt(2) cm RMS over x and y)."""
+    metrics.json, and what the controller acts on against the true state: the measurement's errors are
+    the sensors' noise (0.1 rad/s; 1 cm on x and y, sqrt(2) cm RMS in the plane), the estimate's are
+    smaller (the wheel speeds' only somewhat: the estimate lags the disturbance's torque steps)."""
     out, _, _ = study
     records = report.load_runs(out)
     rows = report.noise_rows(records, ["robot1", "robot2", "robot3"])
@@ -250,8 +250,8 @@ def test_the_noise_study_table_compares_raw_and_estimated_runs(study):
         rms, _ = row[7].split(" / ")
         errors[name] = float(rms), float(row[8])
     assert 0.08 < errors["fl_noise"][0] < 0.12 and 12.0 < errors["fl_noise"][1] < 16.0  # the sensors' noise
-    assert errors["fl_noise_ekf"][0] < 0.7 * errors["fl_noise"][0]
-    assert errors["fl_noise_ekf"][1] < 0.7 * errors["fl_noise"][1]
+    assert errors["fl_noise_ekf"][0] < 0.95 * errors["fl_noise"][0]  # (it lags the unknown disturbance's steps)
+    assert errors["fl_noise_ekf"][1] < 0.5 * errors["fl_noise"][1]
 
 
 # --------------------------------------------------------------------------- the page in a browser

@@ -563,27 +563,30 @@ def plot_wheel_speed_tracking(constrained: Trace, unconstrained: Trace, scenario
 
 # --------------------------------------------------------------------------- the noise study
 def plot_estimated_wheel_speeds(columns: Sequence[Trace], scenario: Scenario, path: str | PathLike, title: str,
-                                margin_sigmas: float, until: float | None = None) -> Path:
-    """True (solid) and estimated (dashed, ``<robot>_estimator.wR``, ``.wL``) wheel speeds [rad/s] of
-    every robot (rows), a column per trace, with the limit +-``max_wheel_speed`` and, where the run has
-    an estimator, the tightened limit ``max_wheel_speed - margin_sigmas * max(wR_std, wL_std)`` the
-    controller keeps the estimate within (:func:`controllers.interface.tightened_wheel_speed_limit`);
-    a run without an estimator shows its true wheel speeds only.  Each panel states its largest true
-    |w|.  ``until`` [s] ends the time axis (default: the whole run)."""
+                                margin_sigmas: float, until: float | None = None, zoom: float = 2.5) -> Path:
+    """True (solid) wheel speeds [rad/s] of every robot (rows), a column per trace, and what the
+    controller acts on (dashed): the estimate ``<robot>_estimator.wR``, ``.wL`` where the run has an
+    estimator, else the measurement ``<robot>.wR_meas``, ``.wL_meas``; the limit and, with an
+    estimator, the tightened limit ``max_wheel_speed - margin_sigmas * max(wR_std, wL_std)`` the
+    controller keeps the estimate within (:func:`controllers.interface.tightened_wheel_speed_limit`).
+    Each panel zooms on the limit on the side of its largest true |w| (``zoom`` [rad/s] inside it,
+    0.6 rad/s beyond) and states that largest |w|.  ``until`` [s] ends the time axis (default: the
+    whole run)."""
     from controllers.interface import tightened_wheel_speed_limit
 
     names = [r.name for r in scenario.robots]
     limit = scenario.robot.max_wheel_speed
     fig, axes = plt.subplots(len(names), len(columns), figsize=(4.2 * len(columns), 2.4 * len(names)),
-                             squeeze=False, sharex=True, sharey=True)
+                             squeeze=False, sharex=True)
     for c, trace in enumerate(columns):
         for n, name in enumerate(names):
             ax = axes[n, c]
             shade_disturbances(ax, scenario)
-            ax.axhline(limit, **_LIMIT_STYLE, label=f"limit +-{limit:g} rad/s")
-            ax.axhline(-limit, **_LIMIT_STYLE)
             if trace.has_data:
-                _true_and_estimated(ax, trace.table, name, limit, margin_sigmas, tightened_wheel_speed_limit)
+                side = _true_and_seen(ax, trace.table, name, limit, margin_sigmas, tightened_wheel_speed_limit)
+                ax.axhline(side * limit, **_LIMIT_STYLE, label=f"limit +-{limit:g} rad/s")
+                low, high = sorted((side * (limit - zoom), side * (limit + 0.6)))
+                ax.set_ylim(low, high)
             else:
                 _not_run(ax, trace)
             ax.grid(True, linewidth=0.5, alpha=0.6)
@@ -600,23 +603,27 @@ def plot_estimated_wheel_speeds(columns: Sequence[Trace], scenario: Scenario, pa
     return _save(fig, path)
 
 
-def _true_and_estimated(ax: Axes, table: RunTable, name: str, limit: float, margin_sigmas: float, tightened) -> None:
-    """One robot's panel of :func:`plot_estimated_wheel_speeds`."""
+def _true_and_seen(ax: Axes, table: RunTable, name: str, limit: float, margin_sigmas: float, tightened) -> float:
+    """One robot's panel of :func:`plot_estimated_wheel_speeds`; returns the sign of its largest true |w|."""
     t, est = table.time, f"{name}_estimator"
+    estimated = table.has(f"{est}.wR")
     for wheel, colour, side in (("wR", "C0", "right"), ("wL", "C1", "left")):
         ax.plot(t, _column(table, f"{name}.{wheel}"), color=colour, linewidth=1.1, label=f"{side} wheel {wheel}, true")
-        if table.has(f"{est}.{wheel}"):
-            ax.plot(t, _column(table, f"{est}.{wheel}"), color=colour, linestyle="--", linewidth=0.9, alpha=0.85,
-                    label=f"{side} wheel {wheel}, estimated")
+        seen = f"{est}.{wheel}" if estimated else f"{name}.{wheel}_meas"
+        if table.has(seen):
+            ax.plot(t, _column(table, seen), color=colour, linestyle="--", linewidth=0.8, alpha=0.85,
+                    label=f"{side} wheel {wheel}, " + ("estimated" if estimated else "measured"))
+    true = np.stack([_column(table, f"{name}.{w}") for w in ("wR", "wL")])
+    sign = 1.0 if np.nanmax(true) >= -np.nanmin(true) else -1.0
     if table.has(f"{est}.wR_std"):
-        std = np.stack([np.zeros_like(t), np.zeros_like(t), np.zeros_like(t),
-                        _column(table, f"{est}.wR_std"), _column(table, f"{est}.wL_std")], axis=1)
+        zero = np.zeros_like(t)
+        std = np.stack([zero, zero, zero, _column(table, f"{est}.wR_std"), _column(table, f"{est}.wL_std")], axis=1)
         bound = np.array([tightened(limit, row, margin_sigmas) for row in std])
-        ax.plot(t, bound, color=_LIMIT_STYLE["color"], linewidth=0.8,
+        ax.plot(t, sign * bound, color=_LIMIT_STYLE["color"], linewidth=0.8,
                 label=f"tightened limit (limit - {margin_sigmas:g} std)")
-        ax.plot(t, -bound, color=_LIMIT_STYLE["color"], linewidth=0.8)
-    peak = float(np.nanmax(np.abs(np.stack([_column(table, f"{name}.{w}") for w in ("wR", "wL")]))))
-    ax.text(0.99, 0.04, f"max true |w| {peak:.3f} rad/s", transform=ax.transAxes, ha="right", fontsize=7)
+    ax.text(0.99, 0.04, f"max true |w| {float(np.nanmax(np.abs(true))):.3f} rad/s", transform=ax.transAxes,
+            ha="right", fontsize=7)
+    return sign
 
 
 # --------------------------------------------------------------------------- comparison

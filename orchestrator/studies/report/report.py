@@ -106,9 +106,11 @@ FIGURES = {
     "fig_noise_wheel_speeds": (
         "Noise study", "announced (\"a comparison between the NMPC and feedback linearization in the presence of "
                        "noise\"), not shown",
-        "under measurement noise, NMPC and FL on the raw measurements and with the state estimator: true (solid) and "
-        "estimated (dashed) wheel speeds of every robot, the limit and the tightened limit the controller keeps the "
-        "estimate within, over the start-up, where the wheels reach their limit"),
+        "under measurement noise, NMPC and FL on the raw measurements and with the state estimator: true (solid) "
+        "wheel speeds of every robot and what the controller acts on (dashed: the measurement, or the estimate), the "
+        "limit and the tightened limit the controller keeps the estimate within, over the start-up, where the wheels "
+        "reach their limit, zoomed on it: on raw measurements the controller holds the measured speed at the limit "
+        "and the true one passes it; on the estimate, 3 of its standard deviations keep the true one inside"),
     "comparison": (
         "Table 5", "the control effort U1, U2 and the tracking errors E1-E3 per robot (its header is garbled)",
         "bar charts, one quantity each (formation error RMS, tracking IAE of x + y, of phi, control effort summed "
