@@ -63,6 +63,21 @@ def test_cartesian_product_ids_and_values():
     assert again.fingerprint == sweep.fingerprint
 
 
+def test_the_estimator_example_is_the_50_seed_study():
+    """examples/sweep_estimator.toml: the four controllers x 50 noise seeds on the paper scenario,
+    the study's noise and the estimator on, the default margin (its counts are in the README)."""
+    sweep = load_sweep(REPO / "examples" / "sweep_estimator.toml")
+    assert len(sweep.runs) == 200
+    assert {(r.params["controller"], r.params["noise_seed"]) for r in sweep.runs} == \
+        {(k, n) for k in ("fl", "mpc", "laguerre", "nmpc") for n in range(1, 51)}
+    for r in sweep.runs:
+        s = r.scenario
+        assert s.estimator.kind == "ekf" and s.controller.margin_sigmas == 3.0
+        assert (s.noise.position_std, s.noise.heading_std, s.noise.wheel_speed_std) == (0.01, 0.01, 0.1)
+        assert (s.estimator.position_std, s.estimator.heading_std, s.estimator.wheel_speed_std) == (0.01, 0.01, 0.1)
+        assert s.noise.seed == r.params["noise_seed"] and s.disturbances == PAPER.disturbances
+
+
 def test_named_and_dotted_parameters_are_applied(tmp_path):
     sweep = load_text(tmp_path, """
 base = "paper"
