@@ -12,12 +12,14 @@ import io
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from orchestrator import cli
 from orchestrator.studies.report import report
 from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
+from orchestrator.results.metrics import RunTable
 from orchestrator.scenario import load_scenario
 from orchestrator.studies import run_folder
 from system_tools import require
@@ -232,26 +234,36 @@ def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, t
 @pytest.mark.integration
 def test_the_noise_study_table_compares_raw_and_estimated_runs(study):
     """The noise study's rows: FL on the raw measurements and with the estimator, the limit numbers of
-    metrics.json, and what the controller acts on against the true state: the measurement's errors are
-    the sensors' noise (0.1 rad/s; 1 cm on x and y, sqrt(2) cm RMS in the plane), the estimate's are
-    smaller (the wheel speeds' only somewhat: the estimate lags the disturbance's torque steps)."""
+    metrics.json, and the errors of what the controller acts on against the true state, recomputed
+    from the trajectories: the measurement's are the sensors' noise (0.1 rad/s; 1 cm on x and y,
+    sqrt(2) cm RMS in the plane); the estimate's positions are far better, its wheel speeds better
+    away from the unknown disturbance (whose torque steps it lags by up to 1 rad/s for a sample or
+    two, which the whole-run RMS includes)."""
     out, _, _ = study
     records = report.load_runs(out)
-    rows = report.noise_rows(records, ["robot1", "robot2", "robot3"])
+    names = ["robot1", "robot2", "robot3"]
+    rows = report.noise_rows(records, names)
     assert [r[:2] for r in rows] == [["FL", "raw measurements"], ["FL", "state estimate (EKF)"]]
     md = (out / "report.md").read_text()
     assert "The noise study: raw measurements against the state estimator" in md
-    errors = {}
-    for row, name in zip(rows, ("fl_noise", "fl_noise_ekf")):
+    (dist,) = load_scenario("paper").disturbances
+    calm_rms = {}
+    for row, name, seen in zip(rows, ("fl_noise", "fl_noise_ekf"), ("{n}.{v}_meas", "{n}_estimator.{v}")):
         m = json.loads((out / "runs" / name / "metrics.json").read_text())
         assert row[2] == f"{m['max_abs_wheel_speed']:.5g}"
         assert row[3] == ("yes" if m["limits_respected"]["wheel_speed"] else "**NO**")
         assert "| " + " | ".join(row) + " |" in md
-        rms, _ = row[7].split(" / ")
-        errors[name] = float(rms), float(row[8])
-    assert 0.08 < errors["fl_noise"][0] < 0.12 and 12.0 < errors["fl_noise"][1] < 16.0  # the sensors' noise
-    assert errors["fl_noise_ekf"][0] < 0.95 * errors["fl_noise"][0]  # (it lags the unknown disturbance's steps)
-    assert errors["fl_noise_ekf"][1] < 0.5 * errors["fl_noise"][1]
+        table = RunTable.from_csv(out / "runs" / name / "trajectories.csv")
+        w = np.array([table.column(seen.format(n=n, v=v)) - table.column(f"{n}.{v}") for n in names for v in ("wR", "wL")])
+        p = np.array([np.hypot(*(table.column(seen.format(n=n, v=c)) - table.column(f"{n}.{c}") for c in "xy"))
+                      for n in names])
+        assert row[7] == f"{np.sqrt(np.mean(w ** 2)):.3g} / {np.max(np.abs(w)):.3g}"
+        assert row[8] == f"{1000 * np.sqrt(np.mean(p ** 2)):.3g}"
+        calm = (table.time < dist.start) | (table.time > dist.stop + 1.0)
+        calm_rms[name] = float(np.sqrt(np.mean(w[:, calm] ** 2))), 1000 * float(np.sqrt(np.mean(p ** 2)))
+    assert 0.08 < calm_rms["fl_noise"][0] < 0.12 and 12.0 < calm_rms["fl_noise"][1] < 16.0  # the sensors' noise
+    assert calm_rms["fl_noise_ekf"][0] < 0.85 * calm_rms["fl_noise"][0]
+    assert calm_rms["fl_noise_ekf"][1] < 0.5 * calm_rms["fl_noise"][1]
 
 
 # --------------------------------------------------------------------------- the page in a browser
