@@ -42,6 +42,8 @@ _TABLES = {
     "disturbances": "Torques added to one robot's wheels over [start, stop); at most 4 per robot.",
     "noise": "Seeded Gaussian measurement noise of the robot FMUs.",
     "controller": "The controller kind, the common settings and every kind's tuning keys (one flat table).",
+    "estimator": "The state estimator between each robot's measured outputs and its controllers (`kind = \"none\"`: "
+                 "none, the controllers read the measurements) and the noise model it assumes.",
 }
 
 

@@ -12,12 +12,14 @@ import io
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from orchestrator import cli
 from orchestrator.studies.report import report
 from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
+from orchestrator.results.metrics import RunTable
 from orchestrator.scenario import load_scenario
 from orchestrator.studies import run_folder
 from system_tools import require
@@ -25,7 +27,7 @@ from system_tools import require
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
 BAD = "fl_bad_horizon"
-FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constraint")
+FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_noise_ekf", "fl_no_wheel_constraint")
 
 
 @pytest.fixture(scope="module")
@@ -54,13 +56,18 @@ def test_default_study_covers_the_paper():
     names = {r.name for r in runs}
     for kind in STUDY_KINDS:
         assert {f"{kind}_formation", f"{kind}_no_formation"} <= names
-    assert {"nmpc_noise", "fl_noise", "nmpc_no_wheel_constraint"} <= names
-    assert len(runs) == 11 and len(names) == 11
+    assert {"nmpc_noise", "fl_noise", "nmpc_noise_ekf", "fl_noise_ekf", "nmpc_no_wheel_constraint"} <= names
+    assert len(runs) == 13 and len(names) == 13
     free = next(r for r in runs if r.name == "nmpc_no_wheel_constraint")
     assert free.apply(load_scenario("paper")).controller.wheel_speed_constraint is False
     noisy = next(r for r in runs if r.name == "fl_noise").apply(load_scenario("paper"))
-    assert noisy.noise.position_std > 0 and noisy.controller.formation_cost
-    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise"]
+    assert noisy.noise.position_std > 0 and noisy.controller.formation_cost and noisy.estimator.kind == "none"
+    estimated = next(r for r in runs if r.name == "fl_noise_ekf").apply(load_scenario("paper"))
+    assert estimated.noise == noisy.noise and estimated.estimator.kind == "ekf"
+    n = estimated.noise  # the filter is told the sensors' noise
+    assert (estimated.estimator.position_std, estimated.estimator.heading_std, estimated.estimator.wheel_speed_std) \
+        == (n.position_std, n.heading_std, n.wheel_speed_std)
+    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise", "fl_noise_ekf"]
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -169,7 +176,7 @@ def test_claims_follow_the_metrics(study, tmp_path):
     for kind in ("mpc", "laguerre", "nmpc"):
         assert claims[f"a.{kind}"].verdict == NOT_RUN
     assert claims["c"].verdict == NOT_RUN and claims["d"].verdict == NOT_RUN
-    assert claims["e"].verdict == REPRODUCED and "collision-free in 4 of 4 completed runs" in claims["e"].evidence
+    assert claims["e"].verdict == REPRODUCED and "collision-free in 5 of 5 completed runs" in claims["e"].evidence
     assert "NOT SAFE" not in claims["a.fl"].evidence
 
     copy = tmp_path / "copy"
@@ -203,6 +210,60 @@ def test_claims_follow_the_metrics(study, tmp_path):
     # a run without metrics backs no claim
     (copy / "runs" / "fl_no_formation" / "metrics.json").unlink()
     assert {c.id: c for c in claims_from_runs(copy)}["a.fl"].verdict == NOT_RUN
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_claim_b_counts_the_estimated_noise_run_and_reports_the_raw_one(study, tmp_path):
+    out, _, _ = study
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # claim b counts the noise run with the estimator, reports the one on raw measurements without counting it
+    for name, verdict in (("fl_noise", REPRODUCED), ("fl_noise_ekf", NOT_REPRODUCED)):
+        run = json.loads((out / "runs" / name / "metrics.json").read_text())
+        exceeded = dict(run, max_abs_wheel_speed=12.5, limits_respected={"torque": True, "wheel_speed": False})
+        (copy / "runs" / name / "metrics.json").write_text(json.dumps(exceeded))
+        b = {c.id: c for c in claims_from_runs(copy)}["b"]
+        assert b.verdict == verdict, b.evidence
+        assert "on raw noisy measurements (no estimator, not counted): fl_noise" in b.evidence
+        assert "fl_noise_ekf" in b.evidence
+    assert "fl_noise 12.5 rad/s (EXCEEDED)" in b.evidence and "EXCEEDED in fl_noise_ekf: wheel speed 12.5" in b.evidence
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_noise_study_table_compares_raw_and_estimated_runs(study):
+    """The noise study's rows: FL on the raw measurements and with the estimator, the limit numbers of
+    metrics.json, and the errors of what the controller acts on against the true state, recomputed
+    from the trajectories: the measurement's are the sensors' noise (0.1 rad/s; 1 cm on x and y,
+    sqrt(2) cm RMS in the plane); the estimate's positions are far better, its wheel speeds better
+    away from the unknown disturbance (whose torque steps it lags by up to 1 rad/s for a sample or
+    two, which the whole-run RMS includes)."""
+    out, _, _ = study
+    records = report.load_runs(out)
+    names = ["robot1", "robot2", "robot3"]
+    rows = report.noise_rows(records, names)
+    assert [r[:2] for r in rows] == [["FL", "raw measurements"], ["FL", "state estimate (EKF)"]]
+    md = (out / "report.md").read_text()
+    assert "The noise study: raw measurements against the state estimator" in md
+    (dist,) = load_scenario("paper").disturbances
+    calm_rms = {}
+    for row, name, seen in zip(rows, ("fl_noise", "fl_noise_ekf"), ("{n}.{v}_meas", "{n}_estimator.{v}")):
+        m = json.loads((out / "runs" / name / "metrics.json").read_text())
+        assert row[2] == f"{m['max_abs_wheel_speed']:.5g}"
+        assert row[3] == ("yes" if m["limits_respected"]["wheel_speed"] else "**NO**")
+        assert "| " + " | ".join(row) + " |" in md
+        table = RunTable.from_csv(out / "runs" / name / "trajectories.csv")
+        w = np.array([table.column(seen.format(n=n, v=v)) - table.column(f"{n}.{v}") for n in names for v in ("wR", "wL")])
+        p = np.array([np.hypot(*(table.column(seen.format(n=n, v=c)) - table.column(f"{n}.{c}") for c in "xy"))
+                      for n in names])
+        assert row[7] == f"{np.sqrt(np.mean(w ** 2)):.3g} / {np.max(np.abs(w)):.3g}"
+        assert row[8] == f"{1000 * np.sqrt(np.mean(p ** 2)):.3g}"
+        calm = (table.time < dist.start) | (table.time > dist.stop + 1.0)
+        calm_rms[name] = float(np.sqrt(np.mean(w[:, calm] ** 2))), 1000 * float(np.sqrt(np.mean(p ** 2)))
+    assert 0.08 < calm_rms["fl_noise"][0] < 0.12 and 12.0 < calm_rms["fl_noise"][1] < 16.0  # the sensors' noise
+    assert calm_rms["fl_noise_ekf"][0] < 0.85 * calm_rms["fl_noise"][0]
+    assert calm_rms["fl_noise_ekf"][1] < 0.5 * calm_rms["fl_noise"][1]
 
 
 # --------------------------------------------------------------------------- the page in a browser

@@ -37,6 +37,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from markdown_it import MarkdownIt
 
+from controllers import registry
 from wmr.formation import pair_position_errors
 
 from ... import signals
@@ -51,8 +52,8 @@ from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
 from ..run_folder import OK, RUNNING, fresh_folder, remove_folder
 from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
-                    ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
-                    load_runs)
+                    ROLE_NOISE_ESTIMATED, ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun,
+                    _read_json, default_study, load_runs)
 
 __all__ = [
     "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "RunRecord", "load_runs",
@@ -104,6 +105,14 @@ FIGURES = {
         "Fig. 14", "actual and desired wheel speeds of NMPC without and with the constraint (the text's order)",
         "actual (solid) and desired (dashed, the planner's) wheel speeds, in Fig. 13's order: (a) with and (b) "
         "without the constraint"),
+    "fig_noise_wheel_speeds": (
+        "Noise study", "announced (\"a comparison between the NMPC and feedback linearization in the presence of "
+                       "noise\"), not shown",
+        "under measurement noise, NMPC and FL on the raw measurements and with the state estimator: true (solid) "
+        "wheel speeds of every robot and what the controller acts on (dashed: the measurement, or the estimate), the "
+        "limit and the tightened limit the controller keeps the estimate within, over the start-up, where the wheels "
+        "reach their limit, zoomed on it: on raw measurements the controller holds the measured speed at the limit "
+        "and the true one passes it; on the estimate, 3 of its standard deviations keep the true one inside"),
     "comparison": (
         "Table 5", "the control effort U1, U2 and the tracking errors E1-E3 per robot (its header is garbled)",
         "bar charts, one quantity each (formation error RMS, tracking IAE of x + y, of phi, control effort summed "
@@ -226,17 +235,21 @@ def _not_counted(records: Sequence[RunRecord]) -> list[str]:
 
 
 def _claim_limits(records) -> Claim:
-    base = dict(id="b", claim="Torque and wheel-speed limits are respected (limits_respected): max_abs_torque <= "
-                              "max_torque in every run, max_abs_wheel_speed <= max_wheel_speed in every run with the "
-                              "wheel-speed constraint",
+    base = dict(id="b", claim="Torque and wheel-speed limits are respected (limits_respected) where the controller "
+                              "acts on exact states or, under measurement noise, on the state estimator's estimate: "
+                              "max_abs_torque <= max_torque in every such run, max_abs_wheel_speed <= max_wheel_speed "
+                              "in those with the wheel-speed constraint (runs on raw noisy measurements are reported, "
+                              "not counted)",
                 paper="Fig. 8: torques \"bounded so that the constraints are satisfied\"; Fig. 13: \"the velocities "
                       "cannot exceed the limits\"")
     usable = [r for r in records if r.usable]
-    if not usable:
-        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records))
+    counted = [r for r in usable if r.run.role != ROLE_NOISE]
+    if not counted:
+        return Claim(**base, verdict=NOT_RUN, evidence=_no_completed_run(records) if not usable else
+                     "no completed run on exact or estimated states; " + _raw_noise_limits(usable))
 
     violations, torques, speeds, unconstrained = [], [], [], []
-    for r in usable:
+    for r in counted:
         m, lim = r.metrics, r.metrics["limits"]
         tau, w = m.get("max_abs_torque"), m.get("max_abs_wheel_speed")
         if tau is not None:
@@ -259,12 +272,30 @@ def _claim_limits(records) -> Claim:
         w, name, lim = max(speeds)
         parts.append(f"max |wheel speed| {_g(w)} rad/s ({name}) over {len(speeds)} constrained runs, "
                      f"limit {_g(lim)} rad/s")
+    estimated = [f"{r.run.name} {_g(r.metrics.get('max_abs_wheel_speed'))} rad/s" for r in counted
+                 if r.run.role == ROLE_NOISE_ESTIMATED]
+    if estimated:
+        parts.append("under noise with the state estimator: " + ", ".join(estimated))
     if unconstrained:
         parts.append("without the constraint (not checked): " + ", ".join(unconstrained))
+    raw = [r for r in usable if r.run.role == ROLE_NOISE]
+    if raw:
+        parts.append(_raw_noise_limits(raw))
     parts += _not_counted(records)
     if violations:
         parts.insert(0, "EXCEEDED in " + "; ".join(violations))
     return Claim(**base, verdict=NOT_REPRODUCED if violations else REPRODUCED, evidence="; ".join(parts))
+
+
+def _raw_noise_limits(runs: Sequence[RunRecord]) -> str:
+    """The limit verdicts of the noise runs on raw measurements, for claim b's evidence."""
+    cells = []
+    for r in runs:
+        m = r.metrics
+        w, tau = m.get("max_abs_wheel_speed"), m.get("max_abs_torque")
+        ok = (m.get("limits_respected") or {}).get("wheel_speed")
+        cells.append(f"{r.run.name} {_g(w)} rad/s ({'within' if ok else 'EXCEEDED'}), {_g(tau)} N.m")
+    return "on raw noisy measurements (no estimator, not counted): " + ", ".join(cells)
 
 
 def _claim_collisions(records) -> Claim:
@@ -319,29 +350,44 @@ def _claim_nmpc_best(records) -> Claim:
 
 
 def _claim_noise(records) -> Claim:
-    base = dict(id="d", claim="Under measurement noise NMPC does better than feedback linearisation: smaller "
-                              "tracking IAE (sum over robots of E1 + E2 + E3) and smaller formation error RMS",
+    base = dict(id="d", claim="Under measurement noise NMPC does better than feedback linearisation, both acting on "
+                              "the state estimator's estimate: smaller tracking IAE (sum over robots of E1 + E2 + E3) "
+                              "and smaller formation error RMS",
                 paper="announced in the introduction (\"a comparison between the NMPC and feedback linearization "
                       "in the presence of noise\"); its results are not in the text: tested in the direction of the "
                       "conclusion (\"the nonlinear model predictive control gives better results\")")
-    nmpc, fl = _find(records, ROLE_NOISE, "nmpc"), _find(records, ROLE_NOISE, "fl")
-    why = _missing(records, {"nmpc noise": nmpc, "fl noise": fl})
+    nmpc, fl = _find(records, ROLE_NOISE_ESTIMATED, "nmpc"), _find(records, ROLE_NOISE_ESTIMATED, "fl")
+    why = _missing(records, {"nmpc noise with estimator": nmpc, "fl noise with estimator": fl})
     if why:
         return Claim(**base, verdict=NOT_RUN, evidence=why)
     tn, tf = _tracking(nmpc.metrics)[0], _tracking(fl.metrics)[0]
     fn, ff = nmpc.metrics["formation_error_rms"], fl.metrics["formation_error_rms"]
     better_t, better_f = tn < tf, fn < ff
     verdict = REPRODUCED if better_t and better_f else NOT_REPRODUCED
-    noise = nmpc.run.noise
-    text = (f"with noise {noise.position_std:g} m / {noise.heading_std:g} rad / {noise.wheel_speed_std:g} rad/s "
-            f"(seed {noise.seed}): tracking IAE NMPC {_g(tn)} vs FL {_g(tf)} ({'NMPC' if better_t else 'FL'} "
-            f"better); formation error RMS NMPC {_g(fn)} m vs FL {_g(ff)} m ({'NMPC' if better_f else 'FL'} better)")
+    text = (f"with noise {_noise_text(nmpc.run.noise)} and the {nmpc.run.estimator} estimator: "
+            + _versus(nmpc.metrics, fl.metrics))
+    raw_n, raw_f = _find(records, ROLE_NOISE, "nmpc"), _find(records, ROLE_NOISE, "fl")
+    if raw_n and raw_f and raw_n.usable and raw_f.usable:
+        text += "; on the raw measurements (no estimator): " + _versus(raw_n.metrics, raw_f.metrics)
     clean_n, clean_f = _find(records, ROLE_NOMINAL, "nmpc", True), _find(records, ROLE_NOMINAL, "fl", True)
     if clean_n and clean_f and clean_n.usable and clean_f.usable:
-        text += (f"; without noise: tracking IAE NMPC {_g(_tracking(clean_n.metrics)[0])} vs FL "
-                 f"{_g(_tracking(clean_f.metrics)[0])}, formation error RMS NMPC "
-                 f"{_g(clean_n.metrics['formation_error_rms'])} m vs FL {_g(clean_f.metrics['formation_error_rms'])} m")
+        text += "; without noise: " + _versus(clean_n.metrics, clean_f.metrics)
     return Claim(**base, verdict=verdict, evidence=text + _unsafe_note(nmpc, fl))
+
+
+def _noise_text(noise) -> str:
+    if noise is None:
+        return "of the scenario"
+    return (f"{noise.position_std:g} m / {noise.heading_std:g} rad / {noise.wheel_speed_std:g} rad/s "
+            f"(seed {noise.seed})")
+
+
+def _versus(nmpc: dict, fl: dict) -> str:
+    """``tracking IAE NMPC a vs FL b (X better), formation error RMS ... (Y better)``."""
+    tn, tf = _tracking(nmpc)[0], _tracking(fl)[0]
+    fn, ff = nmpc["formation_error_rms"], fl["formation_error_rms"]
+    return (f"tracking IAE NMPC {_g(tn)} vs FL {_g(tf)} ({'NMPC' if tn < tf else 'FL'} better), formation error "
+            f"RMS NMPC {_g(fn)} m vs FL {_g(ff)} m ({'NMPC' if fn < ff else 'FL'} better)")
 
 
 def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
@@ -390,6 +436,56 @@ def table5_rows(records: Sequence[RunRecord], robot_names: Sequence[str], format
                           + [r["tracking_iae"][k] for k in TRACKING_COMPONENTS])
                 rows.append([label, name] + [f"{v:.4f}" for v in values])
     return rows
+
+
+# =========================================================================== the noise study
+NOISE_HEADER = ["controller", "acts on", "max true |wheel speed| [rad/s]", "wheel-speed limit kept",
+                "max |torque| [N.m]", "tracking IAE [m.s + rad.s]", "formation RMS [m]",
+                "what it acts on: wheel-speed error RMS / max [rad/s]", "position error RMS [mm]", "goal, safe"]
+
+
+def noise_rows(records: Sequence[RunRecord], robot_names: Sequence[str], kinds: Sequence[str] = STUDY_KINDS
+               ) -> list[list[str]]:
+    """Rows of the noise study: per noise kind, its run on the raw measurements and its run with the
+    state estimator.  The limit, tracking and formation numbers come from ``metrics.json``; the errors
+    of what the controller acts on against the true state from ``trajectories.csv``: the measurement
+    (``<robot>.wR_meas``) or the estimate (``<robot>_estimator.wR``) against ``<robot>.wR``."""
+    rows = []
+    for kind in kinds:
+        for role, acts_on in ((ROLE_NOISE, "raw measurements"), (ROLE_NOISE_ESTIMATED, "state estimate (EKF)")):
+            rec = _find(records, role, kind)
+            if rec is None:
+                continue
+            label = KIND_LABELS.get(kind, kind)
+            if not rec.usable:
+                rows.append([label, acts_on] + ["failed"] * (len(NOISE_HEADER) - 2))
+                continue
+            m = rec.metrics
+            kept = (m.get("limits_respected") or {}).get("wheel_speed")
+            seen = "{n}_estimator.{v}" if role == ROLE_NOISE_ESTIMATED else "{n}.{v}_meas"
+            rows.append([label, acts_on, _g(m.get("max_abs_wheel_speed"), 5), "yes" if kept else "**NO**",
+                         _g(m.get("max_abs_torque")), _g(_tracking(m)[0]), _g(m.get("formation_error_rms")),
+                         *_seen_errors(rec, robot_names, seen),
+                         f"{'yes' if m.get('goal_reached') else 'no'}, {'yes' if m.get('safe') else 'no'}"])
+    return rows
+
+
+def _seen_errors(rec: RunRecord, robot_names: Sequence[str], seen: str) -> tuple[str, str]:
+    """Table cells: the wheel-speed error RMS / max [rad/s] and the position error RMS [mm] (per robot,
+    over x and y) of the signals ``seen`` (``"{n}_estimator.{v}"``: robot ``n``'s variable ``v``) against
+    the true state, over every robot and sample; "n/a" when the trajectories cannot be read."""
+    try:
+        table = RunTable.from_csv(rec.folder / "trajectories.csv")
+
+        def error(n, v):
+            return table.column(seen.format(n=n, v=v)) - table.column(f"{n}.{v}")
+
+        w = np.concatenate([error(n, v) for n in robot_names for v in ("wR", "wL")])
+        p = np.concatenate([np.hypot(error(n, "x"), error(n, "y")) for n in robot_names])
+    except (OSError, ValueError, KeyError):
+        return "n/a", "n/a"
+    return (f"{_g(float(np.sqrt(np.mean(w ** 2))), 3)} / {_g(float(np.max(np.abs(w))), 3)}",
+            _g(1000.0 * float(np.sqrt(np.mean(p ** 2))), 3))
 
 
 # =========================================================================== a small document model
@@ -567,6 +663,7 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
     n = next((r.run.noise for r in records if r.run.role == ROLE_NOISE and r.run.noise), None) or STUDY_NOISE
     free = next((r.run.kind for r in records if r.run.role == ROLE_NO_WHEEL_CONSTRAINT), CONSTRAINT_KIND)
     free = KIND_LABELS.get(free, free)
+    margin = registry.common_setting("margin_sigmas").default
     doc.table(["what", "paper", "chosen", "why"], [
         ["runs", "each controller without and with formation control, disturbance on robot 1; NMPC with and "
                  "without the velocity constraint; NMPC against FL under noise",
@@ -576,6 +673,12 @@ def _study_choices(doc: _Doc, out_dir: Path, records: Sequence[RunRecord]) -> No
          f"position {n.position_std:g} m, heading {n.heading_std:g} rad, wheel speed {n.wheel_speed_std:g} rad/s, "
          f"seed {n.seed} (the same noise for FL and NMPC)", "about 1 cm and 0.6 degree on the pose, 1 % of the "
                                                             "wheel-speed limit: visible but far from the formation's size"],
+        ["noise runs with a state estimator", "not given (the controllers act on the noisy measurements)",
+         f"NMPC and FL under the same noise once on the raw measurements and once on the estimate of an extended "
+         f"Kalman filter per robot (`[estimator] kind = \"ekf\"`, told the noise), the wheel-speed limit kept "
+         f"`controller.margin_sigmas` (default {margin:g}) standard deviations of the estimate inside",
+         "a controller acting on raw noise lets the true wheel speed pass its limit; claims b and d are decided "
+         "on the estimator's runs (docs/choices.md, \"State estimator and constraint tightening\")"],
         ["control effort U1, U2 (Table 5)", "not defined", "integral of tauR^2 and tauL^2 over the run "
                                                             "[N^2.m^2.s] (`robots.<name>.control_effort`)",
          "the energy-like effort of each wheel"],
@@ -729,9 +832,34 @@ def make_figures(records: Sequence[RunRecord], scenario: Scenario, fig_dir: str 
                                                f"Wheel speeds, {label}, formation term on")
             out[tracking] = rf.plot_wheel_speed_tracking(on, off, scenario, fig_dir / f"{tracking}.png",
                                                          f"Actual and desired wheel speeds, {label}, formation term on")
+    out["fig_noise_wheel_speeds"] = _noise_wheel_speeds(records, scenario, tables, fig_dir, rf)
     out["comparison"] = rf.plot_comparison(_comparison_groups(records, kinds), fig_dir / "comparison.png",
                                            "Controllers compared (disturbance on, completed runs only)")
     return out
+
+
+def _noise_wheel_speeds(records, scenario: Scenario, tables: dict, fig_dir: Path, rf) -> str | Path:
+    """The noise study's wheel-speed figure: a column per noise run (raw, then with the estimator, per
+    kind); the time axis ends 1 s after the last sample within 1 rad/s of the limit (at least 5 s)."""
+    stem = "fig_noise_wheel_speeds"
+    runs = [r for k in STUDY_KINDS for role in (ROLE_NOISE, ROLE_NOISE_ESTIMATED)
+            if (r := _find(records, role, k)) is not None]
+    if not runs:
+        return "not drawn: the study has no noise run"
+    columns = [_trace(r, f"{KIND_LABELS.get(r.run.kind, r.run.kind)}, "
+                         + ("estimator" if r.run.role == ROLE_NOISE_ESTIMATED else "raw measurements"),
+                      rf.kind_style(r.run.kind), tables) for r in runs]
+    if not any(c.has_data for c in columns):
+        return "not drawn: no noise run recorded any data (see Runs)"
+    near = [c.table.time[np.any([np.abs(c.table.column(f"{rs.name}.{w}")) > scenario.robot.max_wheel_speed - 1.0
+                                 for rs in scenario.robots for w in ("wR", "wL")], axis=0)]
+            for c in columns if c.has_data]
+    last = max((float(t[-1]) for t in near if len(t)), default=4.0)
+    margin = next((r.run.apply(scenario).controller.margin_sigmas for r in runs if r.run.role == ROLE_NOISE_ESTIMATED),
+                  scenario.controller.margin_sigmas)
+    return rf.plot_estimated_wheel_speeds(columns, scenario, fig_dir / f"{stem}.png",
+                                          "Wheel speeds under measurement noise, formation term on", margin,
+                                          until=max(5.0, last + 1.0))
 
 
 def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> dict:
@@ -744,7 +872,8 @@ def _comparison_groups(records: Sequence[RunRecord], kinds: Sequence[str]) -> di
     for k in kinds:
         variants = {"without formation term": _find(records, ROLE_NOMINAL, k, False),
                     "with formation term": _find(records, ROLE_NOMINAL, k, True),
-                    "with formation term and noise": _find(records, ROLE_NOISE, k)}
+                    "with formation term and noise": _find(records, ROLE_NOISE, k),
+                    "with formation term, noise and estimator": _find(records, ROLE_NOISE_ESTIMATED, k)}
         groups[KIND_LABELS.get(k, k)] = {v: metrics(rec) for v, rec in variants.items() if rec is not None}
     return groups
 
@@ -878,6 +1007,16 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
                      (False, "Without the formation term (case a)")):
         doc.h(3, what)
         doc.table(TABLE5_HEADER, table5_rows(records, names, fc))
+
+    noise = noise_rows(records, names)
+    if noise:
+        doc.h(2, "The noise study: raw measurements against the state estimator")
+        doc.p("NMPC and FL under the same measurement noise, formation term on, disturbance on: once acting on the "
+              "raw measurements, once on the estimate of an extended Kalman filter per robot (`[estimator] kind = "
+              "\"ekf\"`, told the noise), whose standard deviations tighten the wheel-speed limit by "
+              "`controller.margin_sigmas` of them. The true wheel speeds are the robots' (`<robot>.wR`, `.wL`), not "
+              "what the controllers see. Tracking IAE: sum over robots of E1 + E2 + E3, whole run.")
+        doc.table(NOISE_HEADER, noise)
 
     doc.h(2, "The system")
     diagram = scenario_diagram(scenario)
