@@ -1,14 +1,21 @@
 """Planner FMU: the virtual centre's path and every robot's reference (see docs/design.md).
 
-A thin adapter on :func:`wmr.planner.plan_cached`.  The plan is computed once,
-at the end of initialisation, from the parameters; each communication point
-then outputs the virtual centre's pose and, for every robot, its reference
-(pose, wheel speeds, feedforward torques) now and ``PREVIEW - 1`` samples
-ahead, ``preview_step`` seconds apart.
+A thin adapter on :func:`wmr.planner.plan_cached` and :class:`wmr.replan.ReactivePlanner`.  The
+static plan (among the fixed obstacles, parameters) is computed once, at the end of
+initialisation; each communication point then outputs the virtual centre's pose and, for
+every robot, its reference (pose, wheel speeds, feedforward torques) now and ``PREVIEW - 1``
+samples ahead, ``preview_step`` seconds apart.
 
-Hidden state (FMU get/set state): none.  The plan is a function of the
-parameters; a restored instance whose parameters differ from those it was set
-up with (e.g. a fresh one) recomputes it in ``setup`` (``plan_cached``).
+Moving obstacles are inputs: ``moving<k>_x``, ``_y`` [m], ``_vx``, ``_vy`` [m/s], ``_r`` [m] for
+k = 1..:data:`wmr.obstacles.MAX_MOVING` (from Obstacle FMUs); one whose radius is 0 (the default)
+is not there.  While one is there, or the plan has changed, every step replans online
+(:meth:`wmr.replan.ReactivePlanner.step`, changes after the preview already output); with none,
+the outputs are the static plan's, as before.
+
+Hidden state (FMU get/set state): the online planner's (its rate profile and detours,
+:meth:`wmr.replan.ReactivePlanner.get_state`).  The static plan is a function of the
+parameters; a restored instance whose parameters differ from those it was set up with (e.g. a
+fresh one) recomputes it in ``setup`` (``plan_cached``).
 """
 from __future__ import annotations
 
@@ -16,8 +23,10 @@ import numpy as np
 
 from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS, planner_ref_array
 from fmus.base import FormationSlave
+from wmr import obstacles
 from wmr.config import PlannerConfig
 from wmr.planner import plan_cached
+from wmr.replan import Moving, ReactivePlanner
 
 _PLANNER = PlannerConfig()
 
@@ -31,6 +40,8 @@ _GAINS = (
     ("lookahead", "m", "Distance of the APF's sub-goal ahead of the virtual centre along the route"),
     ("cruise_speed", "m/s", "Top speed of the virtual centre"),
     ("ramp_time", "s", "Duration of the smooth start and stop"),
+    ("moving_margin", "m", "Clearance every robot's reference keeps from every moving obstacle's predicted position"),
+    ("prediction_horizon", "s", "How far ahead every moving obstacle is predicted and checked against"),
 )
 _POSE = (("x", "m", "x position"), ("y", "m", "y position"), ("phi", "rad", "heading"))
 
@@ -63,7 +74,12 @@ class Planner(FormationSlave):
         self._vc_v = self.add_real("vc_v", "output", "m/s", "Virtual-centre speed [m/s]")
         self._vc_omega = self.add_real("vc_omega", "output", "rad/s", "Virtual-centre yaw rate [rad/s]")
         self._arrival = self.add_real("arrival_time", "output", "s",
-                                      "Time at which the virtual centre reaches the goal [s]")
+                                      "Time at which the virtual centre reaches the goal on the current plan [s] "
+                                      "(-1 while it waits for a moving obstacle with no time to go on)")
+        self._moving = np.array([[self.add_real(obstacles.planner_port(k, name), "input", unit,
+                                                f"Moving obstacle {k + 1}: {what} [{unit}] (radius 0: none)")
+                                  for name, unit, what in obstacles.STATE_SIGNALS]
+                                 for k in range(obstacles.MAX_MOVING)])
         self._ref = []  # per robot: (7, PREVIEW) buffer indices
         for i in range(MAX_ROBOTS):
             rows = []
@@ -73,6 +89,7 @@ class Planner(FormationSlave):
                 rows.append(np.arange(sl.start, sl.stop))
             self._ref.append(np.array(rows))
         self.plan = None
+        self.online: ReactivePlanner | None = None
         self.n_robots = 0
 
     def setup(self) -> None:
@@ -93,19 +110,36 @@ class Planner(FormationSlave):
         if not self.r[self._preview_step] > 0:
             raise ValueError("preview_step must be > 0")
         offsets = np.stack([self.r[self._offsets[0]][:n], self.r[self._offsets[1]][:n]], axis=1)
-        self.plan = plan_cached(cfg, np.stack([ox, oy], axis=1), orad, offsets, p)
+        centers = np.stack([ox, oy], axis=1)
+        self.plan = plan_cached(cfg, centers, orad, offsets, p)
+        self.online = ReactivePlanner(self.plan, cfg, centers, orad, (PREVIEW - 1) * self.r[self._preview_step])
         self.n_robots = n
-        self.r[self._arrival] = self.plan.arrival_time
         self._write(0.0)
 
+    def get_hidden_state(self) -> dict:
+        """The online planner's state (a new dict)."""
+        return self.online.get_state()
+
+    def set_hidden_state(self, state: dict) -> None:
+        self.online.set_state(state)
+
     def step(self, t: float, h: float) -> None:
+        """Replan for the moving obstacles present (their state at ``t``), then output at ``t + h``."""
+        state = self.r[self._moving]  # (MAX_MOVING, 5): x, y, vx, vy, r
+        if (state[:, 4] < 0).any():
+            raise ValueError(f"moving obstacle radii must be >= 0, got {state[:, 4].tolist()}")
+        present = state[state[:, 4] > 0]
+        self.online.step(t, Moving.of(present[:, :2], present[:, 2:4], present[:, 4]))
         self._write(t + h)
 
     def _write(self, t: float) -> None:
         """Outputs at time ``t``: centre pose and every robot's reference preview
         (one evaluation of the plan for all robots and preview samples; sample 0 is at ``t``)."""
         times = t + self.r[self._preview_step] * np.arange(PREVIEW)
-        pose, refs = self.plan.preview(times)
+        online = self.online.changed
+        pose, refs = (self.online if online else self.plan).preview(times)
+        arrival = self.online.trajectory().arrival_time if online else self.plan.arrival_time
+        self.r[self._arrival] = arrival if np.isfinite(arrival) else -1.0
         self.r[self._vc] = (pose["x"][0], pose["y"][0], pose["phi"][0])
         self.r[self._vc_v] = pose["v"][0]
         self.r[self._vc_omega] = pose["omega"][0]

@@ -6,19 +6,29 @@ it reuses the plan) and reports every failure as bad input; :func:`steps_for` is
 step-grid rule (a time ``t`` takes ``ceil(t / h)`` steps of ``h``, up to rounding);
 :func:`stop_time_for` gives the stop time of a run: the scenario's, or the planned arrival
 plus the settle time, on the grid and at most :data:`~orchestrator.scenario.MAX_STEPS`
-steps.
+steps.  With moving obstacles the arrival is that of the online planner
+(:func:`online_arrival`): its rollout against the obstacles' known motion, step by step as the
+Planner FMU replans in the co-simulation.
 """
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import numpy as np
 
+from controllers.interface import PREVIEW
+from wmr import replan
 from wmr.path import PlanningError
 from wmr.planner import plan_cached
 
 from .scenario import MAX_STEPS, Scenario, ScenarioError
+
+#: with moving obstacles, a run waits for them at most this many times the static plan's arrival, and at
+#: least :data:`MIN_WAIT` [s]: the automatic stop time is then the end of that wait
+WAIT_FACTOR = 2.0
+MIN_WAIT = 60.0
 
 #: a time within this many steps below a grid point counts as on it (rounding of t / h)
 GRID_TOLERANCE = 1e-9
@@ -48,10 +58,45 @@ def plan_scenario(s: Scenario):
             warnings.simplefilter("ignore", RuntimeWarning)  # overflow on extreme values: the result says it
             return plan_cached(*s.planner_arguments())
     except PlanningError as exc:
-        raise ScenarioError(s.source, "planner", f"a reachable goal ({exc})") from None
+        raise ScenarioError(s.source, "planner", f"a reachable goal ({_renumbered(str(exc), s)})") from None
     except Exception as exc:  # noqa: BLE001 -- extreme [robot] or [planner] values break the planner
         raise ScenarioError(s.source, "planner", "[robot] and [planner] values the planner can handle (planning "
                             f"failed with {type(exc).__name__}: {exc})") from None
+
+
+def _renumbered(message: str, s: Scenario) -> str:
+    """A planner message's ``obstacles[k]`` (the k-th fixed obstacle, the planner's numbering) as the scenario's."""
+    fixed = [k for k, _ in s.fixed_obstacles()]
+    return re.sub(r"obstacles\[(\d+)\]", lambda m: f"obstacles[{fixed[int(m.group(1)) - 1] + 1}]", message)
+
+
+def moving_states(s: Scenario):
+    """``at(t) -> wmr.replan.Moving``: every moving obstacle's state at time t [s], as the Obstacle FMUs output it."""
+    moving = [o for _, o in s.moving_obstacles()]
+    radius = np.array([o.radius for o in moving])
+
+    def at(t: float) -> replan.Moving:
+        state = np.array([o.state(t) for o in moving]).reshape(-1, 4)
+        return replan.Moving.of(state[:, :2], state[:, 2:], radius)
+
+    return at
+
+
+def online_planner(s: Scenario, plan=None) -> replan.ReactivePlanner:
+    """The online planner the Planner FMU runs for ``s`` (commit: the preview of PREVIEW samples)."""
+    plan = plan_scenario(s) if plan is None else plan
+    cfg, centers, radii, _, _ = s.planner_arguments()
+    return replan.ReactivePlanner(plan, cfg, centers, radii, (PREVIEW - 1) * s.simulation.step_size)
+
+
+def online_arrival(s: Scenario, plan=None) -> float:
+    """When the virtual centre reaches the goal among the moving obstacles [s]: :func:`wmr.replan.rollout` of the
+    online planner against their motion, at most ``WAIT_FACTOR`` static arrivals (and :data:`MIN_WAIT`) later than
+    the static plan (then that time: the run ends waiting)."""
+    plan = plan_scenario(s) if plan is None else plan
+    limit = plan.arrival_time + max(WAIT_FACTOR * plan.arrival_time, MIN_WAIT)
+    arrival = replan.rollout(online_planner(s, plan), moving_states(s), s.simulation.step_size, limit)
+    return min(arrival, limit)
 
 
 def stop_time_for(s: Scenario, plan=None) -> float:
@@ -74,10 +119,11 @@ def stop_time_for(s: Scenario, plan=None) -> float:
     if s.simulation.stop_time is not None:
         return steps_for(s.simulation.stop_time, h) * h
     plan = plan_scenario(s) if plan is None else plan
-    t = plan.arrival_time + s.simulation.settle_time
+    arrival = online_arrival(s, plan) if s.moving_obstacles() else plan.arrival_time
+    t = arrival + s.simulation.settle_time
     steps = steps_for(t, h)
     if steps > MAX_STEPS:
         raise ScenarioError(s.source, "simulation.stop_time", f"a run of at most {MAX_STEPS} steps: the automatic stop "
-                            f"time (arrival {plan.arrival_time:g} s + settle_time {s.simulation.settle_time:g} s) "
+                            f"time (arrival {arrival:g} s + settle_time {s.simulation.settle_time:g} s) "
                             f"is {steps} steps of {h:g} s; set stop_time")
     return steps * h

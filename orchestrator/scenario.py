@@ -9,6 +9,8 @@ as default, except the ``[[robots]]`` entries and ``[planner] start / goal``)::
     [[robots]]       name, offset = [x, y], initial_pose = [x, y, phi]   (1 to 8)
     [planner]        start = [x, y, phi], goal = [x, y], every field of PlannerConfig
     [[obstacles]]    center = [x, y], radius                             (0 to 32)
+                     moving: + velocity = [vx, vy], or waypoints = [[x, y], ...], speed, closed
+                     (at most wmr.obstacles.MAX_MOVING; the record is wmr.obstacles.Obstacle)
     [[disturbances]] robot, start, stop, torque = [tauR, tauL]
     [noise]          position_std, heading_std, wheel_speed_std, seed
     [controller]     kind, horizon, formation_cost and every controller kind's settings
@@ -39,6 +41,7 @@ from pathlib import Path
 from controllers.registry import ControllerConfig
 from wmr.config import (NON_NEGATIVE, POSITIVE, ConfigError, PlannerConfig, Range, check_positive, check_range,
                          check_vector, range_of, ranged)
+from wmr.obstacles import MAX_MOVING, Obstacle
 from wmr.params import RobotParams
 
 #: most robots a scenario may hold (size of the planner FMU's offset arrays)
@@ -215,27 +218,6 @@ class RobotSpec:
 
 
 @dataclass(frozen=True)
-class Obstacle:
-    """One ``[[obstacles]]`` entry: a static disc (Table 3).
-
-    Attributes
-    ----------
-    center : tuple of float
-        Centre ``(x, y)`` [m].
-    radius : float
-        Radius [m], > 0.
-    """
-
-    center: tuple[float, float]
-    radius: float = ranged(rng=POSITIVE)
-
-    def __post_init__(self) -> None:
-        _set_vector(self, "center", 2)
-        check_range(self, "radius")
-        object.__setattr__(self, "radius", float(self.radius))
-
-
-@dataclass(frozen=True)
 class Disturbance:
     """One ``[[disturbances]]`` entry: a torque added to one robot's wheels.
 
@@ -333,13 +315,24 @@ class Scenario:
 
     def planner_arguments(self) -> tuple:
         """``(cfg, centers (K, 2), radii (K,), offsets (N, 2), robot)``: the arguments of
-        :func:`wmr.planner.plan` and ``plan_cached`` for this scenario."""
+        :func:`wmr.planner.plan` and ``plan_cached`` for this scenario, with its fixed obstacles
+        (:meth:`fixed_obstacles`; the moving ones are the online planner's)."""
         import numpy as np
 
-        centers = np.array([o.center for o in self.obstacles], float).reshape(-1, 2)
-        radii = np.array([o.radius for o in self.obstacles], float)
+        fixed = [o for _, o in self.fixed_obstacles()]
+        centers = np.array([o.center for o in fixed], float).reshape(-1, 2)
+        radii = np.array([o.radius for o in fixed], float)
         offsets = np.array([r.offset for r in self.robots], float)
         return self.planner, centers, radii, offsets, self.robot
+
+    def fixed_obstacles(self) -> tuple[tuple[int, Obstacle], ...]:
+        """``(k, obstacle)`` of every fixed obstacle, k its 0-based place in :attr:`obstacles`."""
+        return tuple((k, o) for k, o in enumerate(self.obstacles) if not o.moving)
+
+    def moving_obstacles(self) -> tuple[tuple[int, Obstacle], ...]:
+        """``(k, obstacle)`` of every moving obstacle, k its 0-based place in :attr:`obstacles`; each is an
+        Obstacle FMU instance, :func:`obstacle_instance`."""
+        return tuple((k, o) for k, o in enumerate(self.obstacles) if o.moving)
 
     def with_overrides(self, *, controller_kind: str | None = None, formation_cost: bool | None = None,
                        stop_time: float | None = None, step_size: float | None = None) -> Scenario:
@@ -371,6 +364,11 @@ class Scenario:
                               kind=controller_kind, formation_cost=formation_cost)
         simulation = _replace(self.simulation, "simulation", self.source, stop_time=stop_time, step_size=step_size)
         return dataclasses.replace(self, controller=controller, simulation=simulation)
+
+
+def obstacle_instance(k: int) -> str:
+    """The FMU instance name of obstacle ``k`` (0-based place in ``[[obstacles]]``): ``obstacle<k+1>``."""
+    return f"obstacle{k + 1}"
 
 
 def formation_radius(s: Scenario) -> float:
@@ -442,14 +440,23 @@ def _check_counts(s: Scenario) -> None:
         raise ScenarioError(s.source, "robots", f"1 to {MAX_ROBOTS} [[robots]] tables", len(s.robots))
     if len(s.obstacles) > MAX_OBSTACLES:
         raise ScenarioError(s.source, "obstacles", f"at most {MAX_OBSTACLES} [[obstacles]] tables", len(s.obstacles))
+    moving = s.moving_obstacles()
+    if len(moving) > MAX_MOVING:
+        k = moving[MAX_MOVING][0]
+        raise ScenarioError(s.source, f"obstacles[{k + 1}]", f"at most {MAX_MOVING} moving obstacles (with velocity or "
+                            f"waypoints; the Planner FMU has inputs for {MAX_MOVING}), this is number {MAX_MOVING + 1}")
 
 
 def _check_names(s: Scenario) -> None:
     seen: dict[str, int] = {}
+    instances = {obstacle_instance(k): k for k, _ in s.moving_obstacles()}
     for i, spec in enumerate(s.robots, 1):
         if spec.name in seen:
             raise ScenarioError(s.source, f"robots[{i}].name",
                                 f"a name not already used (robots[{seen[spec.name]}] is {spec.name!r})", spec.name)
+        if spec.name in instances:
+            raise ScenarioError(s.source, f"robots[{i}].name", f"a name other than {spec.name!r}, the FMU instance of "
+                                f"the moving obstacles[{instances[spec.name] + 1}]", spec.name)
         seen[spec.name] = i
 
 
@@ -534,6 +541,14 @@ def _check_planner_points(s: Scenario) -> None:
                     s.source, f"planner.{name}",
                     f"a point outside obstacles[{k}] (centre {_point(obstacle.center)}, radius {obstacle.radius:g} m)",
                     point)
+    for k, obstacle in s.moving_obstacles():
+        end = obstacle.final_position()
+        if end is not None and math.dist(s.planner.goal, end) < obstacle.radius:
+            raise ScenarioError(
+                s.source, f"obstacles[{k + 1}].waypoints",
+                f"a last waypoint at least radius {obstacle.radius:g} m from the goal {_point(s.planner.goal)} (an open "
+                f"path stops there: the obstacle would sit on the goal; it is {math.dist(s.planner.goal, end):.3g} m)",
+                [list(w) for w in obstacle.waypoints])
 
 
 def _point(values) -> str:
@@ -555,6 +570,7 @@ class _Kind:
             "bool": "true or false",
             "str": "a string",
             "vector": f"a list of {self.length} numbers",
+            "points": f"a list of points, each a list of {self.length} numbers",
         }[self.name]
 
 
@@ -580,6 +596,8 @@ def _kind_of(cls, f: dataclasses.Field) -> _Kind:
     if hint is tuple or typing.get_origin(hint) is tuple:
         args = typing.get_args(hint)
         default = _field_default(f)
+        if len(args) == 2 and args[1] is Ellipsis and typing.get_origin(args[0]) is tuple:
+            return _Kind("points", len(typing.get_args(args[0])))
         if args and Ellipsis not in args:
             return _Kind("vector", len(args))
         if isinstance(default, tuple):
@@ -620,6 +638,10 @@ def _convert(kind: _Kind, value, file: str, key: str):
         return _finite_float(value, file, key, kind.describe())
     if kind.name == "vector":
         return _vector(value, kind.length, file, key)
+    if kind.name == "points":
+        if not isinstance(value, (list, tuple)) or not value:
+            raise ScenarioError(file, key, kind.describe(), value)
+        return tuple(_vector(v, kind.length, file, f"{key}[{i}]") for i, v in enumerate(value, 1))
     expected_type = {"int": int, "bool": bool, "str": str}[kind.name]
     if not isinstance(value, expected_type) or (expected_type is int and isinstance(value, bool)):
         raise ScenarioError(file, key, kind.describe(), value)
@@ -897,7 +919,10 @@ def scenario_to_toml(s: Scenario) -> str:
         lines += _toml_table("[[robots]]", _record_values(r))
     lines += _toml_table("[planner]", {f.name: getattr(s.planner, f.name) for f in dataclasses.fields(s.planner)})
     for o in s.obstacles:
-        lines += _toml_table("[[obstacles]]", _record_values(o))
+        values = _record_values(o)
+        if o.waypoints is None:
+            del values["closed"]  # a key of waypoint paths only
+        lines += _toml_table("[[obstacles]]", values)
     for d in s.disturbances:
         lines += _toml_table("[[disturbances]]", _record_values(d))
     lines += _toml_table("[noise]", _record_values(s.noise))

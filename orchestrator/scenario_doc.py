@@ -27,6 +27,9 @@ import sys
 import textwrap
 from pathlib import Path
 
+from wmr.config import ABSENT
+from wmr.obstacles import MAX_MOVING
+
 from .scenario import _ARRAYS, _TABLE_RECORDS, MAX_OBSTACLES, MAX_ROBOTS, _kind_of, table_fields
 
 __all__ = ["scenario_reference", "field_doc", "main"]
@@ -38,7 +41,8 @@ _TABLES = {
     "robot": "The robots' physical parameters and limits (paper Tables 1 and 4), shared by every robot.",
     "robots": f"One table per robot, 1 to {MAX_ROBOTS} (required).",
     "planner": "The virtual centre's planner: start and goal (required), the artificial potential field and timing.",
-    "obstacles": f"Static discs (paper Table 3), 0 to {MAX_OBSTACLES}.",
+    "obstacles": (f"Discs, 0 to {MAX_OBSTACLES}: fixed (paper Table 3; `center`, `radius` alone) or moving, at most "
+                  f"{MAX_MOVING} (with `velocity`, or `waypoints` and `speed`; each an Obstacle FMU in the system)."),
     "disturbances": "Torques added to one robot's wheels over [start, stop); at most 4 per robot.",
     "noise": "Seeded Gaussian measurement noise of the robot FMUs.",
     "controller": "The controller kind, the common settings and every kind's tuning keys (one flat table).",
@@ -113,7 +117,7 @@ def field_doc(cls, f: dataclasses.Field, owner=None) -> dict:
         match = _UNIT.search(text)
         unit = match.group(1) if match else ""
     if f.default is not dataclasses.MISSING:
-        default = "automatic" if f.default is None else _value(f.default)
+        default = meta.get(ABSENT, "automatic") if f.default is None else _value(f.default)
     elif f.default_factory is not dataclasses.MISSING:
         default = _value(f.default_factory())
     else:

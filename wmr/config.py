@@ -33,6 +33,8 @@ def check_positive(key: str, value, allow_zero: bool = False) -> None:
 # --------------------------------------------------------------------------- declared ranges
 #: the metadata keys of a documented field: its unit, its meaning and its range (a :class:`Range`)
 UNIT, DESCRIPTION, RANGE = "unit", "description", "range"
+#: the metadata key that says what a field's default of None means (docs/scenario.md's default column)
+ABSENT = "absent"
 
 
 @dataclass(frozen=True)
@@ -97,12 +99,13 @@ def described(default, unit: str | None, description: str, range_: Range | None 
     return field(default=default, metadata={UNIT: unit, DESCRIPTION: description, RANGE: range_})
 
 
-def ranged(default=_MISSING, rng: Range | None = None):
+def ranged(default=_MISSING, rng: Range | None = None, absent: str | None = None):
     """A dataclass field with its default and only its range in its metadata (for records whose
-    fields are documented by docstrings)."""
+    fields are documented by docstrings); ``absent`` says what a default of None means ("fixed"),
+    where it is not "automatic"."""
     from dataclasses import field
 
-    return field(default=default, metadata={RANGE: rng})
+    return field(default=default, metadata={RANGE: rng} if absent is None else {RANGE: rng, ABSENT: absent})
 
 
 def range_of(record, name: str) -> Range | None:
@@ -159,12 +162,16 @@ class PlannerConfig:
     """Top speed of the virtual centre along the path [m/s] (reduced if a robot would exceed 80 % of its wheel-speed limit)."""
     ramp_time: float = ranged(3.0, POSITIVE)
     """Duration of the smooth start and stop of the virtual centre [s]."""
+    moving_margin: float = ranged(0.3, NON_NEGATIVE)
+    """Clearance [m] every robot's reference keeps from every moving obstacle's predicted position (more than margin: it also covers the prediction's error and the robots' tracking error)."""
+    prediction_horizon: float = ranged(15.0, Range(1.0, 60.0))
+    """How far ahead [s] the planner predicts every moving obstacle (at constant velocity) and checks every robot's reference against it."""
 
     def __post_init__(self) -> None:
         check_vector("start", self.start, 3)
         check_vector("goal", self.goal, 2)
         for name in ("xi", "eta", "n", "saturation_distance", "influence", "margin", "lookahead", "cruise_speed",
-                     "ramp_time"):
+                     "ramp_time", "moving_margin", "prediction_horizon"):
             check_range(self, name)
         object.__setattr__(self, "start", tuple(float(v) for v in self.start))
         object.__setattr__(self, "goal", tuple(float(v) for v in self.goal))

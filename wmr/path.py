@@ -89,10 +89,30 @@ class GeometricPath:
         out["ddkappa"] = np.interp(s, self.s, self.ddkappa)
         return out
 
+    def lags(self, j: int, lag: float) -> tuple[float, float, float]:
+        """The curvature lags ``(kappa, lag 2, lag 3)`` of :func:`steer_path` at node ``j``, from
+        ``kappa, dkappa, ddkappa`` there (``lag`` [m]: :attr:`SteeringParams.lag`): the state
+        from which a path continued at that node keeps them all continuous."""
+        k0 = float(self.kappa[j])
+        k1 = k0 + lag * float(self.dkappa[j])
+        return k0, k1, k1 + lag * (lag * float(self.ddkappa[j]) + float(self.dkappa[j]))
+
+    def spliced(self, j: int, tail: GeometricPath) -> GeometricPath:
+        """This path up to node ``j`` followed by ``tail``, a path that starts at node ``j``'s pose
+        (its first node is replaced by node ``j``).  Arc lengths stay ``ds * index``: up to
+        node ``j`` the result samples exactly as this path does."""
+        if len(tail.s) < 2:
+            raise ValueError("the tail of a spliced path needs at least two nodes")
+        ds = float(self.s[1] - self.s[0]) if len(self.s) > 1 else float(tail.s[1] - tail.s[0])
+        parts = {name: np.concatenate([getattr(self, name)[: j + 1], getattr(tail, name)[1:]])
+                 for name in ("x", "y", "phi", "kappa", "dkappa", "ddkappa")}
+        return GeometricPath(ds * np.arange(len(parts["x"])), **parts)
+
 
 def steer_path(force, start, goal, kappa_max: float,
                sp: SteeringParams = SteeringParams(), progress=None,
-               reference_length: float | None = None) -> GeometricPath:
+               reference_length: float | None = None, lags=None,
+               max_length: float | None = None) -> GeometricPath:
     """Integrate the steered unicycle from ``start = (x, y, phi)`` until it reaches ``goal``.
 
     ``force(x, y, phi) -> (Fx, Fy)`` (floats) is the artificial force whose
@@ -107,6 +127,11 @@ def steer_path(force, start, goal, kappa_max: float,
     planner: its route's; default: the straight-line distance).  The integration
     ends ``goal_tolerance`` from the goal, or once the progress reaches
     ``reference_length`` (the centre is level with the goal) ``pass_tolerance`` from it.
+
+    ``lags = (kappa, lag 2, lag 3)`` starts the curvature lags there instead of at rest
+    (a path continued from a point of another, :mod:`wmr.replan`); with ``max_length`` [m]
+    the integration also stops, without error, after that much arc length (a piece of
+    path, not yet to the goal).
 
     Raises
     ------
@@ -129,7 +154,8 @@ def steer_path(force, start, goal, kappa_max: float,
         kcmd = kappa_max if kcmd > kappa_max else (-kappa_max if kcmd < -kappa_max else kcmd)
         return cos(phi), sin(phi), k0, (k1 - k0) / lam, (k2 - k1) / lam, (kcmd - k2) / lam
 
-    z = (float(start[0]), float(start[1]), float(start[2]), 0.0, 0.0, 0.0)
+    z = (float(start[0]), float(start[1]), float(start[2])) + (
+        (0.0, 0.0, 0.0) if lags is None else tuple(float(v) for v in lags))
     if reference_length is None:
         reference_length = float(np.hypot(*(np.asarray(start[:2], float) - goal)))
     if progress is None:
@@ -140,7 +166,10 @@ def steer_path(force, start, goal, kappa_max: float,
     best, best_at = -math.inf, 0
     n_stall = int(sp.stall_length / ds)
     half, sixth = 0.5 * ds, ds / 6.0
+    n_stop = n_max if max_length is None else min(n_max, int(max_length / ds))
     for k in range(n_max):
+        if k == n_stop and max_length is not None:
+            break
         miss = math.hypot(z[0] - gx, z[1] - gy)
         if miss <= sp.goal_tolerance:
             break

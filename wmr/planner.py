@@ -58,6 +58,9 @@ class Plan:
     candidates : dict  the start models tried (:data:`START_MODELS`): ``"start heading"`` and,
         if needed, ``"free start"``, each -> its path length [m] or why it failed
     route : wmr.route.Route  the disc route the virtual centre followed
+    field : wmr.apf.Field  the field it followed the route in (obstacles grown as the plan's last round grew them)
+    aim : (2,) tuple  where the sub-goal homed on at the end, relative to the goal [m] (:func:`steer_to_goal`)
+    steering : wmr.path.SteeringParams
     """
 
     trajectory: vs.CentreTrajectory
@@ -66,6 +69,9 @@ class Plan:
     min_clearance: float
     candidates: dict
     route: route.Route
+    field: apf.Field | None = None
+    aim: tuple = (0.0, 0.0)
+    steering: path.SteeringParams = path.SteeringParams()
 
     @property
     def arrival_time(self) -> float:
@@ -163,15 +169,21 @@ class RouteGuide:
     [m] moves that last point (:func:`steer_to_goal` corrects the aim where
     a repulsion near the goal deflects the homing).  The
     projection is searched forward from the piece of the last accepted step
-    (:meth:`progress`), so it moves along the route.
+    (:meth:`progress`; ``piece`` is the first), so it moves along the route.
+
+    ``shift(sigma) -> l`` [m] moves the sub-goal ``l`` metres to the left of the route (right for
+    l < 0), sigma being the arc length of the sub-goal's own point on the route: a lateral
+    detour of the path that rejoins it where ``shift`` returns to 0 (:mod:`wmr.replan`).
     """
 
     def __init__(self, rt: route.Route, offsets, fld: apf.Field, lookahead: float,
-                 steering: path.SteeringParams = path.SteeringParams(), aim=(0.0, 0.0)):
+                 steering: path.SteeringParams = path.SteeringParams(), aim=(0.0, 0.0), shift=None,
+                 piece: int = 0):
         self.route = rt
         self.lookahead = float(lookahead)
         self.lead = 1.0 / steering.heading_gain
-        self.piece = 0
+        self.piece = int(piece)
+        self.shift = shift
         self._field = apf.formation_force_function(offsets, fld)
         gx, gy = rt.point(rt.length)
         self._goal = (gx + float(aim[0]), gy + float(aim[1]))
@@ -182,6 +194,9 @@ class RouteGuide:
         sigma, j, px, py = rt.project(x, y, self.piece)
         ux, uy = rt.tangent(sigma + self.lead, j)
         w = min(max((sigma + 2.0 * ell - rt.length) / ell, 0.0), 1.0)
+        if self.shift is not None:
+            lateral = self.shift(sigma + ell)
+            px, py = px - lateral * uy, py + lateral * ux
         return ((1.0 - w) * (px + ell * ux) + w * self._goal[0],
                 (1.0 - w) * (py + ell * uy) + w * self._goal[1])
 
@@ -193,6 +208,11 @@ class RouteGuide:
         """Arc length [m] of the centre's projection on the route; advances the search."""
         sigma, self.piece, _, _ = self.route.project(x, y, self.piece)
         return sigma
+
+
+def max_curvature(offsets, p: RobotParams) -> float:
+    """The virtual centre's largest path curvature [1/m]: turning radius >= formation radius / KAPPA_FRACTION."""
+    return KAPPA_FRACTION / max(formation_radius(offsets), p.body_radius)
 
 
 def start_turn_radius(offsets, p: RobotParams) -> float:
@@ -266,25 +286,31 @@ AIM_ROUNDS = 4
 
 
 def steer_to_goal(cfg: PlannerConfig, rt: route.Route, offsets, fld: apf.Field, kappa_max: float,
-                  steering: path.SteeringParams) -> path.GeometricPath:
-    """The steered path along ``rt`` in the field ``fld`` (:class:`RouteGuide`), ending on the goal.
+                  steering: path.SteeringParams, restart=None, aim=(0.0, 0.0)) -> tuple[path.GeometricPath, tuple]:
+    """The steered path along ``rt`` in the field ``fld`` (:class:`RouteGuide`), ending on the goal,
+    and the aim (2,) [m] it homed on (relative to the goal).
 
     Where a slot's repulsion near the goal deflects the homing, so that the centre passes
     the goal farther than ``steering.goal_tolerance``, the point the sub-goal homes on is
     moved by minus the miss and the path integrated again (a shooting on the end point), at
-    most :data:`AIM_ROUNDS` times; a path that passes within ``steering.pass_tolerance`` is
-    kept if no round does better.
+    most :data:`AIM_ROUNDS` times from ``aim``; a path that passes within
+    ``steering.pass_tolerance`` is kept if no round does better.
+
+    ``restart = (pose (3,), lags (3,), piece, shift)`` continues a path instead of starting
+    at ``cfg.start``: from that pose and curvature-lag state, the route's projection searched
+    from ``piece``, the sub-goal shifted by ``shift`` (:class:`RouteGuide`; :mod:`wmr.replan`).
 
     Raises
     ------
     path.PlanningError
         As :func:`wmr.path.steer_path`, from the last round.
     """
-    aim, best, error = np.zeros(2), None, None
+    pose, lags, piece, shift = (cfg.start, None, 0, None) if restart is None else restart
+    aim, best, best_aim, error = np.asarray(aim, float), None, None, None
     for _ in range(AIM_ROUNDS):
-        guide = RouteGuide(rt, offsets, fld, cfg.lookahead, steering, aim)
+        guide = RouteGuide(rt, offsets, fld, cfg.lookahead, steering, aim, shift, piece)
         try:
-            geo = path.steer_path(guide.force, cfg.start, cfg.goal, kappa_max, steering, guide.progress, rt.length)
+            geo = path.steer_path(guide.force, pose, cfg.goal, kappa_max, steering, guide.progress, rt.length, lags)
         except path.PlanningError as exc:
             if exc.miss is None:
                 raise
@@ -292,31 +318,32 @@ def steer_to_goal(cfg: PlannerConfig, rt: route.Route, offsets, fld: apf.Field, 
         else:
             miss = np.array([geo.x[-1] - cfg.goal[0], geo.y[-1] - cfg.goal[1]])
             if best is None or np.hypot(*miss) < np.hypot(best.x[-1] - cfg.goal[0], best.y[-1] - cfg.goal[1]):
-                best = geo
+                best, best_aim = geo, (float(aim[0]), float(aim[1]))
             if np.hypot(*miss) <= steering.goal_tolerance:
                 break
         aim = aim - miss
     if best is None:
         raise error
-    return best
+    return best, best_aim
 
 
 def _follow(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams, steering: path.SteeringParams,
             turn_radius: float | None) -> Plan:
     """Plan along the route of :func:`find_route` (start model ``turn_radius``), growing the
     obstacles a robot's reference comes too close to, for at most INFLATION_ROUNDS rounds."""
-    kappa_max = KAPPA_FRACTION / max(formation_radius(offsets), p.body_radius)
+    kappa_max = max_curvature(offsets, p)
     extra = np.zeros(len(centers))
     for _ in range(INFLATION_ROUNDS):
         rt = find_route(cfg, centers, radii, offsets, p, turn_radius, extra)
-        geo = steer_to_goal(cfg, rt, offsets, build_field(cfg, centers, radii, p, extra), kappa_max, steering)
+        fld = build_field(cfg, centers, radii, p, extra)
+        geo, aim = steer_to_goal(cfg, rt, offsets, fld, kappa_max, steering)
         law = _timing(geo, offsets, p, cfg)
         traj = vs.CentreTrajectory(geo, law)
         t = np.arange(0.0, law.duration + CHECK_DT, CHECK_DT)
         clear = reference_clearances(traj, offsets, p, centers, radii, t)
         short = cfg.margin - clear
         if len(clear) == 0 or np.all(short <= 0.0):
-            return Plan(traj, offsets, p, float(np.min(clear, initial=np.inf)), {}, rt)
+            return Plan(traj, offsets, p, float(np.min(clear, initial=np.inf)), {}, rt, fld, aim, steering)
         extra = extra + np.where(short > 0.0, short + 0.05, 0.0)
     worst = int(np.argmin(clear))
     raise path.PlanningError(

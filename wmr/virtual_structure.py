@@ -97,13 +97,24 @@ def references(c: dict[str, np.ndarray], offsets, p: RobotParams) -> np.ndarray:
     wr, wl = robot.wheel_speeds(v, om, p)
     tr, tl = robot.torques_for(v, om, vdot, omdot, p)
     th = sg["theta"]
-    d = p.com_offset
     out = np.empty(th.shape + (7,))
-    out[..., 0] = sg["ax"] + d * np.cos(th)
-    out[..., 1] = sg["ay"] + d * np.sin(th)
+    out[..., 0], out[..., 1] = _com(sg, p)
     out[..., 2] = th
     out[..., 3], out[..., 4], out[..., 5], out[..., 6] = wr, wl, tr, tl
     return out
+
+
+def _com(sg: dict[str, np.ndarray], p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
+    """The reference centre of mass (x, y) [m] from :func:`slot_geometry`: ``com_offset`` ahead of the slot."""
+    th, d = sg["theta"], p.com_offset
+    return sg["ax"] + d * np.cos(th), sg["ay"] + d * np.sin(th)
+
+
+def reference_positions(c: dict[str, np.ndarray], offsets, p: RobotParams) -> np.ndarray:
+    """The first two columns of :func:`references` (the centres of mass x, y [m]), alone: (N, ..., 2) for
+    offsets (N, 2); what a clearance check needs, without the wheel speeds and torques."""
+    x, y = _com(slot_geometry(c, offsets), p)
+    return np.stack([x, y], axis=-1)
 
 
 def robot_references(traj: CentreTrajectory, offsets, p: RobotParams, t) -> np.ndarray:

@@ -6,10 +6,11 @@ an SSD declares (:func:`orchestrator.cosim.ssp.read_ssp`) -- to blocks and
 arrows: one block per instance, one arrow per source, destination and
 connection group (:func:`connection_group`: ``references + preview``,
 ``neighbour references``, ``measured state``, ``neighbour states``, ``torques``,
-``plans``), labelled with how many scalar connections it carries.
+``plans``, ``obstacle states``), labelled with how many scalar connections it carries.
 :func:`draw_diagram` lays the blocks out in columns as the paper's figure does
-(planner, controllers, robots; each controller in its robot's row) and writes
-the picture with matplotlib (SVG with searchable text, PNG, ...).
+(planner and moving obstacles, controllers, robots; each controller in its robot's
+row, the obstacles below the planner) and writes the picture with matplotlib (SVG
+with searchable text, PNG, ...).
 """
 from __future__ import annotations
 
@@ -22,10 +23,11 @@ from typing import Iterable, Sequence
 
 from controllers import registry
 from controllers.interface import PLAN_T0, STATE_SIGNALS, TORQUES, nb_prefix, plan_array, ref_array
+from wmr import obstacles
 
 from ..scenario import Scenario
 from .master import ComponentSpec, Connection
-from .system import build_system
+from .system import OBSTACLE_MODEL, build_system
 
 __all__ = ["GROUPS", "DIAGRAM_FORMATS", "Block", "Arrow", "Diagram", "connection_group", "diagram_of",
            "scenario_diagram", "draw_diagram"]
@@ -35,10 +37,11 @@ DIAGRAM_FORMATS = ("svg", "png", "pdf")
 
 #: the connection groups, in legend order
 GROUPS = ("references + preview", "neighbour references", "measured state", "neighbour states", "torques", "plans",
-          "other signals")
+          "obstacle states", "other signals")
 _NEIGHBOUR = re.compile("^" + re.escape(nb_prefix(0)).replace("1", r"\d+"))
 _PLAN = plan_array("")  # "plan_e": every plan array starts so
 _REF = ref_array("")  # "ref_"
+_MOVING = re.compile("^" + re.escape(obstacles.planner_port(0, "")).replace("1", r"\d+"))  # "moving<k>_"
 
 
 def connection_group(c: Connection) -> str:
@@ -52,6 +55,8 @@ def connection_group(c: Connection) -> str:
         return "neighbour references" if rest.startswith(_REF) else "neighbour states"
     if port.startswith(_REF):
         return "references + preview"
+    if _MOVING.match(port):
+        return "obstacle states"
     if port in TORQUES:
         return "torques"
     if port in STATE_SIGNALS:
@@ -95,8 +100,8 @@ class Diagram:
 
 
 def _column_of(model: str) -> int:
-    """0 the planner, 1 a controller (a registered kind's model, or anything unknown), 2 a robot."""
-    if model == "Planner":
+    """0 the planner and the obstacles, 1 a controller (a registered kind's model, or anything unknown), 2 a robot."""
+    if model in ("Planner", OBSTACLE_MODEL):
         return 0
     if model == "Robot":
         return 2
@@ -117,7 +122,8 @@ def diagram_of(components: Sequence[ComponentSpec], connections: Iterable[Connec
     -------
     Diagram
         Robots in the order given, each controller in the row of the robot it drives
-        (by its torque connections), the planner in the middle of the rows.
+        (by its torque connections), the planner in the middle of the rows, the moving
+        obstacles below them, under the planner.
     """
     models = {c.name: Path(c.fmu).stem for c in components}
     connections = list(connections)
@@ -128,6 +134,9 @@ def diagram_of(components: Sequence[ComponentSpec], connections: Iterable[Connec
     for k, name in enumerate(others):
         rows[name] = rows.get(drives.get(name), float(len(robots) + k))
     middle = (max(rows.values()) / 2.0) if rows else 0.0
+    below = max(rows.values(), default=-1.0) + 1.0
+    for k, name in enumerate(c.name for c in components if models[c.name] == OBSTACLE_MODEL):
+        rows[name] = below + k
     blocks = tuple(Block(c.name, models[c.name], _column_of(models[c.name]), rows.get(c.name, middle))
                    for c in components)
     counts = Counter((c.src, c.dst, connection_group(c)) for c in connections)
@@ -138,13 +147,14 @@ def diagram_of(components: Sequence[ComponentSpec], connections: Iterable[Connec
 def scenario_diagram(s: Scenario) -> Diagram:
     """The diagram of scenario ``s``: :func:`~orchestrator.cosim.system.build_system`'s components and
     connections, the very list the master steps (the FMU files are named, not needed)."""
-    models = ("Planner", "Robot", registry.get(s.controller.kind).model)
+    models = ("Planner", "Robot", OBSTACLE_MODEL, registry.get(s.controller.kind).model)
     system = build_system(s, {m: Path(f"{m}.fmu") for m in models})
     return diagram_of(system.components, system.connections)
 
 
 # --------------------------------------------------------------------------- drawing
-_COLOURS = dict(zip(GROUPS, ("#1b9e77", "#7570b3", "#d95f02", "#e7298a", "#000000", "#66a61e", "#999999")))
+_COLOURS = dict(zip(GROUPS, ("#1b9e77", "#7570b3", "#d95f02", "#e7298a", "#000000", "#66a61e", "#a6761d",
+                             "#999999")))
 _X = (0.0, 4.6, 9.2)  # column centres
 _DY = 2.4  # row spacing
 _W, _H = 2.6, 1.0  # block size
@@ -171,7 +181,7 @@ def _anchor(block: Block, towards: Block, lane: float) -> tuple[float, float]:
 #: (lane offset on the edges, curvature) per group: arrows of different groups between the same blocks apart
 _ROUTES = {"references + preview": (0.2, 0.0), "neighbour references": (-0.25, 0.12), "torques": (0.25, 0.0),
            "measured state": (-0.25, 0.0), "neighbour states": (-0.4, -0.18), "plans": (0.6, 0.55),
-           "other signals": (0.0, 0.2)}
+           "obstacle states": (0.0, 0.3), "other signals": (0.0, 0.2)}
 
 
 def draw_diagram(diagram: Diagram, path: str | PathLike, title: str = "") -> Path:

@@ -3,8 +3,11 @@
 planner -> every controller (own reference and preview, neighbours' current
 references); robot i -> controller i (measured state) and -> every other
 controller (neighbour state); controller i -> robot i (torques) and -> every
-other controller (its plan).  Instance names: ``planner``, the robots' names,
-``<robot>_controller`` (docs/design.md).
+other controller (its plan); every moving obstacle -> the planner (its centre,
+velocity and radius, :data:`wmr.obstacles.STATE_SIGNALS`).  Instance names:
+``planner``, the robots' names, ``<robot>_controller``, ``obstacle<k>`` for the
+moving ``obstacles[k]`` (docs/design.md).  Fixed obstacles stay the planner's
+parameters.
 """
 from __future__ import annotations
 
@@ -15,12 +18,15 @@ from controllers import registry
 from controllers.interface import (DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS, TORQUES,
                                    nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
                                    planner_ref_port, ref_port)
+from wmr import obstacles
 from wmr.params import parameter_names
 
-from ..scenario import Scenario
+from ..scenario import Scenario, obstacle_instance
 from .master import ComponentSpec, Connection
 
 PLANNER = "planner"
+#: the FMU model of a moving obstacle
+OBSTACLE_MODEL = "Obstacle"
 MAX_SEED_BASE = 2**31 - 1 - 16
 #: robot parameters of the plant (the robot FMU) and of the planner and controllers (with the limits)
 ROBOT_PARAMETER_NAMES = parameter_names(limits=False)
@@ -43,7 +49,7 @@ class System:
     components: tuple[ComponentSpec, ...]
     connections: tuple[Connection, ...]
     record: tuple[tuple[str, str], ...]
-    order: tuple[str, ...]  #: Gauss-Seidel order: planner, controllers, robots
+    order: tuple[str, ...]  #: Gauss-Seidel order: planner, controllers, robots, obstacles
 
 
 def _robot_parameters(s: Scenario, names) -> dict:
@@ -55,11 +61,11 @@ def _planner_component(s: Scenario, fmu: Path) -> ComponentSpec:
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
     par.update(start_x=pc.start[0], start_y=pc.start[1], start_phi=pc.start[2],
                goal_x=pc.goal[0], goal_y=pc.goal[1], preview_step=s.simulation.step_size,
-               n_obstacles=len(s.obstacles), n_robots=len(s.robots))
+               n_obstacles=len(s.fixed_obstacles()), n_robots=len(s.robots))
     for f in fields(pc):
         if f.name not in ("start", "goal"):
             par[f.name] = float(getattr(pc, f.name))
-    for k, ob in enumerate(s.obstacles, start=1):
+    for k, (_, ob) in enumerate(s.fixed_obstacles(), start=1):
         par[f"obs_x[{k}]"], par[f"obs_y[{k}]"] = ob.center
         par[f"obs_r[{k}]"] = ob.radius
     for i, rs in enumerate(s.robots, start=1):
@@ -80,6 +86,18 @@ def _robot_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
         par[f"dist_start[{k}]"], par[f"dist_stop[{k}]"] = d.start, d.stop
         par[f"dist_amp_tauR[{k}]"], par[f"dist_amp_tauL[{k}]"] = d.torque
     return ComponentSpec(rs.name, fmu, par)
+
+
+def _obstacle_component(k: int, ob: obstacles.Obstacle, fmu: Path) -> ComponentSpec:
+    """Moving ``obstacles[k]`` (0-based) as an Obstacle FMU instance."""
+    par = {"x0": ob.center[0], "y0": ob.center[1], "radius": ob.radius}
+    if ob.velocity is not None:
+        par["velocity_x"], par["velocity_y"] = ob.velocity
+    if ob.waypoints is not None:
+        par.update(n_waypoints=len(ob.waypoints), speed=ob.speed, closed=ob.closed)
+        for i, (x, y) in enumerate(ob.waypoints, start=1):
+            par[f"waypoint_x[{i}]"], par[f"waypoint_y[{i}]"] = x, y
+    return ComponentSpec(obstacle_instance(k), fmu, par)
 
 
 def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
@@ -117,6 +135,9 @@ def _connections(s: Scenario) -> list[Connection]:
             conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
             conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
                       for sig in STATE_SIGNALS for k in range(PREVIEW)]
+    for j, (k, _) in enumerate(s.moving_obstacles()):
+        conns += [Connection(obstacle_instance(k), sig, PLANNER, obstacles.planner_port(j, sig))
+                  for sig, _, _ in obstacles.STATE_SIGNALS]
     return conns
 
 
@@ -130,6 +151,7 @@ def _record(s: Scenario) -> list[tuple[str, str]]:
         rec += [(rs.name, f"{v}_meas") for v in STATE_SIGNALS]
         ctrl = controller_name(rs.name)
         rec += [(ctrl, v) for v in TORQUES + DIAGNOSTICS]
+    rec += [(obstacle_instance(k), v) for k, _ in s.moving_obstacles() for v in ("x", "y")]
     return rec
 
 
@@ -139,8 +161,15 @@ def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
     model = registry.get(kind).model
     if model not in fmus:
         raise ValueError(f"controller {kind!r} needs the {model} FMU, which is not built")
+    moving = s.moving_obstacles()
+    if moving and OBSTACLE_MODEL not in fmus:
+        raise ValueError(f"moving obstacles need the {OBSTACLE_MODEL} FMU, which is not built")
     components = [_planner_component(s, fmus["Planner"])]
     components += [_robot_component(s, i, fmus["Robot"]) for i in range(len(s.robots))]
     components += [_controller_component(s, i, fmus[model]) for i in range(len(s.robots))]
-    order = (PLANNER,) + tuple(controller_name(r.name) for r in s.robots) + tuple(r.name for r in s.robots)
+    components += [_obstacle_component(k, ob, fmus[OBSTACLE_MODEL]) for k, ob in moving]
+    # the obstacles step last under Gauss-Seidel: the planner sees their state at the start of each step,
+    # as under Jacobi (and as the stop time's rollout assumes, orchestrator.planning.online_arrival)
+    order = (PLANNER,) + tuple(controller_name(r.name) for r in s.robots) + tuple(r.name for r in s.robots) + tuple(
+        obstacle_instance(k) for k, _ in moving)
     return System(tuple(components), tuple(_connections(s)), tuple(_record(s)), order)

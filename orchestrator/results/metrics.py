@@ -11,7 +11,9 @@ those of docs/design.md, "Instance names and recorded columns":
   ``.solve_time`` [s], ``.status`` (2 = solver failure, fallback used);
 - the planner ``planner``: ``vc_x``, ``vc_y`` [m] (virtual centre) and, for the
   1-based robot index i, ``r<i>_ref_x[1]``, ``r<i>_ref_y[1]`` [m],
-  ``r<i>_ref_phi[1]`` [rad] (the robot's current reference).
+  ``r<i>_ref_phi[1]`` [rad] (the robot's current reference);
+- a moving obstacle ``obstacles[k]``: ``obstacle<k>.x``, ``.y`` [m], its recorded centre (from its
+  motion, :meth:`wmr.obstacles.Obstacle.state`, where a table lacks them).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ import numpy as np
 
 from controllers.interface import STATE_SIGNALS, TORQUES
 from orchestrator.results.contact import chord_approach, chords
-from orchestrator.scenario import Scenario
+from orchestrator.scenario import Scenario, obstacle_instance
 from wmr.formation import pair_position_errors, tracking_error
 
 __all__ = [
@@ -214,6 +216,7 @@ class _Signals:
     status: np.ndarray  # (T, N)
     solve_time: np.ndarray  # (T, N) s
     vc: np.ndarray  # (T, 2) m
+    obstacles: np.ndarray  # (T, K, 2) m, every obstacle's centre (fixed ones constant)
 
 
 def _stack(table: RunTable, names: list[list[str]]) -> np.ndarray:
@@ -236,7 +239,23 @@ def _gather(table: RunTable, scenario: Scenario) -> _Signals:
         status=_stack(table, [[f"{c}.status"] for c in ctrl])[..., 0],
         solve_time=_stack(table, [[f"{c}.solve_time"] for c in ctrl])[..., 0],
         vc=np.stack([table.column("planner.vc_x"), table.column("planner.vc_y")], axis=-1),
+        obstacles=obstacle_tracks(table, scenario),
     )
+
+
+def obstacle_tracks(table: RunTable, scenario: Scenario) -> np.ndarray:
+    """Every obstacle's centre at the recorded times, shape (T, K, 2) [m]: a fixed one's ``center``, a moving
+    one's recorded ``obstacle<k>.x``, ``.y`` (its motion at those times if the table lacks them)."""
+    tracks = np.empty((len(table.time), len(scenario.obstacles), 2))
+    for k, o in enumerate(scenario.obstacles):
+        name = obstacle_instance(k)
+        if not o.moving:
+            tracks[:, k] = o.center
+        elif table.has(f"{name}.x") and table.has(f"{name}.y"):
+            tracks[:, k, 0], tracks[:, k, 1] = table.column(f"{name}.x"), table.column(f"{name}.y")
+        else:
+            tracks[:, k] = o.state(table.time)[:, :2]
+    return tracks
 
 
 # --------------------------------------------------------------------------- single metrics
@@ -304,10 +323,9 @@ def _obstacle_contacts(sig: _Signals, scenario: Scenario):
     (None, None) without obstacles.  The contact is ``(time, (robot, obstacle))``, 0-based."""
     if not scenario.obstacles:
         return None, None
-    centres = np.array([o.center for o in scenario.obstacles])  # (K, 2)
     reach = np.array([o.radius for o in scenario.obstacles]) + scenario.robot.body_radius  # (K,)
-    start, end = chords(sig.pose[..., :2])  # (S, N, 2)
-    distance, entry = chord_approach(start[:, :, None] - centres, end[:, :, None] - centres, reach)  # (S, N, K)
+    start, end = chords(sig.pose[:, :, None, :2] - sig.obstacles[:, None])  # relative motion, (S, N, K, 2)
+    distance, entry = chord_approach(start, end, reach)  # (S, N, K)
     return _float(np.min(distance - reach)), _earliest(sig.time, entry)
 
 
@@ -440,7 +458,7 @@ def _window_metrics(sig: _Signals | None, start: float | None, stop: float | Non
     if np.count_nonzero(keep) < 2:
         return empty
     window = _Signals(sig.names, sig.time[keep], sig.pose[keep], sig.ref[keep], sig.wheel_speed[keep],
-                      sig.torque[keep], sig.status[keep], sig.solve_time[keep], sig.vc[keep])
+                      sig.torque[keep], sig.status[keep], sig.solve_time[keep], sig.vc[keep], sig.obstacles[keep])
     rms, peak = _formation_errors(window)
     return {"start": start, "stop": float(window.time[-1]) if stop is None else stop,
             "formation_error_rms": rms, "formation_error_max": peak,
