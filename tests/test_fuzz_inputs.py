@@ -233,6 +233,11 @@ def wrong_type(kind: str, n: int):
         return st.one_of(strings, st.integers(), _finite, dates, table)
     if kind == "str":
         return st.one_of(st.integers(), _finite, bools, dates, table, st.lists(strings, max_size=2))
+    if kind == "points":  # a list of 1 or more points of n numbers
+        point = st.lists(_finite, min_size=n, max_size=n)
+        bad_point = st.one_of(_finite, strings, bools, st.lists(_finite, max_size=6).filter(lambda v: len(v) != n))
+        return st.one_of(_finite, strings, bools, dates, table, st.just([]),
+                         st.tuples(st.lists(point, max_size=2), bad_point).map(lambda a: a[0] + [a[1]]))
     assert kind == "vector"
     bad_length = st.lists(_finite, max_size=6).filter(lambda v: len(v) != n)
     bad_element = st.lists(st.one_of(strings, bools), min_size=n, max_size=n)
@@ -255,7 +260,10 @@ def test_missing_required_keys(data):
 def test_wrong_types(data):
     path, kind, n = data.draw(st.sampled_from(LEAVES))
     value = data.draw(wrong_type(kind, n))
-    assert_bad_input(to_toml(mutated(path, value)), dotted(path))
+    key = dotted(path)
+    if kind == "points" and isinstance(value, list) and value:  # the bad point is the last: named by its place
+        key = f"{key}[{len(value)}]"
+    assert_bad_input(to_toml(mutated(path, value)), key)
 
 
 @FUZZ
