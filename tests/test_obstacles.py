@@ -1,0 +1,262 @@
+"""Moving obstacles: their motion (wmr.obstacles) against the analytic path, the Obstacle FMU (it
+validates, outputs that motion with units, round-trips its state), the metrics' use of their
+actual positions, and the scenario keys' errors."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+
+from fmi_driver import DISCARD, Instance
+from orchestrator.results.metrics import RunTable, compute_metrics, obstacle_tracks
+from orchestrator.scenario import ScenarioError, load_scenario, obstacle_instance, scenario_from_dict
+from wmr.config import ConfigError
+from wmr.obstacles import STATE_SIGNALS, Obstacle, planner_port, predict
+
+H = 0.05
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+# --------------------------------------------------------------------------- motion against the analytic path
+def test_constant_velocity_is_a_straight_line():
+    o = Obstacle(center=(1.0, -2.0), radius=0.4, velocity=(0.3, -0.1))
+    t = np.linspace(0.0, 40.0, 81)
+    s = o.state(t)
+    np.testing.assert_allclose(s[:, 0], 1.0 + 0.3 * t, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s[:, 1], -2.0 - 0.1 * t, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(s[:, 2:], np.broadcast_to([0.3, -0.1], (81, 2)))
+    assert o.kind == "velocity" and o.moving
+
+
+def test_fixed_obstacle_stays():
+    o = Obstacle(center=(4.0, 1.0), radius=1.0)
+    s = o.state(np.array([0.0, 3.0, 100.0]))
+    np.testing.assert_array_equal(s, [[4.0, 1.0, 0.0, 0.0]] * 3)
+    assert o.kind == "fixed" and not o.moving
+
+
+# a right-angled triangle: legs 3 m (east) and 4 m (north), hypotenuse 5 m back; perimeter 12 m
+TRIANGLE = dict(center=(0.0, 0.0), radius=0.3, waypoints=((3.0, 0.0), (3.0, 4.0)), speed=0.5)
+
+
+def _triangle_point(d: float, closed: bool) -> tuple[float, float, float, float]:
+    """Position and velocity on the triangle after ``d`` metres, by hand."""
+    if closed:
+        d = d % 12.0
+    elif d >= 7.0:
+        return 3.0, 4.0, 0.0, 0.0
+    if d < 3.0:
+        return d, 0.0, 0.5, 0.0
+    if d < 7.0:
+        return 3.0, d - 3.0, 0.0, 0.5
+    u = (d - 7.0) / 5.0
+    return 3.0 - 3.0 * u, 4.0 - 4.0 * u, -0.3, -0.4
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_waypoints_at_a_constant_speed(closed):
+    o = Obstacle(**TRIANGLE, closed=closed)
+    t = np.arange(0.0, 60.0, 0.37)
+    expected = np.array([_triangle_point(0.5 * ti, closed) for ti in t])
+    np.testing.assert_allclose(o.state(t), expected, rtol=0, atol=1e-12)
+    assert o.final_position() == (None if closed else (3.0, 4.0))
+
+
+def test_waypoint_motion_is_continuous_and_its_velocity_is_the_derivative():
+    o = Obstacle(**TRIANGLE, closed=True)
+    t = np.linspace(0.0, 50.0, 20001)
+    s = o.state(t)
+    dt = t[1] - t[0]
+    step = np.hypot(*np.diff(s[:, :2], axis=0).T)
+    assert np.max(step) <= 0.5 * dt + 1e-12  # never a jump: the speed is 0.5 m/s
+    central = (s[2:, :2] - s[:-2, :2]) / (2 * dt)
+    smooth = np.all(np.abs(s[2:, 2:] - s[:-2, 2:]) < 1e-12, axis=1)  # away from the corners
+    np.testing.assert_allclose(central[smooth], s[1:-1, 2:][smooth], atol=1e-9)
+    assert np.count_nonzero(~smooth) <= 2 * 3 * 50 / 24 + 4  # two samples per corner passed
+
+
+def test_prediction_is_exact_for_a_constant_velocity():
+    o = Obstacle(center=(-1.0, 2.0), radius=0.5, velocity=(0.2, 0.25))
+    now = o.state(7.0)
+    dt = np.linspace(0.0, 15.0, 31)
+    p = predict(now[None, :2], now[None, 2:], dt)
+    np.testing.assert_allclose(p[0], o.state(7.0 + dt)[:, :2], atol=1e-12)
+
+
+@pytest.mark.parametrize("entry, key", [
+    (dict(velocity=(0.0, 0.0)), "velocity"),
+    (dict(velocity=(0.1, 0.0), waypoints=((1.0, 1.0),), speed=0.1), "velocity"),
+    (dict(speed=0.2), "speed"),
+    (dict(closed=True), "closed"),
+    (dict(waypoints=((1.0, 1.0),)), "speed"),
+    (dict(waypoints=((1.0, 1.0),), speed=0.0), "speed"),
+    (dict(waypoints=((1.0, 1.0), (1.0, 1.0)), speed=0.1), r"waypoints\[2\]"),
+    (dict(waypoints=((0.0, 0.0),), speed=0.1), r"waypoints\[1\]"),
+    (dict(waypoints=((1.0, 0.0), (0.0, 0.0)), speed=0.1, closed=True), "closed"),
+    (dict(waypoints=tuple((float(k), 0.0) for k in range(1, 18)), speed=0.1), "waypoints"),
+])
+def test_bad_motions_name_their_key(entry, key):
+    with pytest.raises(ConfigError, match=key):
+        Obstacle(center=(0.0, 0.0), radius=0.5, **entry)
+
+
+# --------------------------------------------------------------------------- scenario keys
+def _scenario(obstacles, **planner):
+    return scenario_from_dict({
+        "simulation": {"step_size": H},
+        "robots": [{"name": "robot1", "offset": [0.0, 0.0], "initial_pose": [0.0, 0.0, 0.0]}],
+        "planner": {"start": [0.0, 0.0, 0.0], "goal": [6.0, 0.0], **planner},
+        "obstacles": obstacles,
+    }, "moving.toml")
+
+
+def test_scenario_reads_moving_obstacles():
+    s = _scenario([{"center": [3.0, 2.0], "radius": 0.5},
+                   {"center": [3.0, -4.0], "radius": 0.4, "velocity": [0.0, 0.2]},
+                   {"center": [5.0, 3.0], "radius": 0.3, "waypoints": [[5.0, -3.0]], "speed": 0.1, "closed": True}])
+    assert [k for k, _ in s.fixed_obstacles()] == [0]
+    assert [k for k, _ in s.moving_obstacles()] == [1, 2]
+    assert s.planner_arguments()[1].tolist() == [[3.0, 2.0]]  # the planner's parameters: the fixed ones
+    assert obstacle_instance(1) == "obstacle2"
+
+
+def test_an_open_path_may_not_end_on_the_goal():
+    with pytest.raises(ScenarioError, match=r"obstacles\[1\]\.waypoints"):
+        _scenario([{"center": [3.0, -4.0], "radius": 0.4, "waypoints": [[6.1, 0.0]], "speed": 0.2}])
+
+
+def test_too_many_moving_obstacles():
+    many = [{"center": [3.0, -4.0 - k], "radius": 0.1, "velocity": [0.0, 0.1]} for k in range(9)]
+    with pytest.raises(ScenarioError, match=r"obstacles\[9\]: expected at most 8 moving"):
+        _scenario(many)
+
+
+# --------------------------------------------------------------------------- metrics use the actual positions
+def _table(s, robot_xy, obstacle_xy=None):
+    time = np.arange(0.0, 10.0 + H / 2, H)
+    cols = {"planner.vc_x": 0.0, "planner.vc_y": 0.0, "planner.vc_phi": 0.0}
+    spec = s.robots[0]
+    for name, value in {"x": robot_xy[0], "y": robot_xy[1], "phi": 0.0, "wR": 0.0, "wL": 0.0}.items():
+        cols[f"{spec.name}.{name}"] = value
+    for name, value in {"tauR": 0.0, "tauL": 0.0, "solve_time": 1e-3, "status": 0.0, "iterations": 1.0}.items():
+        cols[f"{spec.name}_controller.{name}"] = value
+    for name in ("x", "y", "phi", "wR", "wL", "tauR", "tauL"):
+        cols[f"planner.r1_ref_{name}[1]"] = cols.get(f"{spec.name}.{name}", 0.0)
+    if obstacle_xy is not None:
+        cols["obstacle1.x"], cols["obstacle1.y"] = obstacle_xy(time)
+    names = tuple(cols)
+    data = np.stack([np.broadcast_to(np.asarray(cols[n], float), time.shape) for n in names], axis=-1)
+    return RunTable(time=time, columns=names, data=data)
+
+
+def test_a_moving_obstacle_that_runs_into_a_robot_at_rest_is_a_collision():
+    # starts 3 m south of the robot, 0.5 m/s north: the discs (0.5 + 0.15) touch at t = (3 - 0.65) / 0.5 = 4.7 s
+    s = _scenario([{"center": [3.0, -3.0], "radius": 0.5, "velocity": [0.0, 0.5]}])
+    table = _table(s, (3.0, 0.0), lambda t: (np.full_like(t, 3.0), -3.0 + 0.5 * t))
+    m = compute_metrics(table, s, wall_time_s=1.0)
+    assert not m["collision_free"] and not m["safe"]
+    assert m["first_collision"]["time"] == pytest.approx(4.7, abs=H)
+    assert m["min_obstacle_clearance"] < -0.5  # it drove right through
+    # from its motion where the table lacks the columns: the same tracks
+    bare = _table(s, (3.0, 0.0))
+    np.testing.assert_allclose(obstacle_tracks(bare, s), obstacle_tracks(table, s), atol=1e-12)
+
+
+def test_a_moving_obstacle_that_passes_by_is_no_collision():
+    # passes 1 m east of the robot: clearance 1 - 0.5 - 0.15 = 0.35 m at its closest, t = 6 s
+    s = _scenario([{"center": [4.0, -3.0], "radius": 0.5, "velocity": [0.0, 0.5]}])
+    table = _table(s, (3.0, 0.0), lambda t: (np.full_like(t, 4.0), -3.0 + 0.5 * t))
+    m = compute_metrics(table, s, wall_time_s=1.0)
+    assert m["collision_free"] and m["first_collision"] is None
+    assert m["min_obstacle_clearance"] == pytest.approx(0.35, abs=1e-9)
+
+
+# --------------------------------------------------------------------------- the Obstacle FMU
+TRIANGLE_PARAMETERS = {"x0": 0.0, "y0": 0.0, "radius": 0.3, "n_waypoints": 2, "waypoint_x[1]": 3.0,
+                       "waypoint_y[1]": 0.0, "waypoint_x[2]": 3.0, "waypoint_y[2]": 4.0, "speed": 0.5,
+                       "closed": True}
+OUTPUTS = [name for name, _, _ in STATE_SIGNALS]
+
+
+def _run(inst, k0, k1):
+    rows = []
+    for k in range(k0, k1):
+        inst.fmu.doStep(currentCommunicationPoint=k * H, communicationStepSize=H)
+        rows.append(inst.reals(OUTPUTS))
+    return rows
+
+
+@pytest.mark.integration
+def test_obstacle_fmu_validates_and_declares_units(built_fmus):
+    fmu = built_fmus["Obstacle"]
+    assert validate_fmu(str(fmu)) == []
+    units = {v.name: v.declaredType or v.unit for v in read_model_description(str(fmu)).modelVariables
+             if v.causality == "output"}
+    assert units == {name: unit for name, unit, _ in STATE_SIGNALS}
+    # the Planner takes every one of them, for each moving obstacle it can see
+    planner_inputs = {v.name for v in read_model_description(str(built_fmus["Planner"])).modelVariables
+                      if v.causality == "input"}
+    assert {planner_port(0, n) for n in OUTPUTS} <= planner_inputs
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("parameters, motion", [
+    (TRIANGLE_PARAMETERS, Obstacle(**TRIANGLE, closed=True)),
+    ({"x0": 1.0, "y0": -2.0, "radius": 0.4, "velocity_x": 0.3, "velocity_y": -0.1},
+     Obstacle(center=(1.0, -2.0), radius=0.4, velocity=(0.3, -0.1))),
+    ({"x0": 1.0, "y0": -2.0, "radius": 0.7}, Obstacle(center=(1.0, -2.0), radius=0.7)),
+])
+def test_obstacle_fmu_outputs_its_motion(built_fmus, tmp_path, parameters, motion):
+    inst = Instance(built_fmus["Obstacle"], tmp_path, "obstacle")
+    inst.initialise(parameters)
+    assert inst.reals(OUTPUTS) == [*motion.state(0.0), motion.radius]
+    rows = np.array(_run(inst, 0, 600))  # 30 s: the closed triangle's 24 s period and more
+    t = H * np.arange(1, 601)
+    np.testing.assert_allclose(rows[:, :4], motion.state(t), rtol=0, atol=1e-12)
+    assert np.all(rows[:, 4] == motion.radius)
+    assert inst.errors() == []
+    inst.free()
+
+
+@pytest.mark.integration
+def test_obstacle_fmu_round_trips_its_state(built_fmus, tmp_path):
+    inst = Instance(built_fmus["Obstacle"], tmp_path, "obstacle")
+    inst.initialise(TRIANGLE_PARAMETERS)
+    _run(inst, 0, 100)
+    state = inst.fmu.getFMUstate()
+    at_t1 = inst.reals(OUTPUTS)
+    blob = inst.fmu.serializeFMUstate(state)
+    first = _run(inst, 100, 200)
+    inst.fmu.setFMUstate(state)
+    assert inst.reals(OUTPUTS) == at_t1
+    assert _run(inst, 100, 200) == first
+    fresh = Instance(built_fmus["Obstacle"], tmp_path, "fresh_obstacle")
+    fresh.fmu.setFMUstate(fresh.fmu.deSerializeFMUstate(blob))
+    assert fresh.reals(OUTPUTS) == at_t1
+    assert _run(fresh, 100, 200) == first
+    for i in (inst, fresh):
+        assert i.errors() == []
+        i.free()
+
+
+@pytest.mark.integration
+def test_obstacle_fmu_refuses_a_bad_motion(built_fmus, tmp_path):
+    inst = Instance(built_fmus["Obstacle"], tmp_path, "obstacle")
+    inst.fmu.setupExperiment(startTime=0.0)
+    inst.fmu.enterInitializationMode()
+    inst.set({"x0": 0.0, "y0": 0.0, "radius": 0.5, "speed": 0.2})  # a speed with no waypoints
+    inst.call("exitInitializationMode")  # the setup fails, logged; the instance is unusable
+    assert any("setup failed" in message and "no speed without waypoints" in message for _, message in inst.messages)
+    status, _ = inst.call("doStep", 0.0, H)
+    assert status == DISCARD
+    inst.free()
+
+
+def test_crossing_example_loads():
+    s = load_scenario(str(EXAMPLES / "crossing.toml"))
+    assert [o.kind for o in s.obstacles] == ["fixed", "fixed", "velocity"]
+    assert math.isclose(s.obstacles[2].velocity[1], 0.25)
