@@ -3,17 +3,24 @@ validates, outputs that motion with units, round-trips its state), the metrics' 
 actual positions, and the scenario keys' errors."""
 from __future__ import annotations
 
-import math
+import dataclasses
+import tomllib
 from pathlib import Path
+
+import matplotlib.pyplot as plt
 
 import numpy as np
 import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
+from matplotlib.patches import Circle
 
 from fmi_driver import DISCARD, Instance
+from orchestrator.results.animation import _scene
 from orchestrator.results.metrics import RunTable, compute_metrics, obstacle_tracks
-from orchestrator.scenario import ScenarioError, load_scenario, obstacle_instance, scenario_from_dict
+from orchestrator.results.plots import plot_trajectory, time_marks
+from orchestrator.scenario import (ScenarioError, load_scenario, obstacle_instance, scenario_from_dict,
+                                   scenario_to_toml)
 from wmr.config import ConfigError
 from wmr.obstacles import STATE_SIGNALS, Obstacle, planner_port, predict
 
@@ -256,7 +263,35 @@ def test_obstacle_fmu_refuses_a_bad_motion(built_fmus, tmp_path):
     inst.free()
 
 
-def test_crossing_example_loads():
-    s = load_scenario(str(EXAMPLES / "crossing.toml"))
-    assert [o.kind for o in s.obstacles] == ["fixed", "fixed", "velocity"]
-    assert math.isclose(s.obstacles[2].velocity[1], 0.25)
+
+
+# --------------------------------------------------------------------------- figures
+def test_time_marks_are_round_times_and_at_most_eight():
+    time = np.arange(0.0, 62.6 + 1e-9, H)
+    assert time[time_marks(time)].tolist() == pytest.approx([10.0, 20.0, 30.0, 40.0, 50.0, 60.0])
+    assert time_marks(np.arange(0.0, 10.0 + 1e-9, H)).size == 5  # every 2 s
+    assert time_marks(np.zeros(1)).size == 0
+
+
+def test_the_figure_and_the_animation_show_the_moving_obstacle_where_it_is(tmp_path):
+    s = _scenario([{"center": [3.0, 2.0], "radius": 0.3},
+                   {"center": [4.0, -3.0], "radius": 0.5, "velocity": [0.0, 0.5]}])
+    table = _table(s, (3.0, 0.0), lambda t: (np.full_like(t, 4.0), -3.0 + 0.5 * t))
+    assert plot_trajectory(table, s, tmp_path / "run.png").stat().st_size > 0
+    fig, update, moving = _scene(table, s)
+    discs = [a for a in moving if isinstance(a, Circle) and a.radius == 0.5]
+    assert len(discs) == 1
+    for k in (0, 40, 200):
+        update(k)
+        assert discs[0].center == pytest.approx((4.0, -3.0 + 0.5 * table.time[k]))
+    fixed = [p for p in fig.axes[0].patches if isinstance(p, Circle) and p.radius == 0.3]
+    assert len(fixed) == 1 and fixed[0] not in moving  # the fixed one is drawn once, not per frame
+    plt.close(fig)
+
+
+@pytest.mark.parametrize("name", ["crossing.toml", "corridor.toml"])
+def test_examples_read_back_from_the_written_scenario(name):
+    s = load_scenario(str(EXAMPLES / name))
+    back = scenario_from_dict(tomllib.loads(scenario_to_toml(s)), "written")
+    assert dataclasses.replace(back, source=s.source) == s
+    assert [o.kind for _, o in s.moving_obstacles()] == ["velocity"] * {"crossing.toml": 1, "corridor.toml": 2}[name]

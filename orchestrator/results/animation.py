@@ -6,7 +6,8 @@ written by the pipeline when the run starts) -- and writes a GIF (Pillow, from t
 package registry) or an MP4 (the ffmpeg binary that ``imageio-ffmpeg`` ships).  The
 frames are matplotlib's, blitted: the obstacles, axes and legend are drawn once and only
 the moving artists are redrawn per frame (drawing whole frames, as matplotlib's
-``FuncAnimation`` writers do, took 35 s of CPU time for the paper run here).  Every frame shows the obstacles, each robot's body (a
+``FuncAnimation`` writers do, took 35 s of CPU time for the paper run here).  Every frame shows the obstacles (a moving one where it
+is at that time, its whole track faint), each robot's body (a
 disc of ``body_radius`` with a heading tick) and the path it has driven so far, its slot
 (the reference it tracks, a cross), the virtual centre's path so far, and the time.
 
@@ -28,8 +29,9 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from orchestrator.results.metrics import RunTable  # noqa: E402
-from orchestrator.results.plots import _draw_obstacles, _limits, controller_label  # noqa: E402
+from orchestrator.results.metrics import RunTable, obstacle_tracks  # noqa: E402
+from orchestrator.results.plots import (_OBSTACLE_EDGE, _OBSTACLE_FACE, _TRACK, _draw_obstacles, _limits,  # noqa: E402
+                                        controller_label)
 from orchestrator.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 
 __all__ = ["ANIMATION_FORMATS", "AnimationInputError", "animate_run", "frame_indices"]
@@ -196,8 +198,9 @@ def _scene(table: RunTable, scenario: Scenario):
     fig, ax = plt.subplots(figsize=_FIGSIZE)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     radius = scenario.robot.body_radius
-    _draw_obstacles(ax, scenario)
+    _draw_obstacles(ax, scenario, moving=False)
     _limits(ax, table, scenario)
+    obstacles = _moving_obstacles(ax, table, scenario)
     goal = scenario.planner.goal
     ax.plot(goal[0], goal[1], "*", color="black", markersize=14, zorder=6, label="goal")
     vc = (_column(table, "planner.vc_x"), _column(table, "planner.vc_y"))
@@ -233,7 +236,26 @@ def _scene(table: RunTable, scenario: Scenario):
             heading.set_data([x, x + radius * math.cos(phi)], [y, y + radius * math.sin(phi)])
             if ref[0] is not None and ref[1] is not None:
                 slot.set_data([ref[0][k]], [ref[1][k]])
+        for track, disc, label in obstacles:
+            disc.center = label.xy = tuple(track[k])
         clock.set_text(f"t = {table.time[k]:6.2f} s")
 
-    moving = [centre_path, clock] + [a for r in robots for a in r[2:]]
+    moving = [centre_path, clock] + [a for r in robots for a in r[2:]] + [a for o in obstacles for a in o[1:]]
     return fig, update, moving
+
+
+def _moving_obstacles(ax, table: RunTable, scenario: Scenario) -> list:
+    """Per moving obstacle: its recorded track (T, 2) [m], its disc and its label (moved by the update), and its
+    whole track drawn faintly once."""
+    out = []
+    tracks = obstacle_tracks(table, scenario) if scenario.moving_obstacles() else None
+    for n, (k, obstacle) in enumerate(scenario.moving_obstacles()):
+        track = tracks[:, k]
+        ax.plot(track[:, 0], track[:, 1], ":", color=_TRACK, linewidth=0.8, alpha=0.6, zorder=1,
+                label="moving obstacle's track" if n == 0 else None)
+        disc = ax.add_patch(Circle(track[0], obstacle.radius, facecolor=_OBSTACLE_FACE, edgecolor=_OBSTACLE_EDGE,
+                                   linewidth=1.2, zorder=2))
+        label = ax.annotate(f"Obs{k + 1}", track[0], ha="center", va="center", fontsize=9, color=_OBSTACLE_EDGE,
+                            zorder=3)
+        out.append((track, disc, label))
+    return out

@@ -2,7 +2,10 @@
 
 :func:`plot_trajectory` draws the plane view of the paper's Figure 5: the
 obstacles, the virtual-centre path from its start to the goal, every robot's
-actual and reference paths and the robots' bodies at the start and the end.
+actual and reference paths and the robots' bodies at the start and the end.  A moving
+obstacle is drawn as its recorded track (:func:`orchestrator.results.metrics.obstacle_tracks`),
+its disc dashed at the start and outlined at every time mark (:func:`time_marks`), where the
+virtual centre is marked too, both labelled with the time: who was where when.
 """
 from __future__ import annotations
 
@@ -19,10 +22,10 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from controllers import registry  # noqa: E402
-from orchestrator.results.metrics import RunTable  # noqa: E402
+from orchestrator.results.metrics import RunTable, obstacle_tracks  # noqa: E402
 from orchestrator.scenario import Scenario  # noqa: E402
 
-__all__ = ["plot_trajectory", "controller_label"]
+__all__ = ["plot_trajectory", "controller_label", "time_marks"]
 
 #: figure size [in] and resolution [dots per inch] of the saved figures
 FIGSIZE = (7.0, 7.0)
@@ -30,6 +33,10 @@ DPI = 120
 _OBSTACLE_FACE = "#d9d9d9"
 _OBSTACLE_EDGE = "#404040"
 _MARGIN = 0.3  # blank border around the drawn items [m]
+_TRACK = "#8c510a"  # a moving obstacle's track and time marks
+#: spacings [s] the time marks may take; the first that gives at most MAX_MARKS marks over the run
+MARK_STEPS = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0)
+MAX_MARKS = 8
 
 
 def controller_label(scenario: Scenario) -> str:
@@ -46,14 +53,59 @@ def _xy(table: RunTable, x: str, y: str) -> np.ndarray | None:
     return np.stack([table.column(x), table.column(y)], axis=-1)
 
 
-def _draw_obstacles(ax: Axes, scenario: Scenario) -> None:
-    """Filled light-grey discs with a dark edge, labelled Obs1, Obs2, ..."""
+def _draw_obstacles(ax: Axes, scenario: Scenario, moving: bool = True) -> None:
+    """Fixed obstacles as filled light-grey discs with a dark edge, labelled Obs1, Obs2, ...; a moving one
+    (unless not ``moving``) as a dashed disc at its start, labelled so."""
+    first = True
     for k, obstacle in enumerate(scenario.obstacles, 1):
+        if obstacle.moving and not moving:
+            continue
         ax.add_patch(Circle(obstacle.center, obstacle.radius, facecolor=_OBSTACLE_FACE,
                             edgecolor=_OBSTACLE_EDGE, linewidth=1.2, zorder=1,
-                            label="obstacles" if k == 1 else None))
+                            linestyle="--" if obstacle.moving else "-", alpha=0.6 if obstacle.moving else 1.0,
+                            label="obstacles" if first else None))
+        first = False
         ax.annotate(f"Obs{k}", obstacle.center, ha="center", va="center", fontsize=10,
                     color=_OBSTACLE_EDGE, zorder=2)
+
+
+def time_marks(time: np.ndarray) -> np.ndarray:
+    """Indices of the samples at the time marks of a run recorded at ``time`` (T,) [s]: every multiple of
+    the first :data:`MARK_STEPS` spacing that gives at most :data:`MAX_MARKS` marks after t = 0 (the nearest
+    sample to each)."""
+    if len(time) < 2:
+        return np.zeros(0, int)
+    span = float(time[-1] - time[0])
+    step = next((s for s in MARK_STEPS if span / s <= MAX_MARKS), MARK_STEPS[-1])
+    marks = np.arange(time[0] + step, time[-1] + 1e-9, step)
+    return np.unique(np.clip(np.searchsorted(time, marks - 1e-9), 0, len(time) - 1))
+
+
+def _draw_tracks(ax: Axes, table: RunTable, scenario: Scenario) -> None:
+    """Every moving obstacle's recorded track, its disc outlined at each time mark, and the virtual centre
+    marked at the same times; each mark labelled with its time [s]."""
+    moving = [k for k, _ in scenario.moving_obstacles()]
+    if not moving or len(table.time) < 2:
+        return
+    tracks = obstacle_tracks(table, scenario)  # (T, K, 2)
+    marks = time_marks(table.time)
+    for n, k in enumerate(moving):
+        track, radius = tracks[:, k], scenario.obstacles[k].radius
+        ax.plot(track[:, 0], track[:, 1], "-", color=_TRACK, linewidth=1.0, zorder=2,
+                label="moving obstacle's track" if n == 0 else None)
+        for j in marks:
+            ax.add_patch(Circle(track[j], radius, facecolor="none", edgecolor=_TRACK, linewidth=0.8,
+                                alpha=0.7, zorder=2))
+            ax.annotate(f"{table.time[j]:g} s", track[j], ha="center", va="center", fontsize=6, color=_TRACK,
+                        zorder=2)
+    vc = _xy(table, "planner.vc_x", "planner.vc_y")
+    if vc is None:
+        return
+    ax.plot(vc[marks, 0], vc[marks, 1], "o", color="black", markersize=3, zorder=6,
+            label="time marks (virtual centre)")
+    for j in marks:
+        ax.annotate(f"{table.time[j]:g} s", vc[j], xytext=(3, 3), textcoords="offset points", fontsize=6,
+                    color="black", zorder=6)
 
 
 def _draw_virtual_centre(ax: Axes, table: RunTable, scenario: Scenario) -> None:
@@ -100,6 +152,9 @@ def _limits(ax: Axes, table: RunTable, scenario: Scenario) -> None:
     radius = scenario.robot.body_radius
     boxes = [np.array([scenario.planner.start[:2], scenario.planner.goal[:2]])]
     boxes += [np.asarray(o.center) + o.radius * corners for o in scenario.obstacles]
+    if scenario.moving_obstacles() and len(table.time):
+        tracks = obstacle_tracks(table, scenario)
+        boxes += [tracks[:, k] + o.radius * c for k, o in scenario.moving_obstacles() for c in corners]
     boxes += [np.asarray(spec.initial_pose[:2]) + radius * corners for spec in scenario.robots]
     for spec in scenario.robots:
         path = _xy(table, f"{spec.name}.x", f"{spec.name}.y")
@@ -137,6 +192,7 @@ def plot_trajectory(table: RunTable, scenario: Scenario, path: str | PathLike, t
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     try:
         _draw_obstacles(ax, scenario)
+        _draw_tracks(ax, table, scenario)
         _draw_virtual_centre(ax, table, scenario)
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         for index in range(len(scenario.robots)):
