@@ -20,6 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from controllers.registry import kind_names as controller_kinds
+from wmr.obstacles import MAX_MOVING
 
 from . import scenario_doc
 from .bench import bench
@@ -28,7 +29,7 @@ from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
 from .cosim.container import ContainerUnavailable, write_container_fmu
 from .cosim.ssp import check_exportable, write_scenario_ssp
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, OneLineParser, UsageError, one_line
-from .layouts import random_text
+from .layouts import MOVING_COUNT, random_text
 from .pipeline import run_scenario, run_ssp
 from .planning import plan_scenario, stop_time_for
 from .scenario import BUILTIN_DIR, MAX_OBSTACLES, MAX_ROBOTS, ScenarioError, builtin_scenarios, load_scenario, scenario_label
@@ -148,6 +149,9 @@ def _scenario_command_arguments(parser: argparse.ArgumentParser) -> None:
                       help=f"number of robots, 1 to {MAX_ROBOTS} (default 3: the paper's formation)")
     rand.add_argument("--obstacles", type=_count(0, MAX_OBSTACLES),
                       help=f"number of obstacles, 0 to {MAX_OBSTACLES} (default: 2 to 6, drawn)")
+    rand.add_argument("--moving", type=_count(0, MAX_MOVING), nargs="?", const=None, default=0, metavar="N",
+                      help=f"also N moving obstacles crossing the formation's path, 0 to {MAX_MOVING} (default 0; "
+                           f"--moving alone: {MOVING_COUNT[0]} to {MOVING_COUNT[1]}, drawn)")
     rand.add_argument("--out", type=Path, metavar="FILE.toml", help="write here instead of stdout")
     show = sub.add_parser("show", help="print a built-in scenario file (TOML)")
     show.add_argument("name", help="built-in scenario: " + ", ".join(builtin_scenarios()))
@@ -389,7 +393,7 @@ def cmd_scenario(args) -> int:
                              f"(built-in: {', '.join(builtin_scenarios())})")
         sys.stdout.write((BUILTIN_DIR / f"{args.name}.toml").read_text(encoding="utf-8"))
         return 0
-    text = random_text(args.seed, args.robots, args.obstacles)
+    text = random_text(args.seed, args.robots, args.obstacles, args.moving)
     if args.out is None:
         sys.stdout.write(text)
         return 0

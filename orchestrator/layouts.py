@@ -28,7 +28,19 @@ seed (NumPy's ``default_rng``):
   :data:`POSE_SCATTER` m, heading within 0.3 rad), clear of the obstacles and
   of the other robots by :data:`POSE_ROOM`;
 * the paper's other settings: step 0.05 s, automatic stop time, the ``fl``
-  controller, no disturbance, no noise.
+  controller, no disturbance, no noise;
+* **moving obstacles** (``moving``: a count, or None for 1 to 3 drawn; default 0, the
+  layouts above unchanged), drawn after everything else from a generator of their own
+  (seeded by ``[seed, MOTION_STREAM]``), so that the static layout of a seed stays what it
+  is: each crosses the static plan's path (:func:`wmr.planner.plan` among the fixed
+  obstacles) at a place the virtual centre passes at a time ``t_c`` in :data:`CROSS_SPAN`
+  of its arrival, at an angle to the path's heading there within :data:`CROSS_ANGLE` of
+  a right angle, from either side, at a constant speed in :data:`MOVING_SPEED`, with a
+  radius in :data:`MOVING_RADIUS`; it reaches the crossing point :data:`CROSS_OFFSET`
+  seconds (uniform) before or after the centre does, so that it meets the formation there
+  unless the planner acts.  Its line keeps the formation's disc and :data:`MOVING_ROOM`
+  clear of the goal for ever, and of the start over the first :data:`START_WINDOW`
+  seconds (the formation can neither dodge while it parks nor before it moves).
 
 Numbers are rounded to the millimetre (and milliradian) so that the written
 TOML reads well; the clearances above hold after rounding.
@@ -43,8 +55,9 @@ import tomli_w
 
 from wmr import planner
 from wmr.config import PlannerConfig
+from wmr.obstacles import MAX_MOVING
 
-from .scenario import MAX_OBSTACLES, MAX_ROBOTS, load_scenario
+from .scenario import MAX_OBSTACLES, MAX_ROBOTS, load_scenario, scenario_from_dict
 
 #: start-goal distance range [m]
 DISTANCE = (6.0, 10.0)
@@ -64,6 +77,24 @@ POSE_SCATTER = 0.25
 POSE_ROOM = 0.02
 #: default obstacle count range (inclusive)
 OBSTACLE_COUNT = (2, 6)
+#: default moving obstacle count range (inclusive), with ``moving=None``
+MOVING_COUNT = (1, 3)
+#: the moving obstacles' generator is seeded with [seed, MOTION_STREAM] (apart from the layout's)
+MOTION_STREAM = 17
+#: speed range [m/s] of a moving obstacle
+MOVING_SPEED = (0.1, 0.3)
+#: radius range [m] of a moving obstacle
+MOVING_RADIUS = (0.2, 0.5)
+#: when the virtual centre passes the crossing point, as fractions of its static arrival time
+CROSS_SPAN = (0.25, 0.75)
+#: largest angle [rad] between a crossing and the perpendicular to the path
+CROSS_ANGLE = math.pi / 4
+#: the obstacle reaches the crossing point up to this many seconds [s] before or after the centre
+CROSS_OFFSET = 4.0
+#: room [m] a moving obstacle's line leaves the formation's disc at the goal
+MOVING_ROOM = 0.5
+#: seconds [s] from the start during which a moving obstacle keeps away from the formation's start disc
+START_WINDOW = 10.0
 
 
 def formation_offsets(robots: int) -> np.ndarray:
@@ -77,14 +108,15 @@ def formation_offsets(robots: int) -> np.ndarray:
     return POLYGON_RADIUS * np.stack([np.cos(angle), np.sin(angle)], axis=1)
 
 
-def random_scenario(seed: int, robots: int = 3, obstacles: int | None = None) -> dict:
+def random_scenario(seed: int, robots: int = 3, obstacles: int | None = None, moving: int | None = 0) -> dict:
     """A random scenario document; see the module docstring for what is drawn.
 
     Parameters
     ----------
     seed : int  >= 0, the NumPy generator's seed
     robots : int  1 to 8
-    obstacles : int, optional  0 to 32 (default: 2 to 6, drawn)
+    obstacles : int, optional  0 to 32 fixed obstacles (default: 2 to 6, drawn)
+    moving : int or None  moving obstacles crossing the path, 0 to 8 (default 0; None: 1 to 3, drawn)
 
     Returns
     -------
@@ -100,6 +132,8 @@ def random_scenario(seed: int, robots: int = 3, obstacles: int | None = None) ->
     _check_count("robots", robots, 1, MAX_ROBOTS)
     if obstacles is not None:
         _check_count("obstacles", obstacles, 0, MAX_OBSTACLES)
+    if moving is not None:
+        _check_count("moving", moving, 0, MAX_MOVING)
     rng = np.random.default_rng(seed)
     paper = load_scenario("paper")
     offsets = formation_offsets(robots)
@@ -111,7 +145,7 @@ def random_scenario(seed: int, robots: int = 3, obstacles: int | None = None) ->
     count = int(rng.integers(OBSTACLE_COUNT[0], OBSTACLE_COUNT[1] + 1)) if obstacles is None else obstacles
     circles = [_obstacle(rng, start, goal, disc, turns, rho, blocking=k == 0) for k in range(count)]
     poses = _initial_poses(rng, start, heading, offsets, circles, paper.robot)
-    return {
+    doc = {
         "simulation": {"step_size": paper.simulation.step_size},
         "robot": {k: float(v) for k, v in dataclasses.asdict(paper.robot).items()},
         "robots": [{"name": f"robot{i + 1}", "offset": _mm(o), "initial_pose": _mm(pose)}
@@ -120,6 +154,43 @@ def random_scenario(seed: int, robots: int = 3, obstacles: int | None = None) ->
         "obstacles": [{"center": list(c), "radius": r} for c, r in circles],
         "controller": {"kind": paper.controller.kind},
     }
+    if moving != 0:
+        doc["obstacles"] += _moving_obstacles(np.random.default_rng([seed, MOTION_STREAM]), moving, doc, disc)
+    return doc
+
+
+def _moving_obstacles(rng, count: int | None, doc: dict, disc: float) -> list[dict]:
+    """``count`` (None: :data:`MOVING_COUNT`, drawn) ``[[obstacles]]`` entries crossing the static plan's path
+    (see the module docstring); ``disc`` [m] is the formation's disc with the planner's margin."""
+    s = scenario_from_dict(doc, "random layout")
+    plan = planner.plan_cached(*s.planner_arguments())
+    traj, arrival = plan.trajectory, plan.arrival_time
+    start, goal = np.asarray(s.planner.start[:2]), np.asarray(s.planner.goal)
+    count = int(rng.integers(MOVING_COUNT[0], MOVING_COUNT[1] + 1)) if count is None else count
+    out = []
+    while len(out) < count:
+        t_c = float(rng.uniform(*CROSS_SPAN)) * arrival
+        c = traj.sample(np.array([t_c]))
+        point, heading = np.array([c["x"][0], c["y"][0]]), float(c["phi"][0])
+        angle = heading + float(rng.choice([-1.0, 1.0])) * (0.5 * math.pi + float(rng.uniform(-CROSS_ANGLE,
+                                                                                              CROSS_ANGLE)))
+        speed = round(float(rng.uniform(*MOVING_SPEED)), 3)
+        radius = round(float(rng.uniform(*MOVING_RADIUS)), 3)
+        velocity = np.round(speed * np.array([math.cos(angle), math.sin(angle)]), 4)
+        arrive = max(t_c + float(rng.uniform(-CROSS_OFFSET, CROSS_OFFSET)), 0.0)
+        center = np.round(point - velocity * arrive, 3)
+        if _line_keeps_clear(center, velocity, goal, radius + disc + MOVING_ROOM, math.inf) and _line_keeps_clear(
+                center, velocity, start, radius + disc, START_WINDOW):
+            out.append({"center": [float(v) for v in center], "radius": radius,
+                        "velocity": [float(v) for v in velocity]})
+    return out
+
+
+def _line_keeps_clear(center, velocity, point, room: float, until: float) -> bool:
+    """Whether ``center + velocity t`` keeps ``room`` [m] from ``point`` for every t in [0, until] [s]."""
+    rel = np.asarray(point, float) - center
+    t = min(max(float(rel @ velocity) / float(velocity @ velocity), 0.0), until)
+    return float(np.hypot(*(rel - velocity * t))) >= room
 
 
 def _check_count(name: str, value, lo: int, hi: int | None) -> None:
@@ -179,8 +250,9 @@ def _clear(xy, circles, poses, body: float) -> bool:
     return far_from_obstacles and all(math.dist(xy, q[:2]) >= 2.0 * body + POSE_ROOM for q in poses)
 
 
-def random_text(seed: int, robots: int, obstacles: int | None) -> str:
+def random_text(seed: int, robots: int, obstacles: int | None, moving: int | None = 0) -> str:
     """The TOML text of :func:`random_scenario`, with a header naming the command that writes it."""
     options = f"--seed {seed} --robots {robots}" + ("" if obstacles is None else f" --obstacles {obstacles}")
+    options += "" if moving == 0 else " --moving" + ("" if moving is None else f" {moving}")
     header = f"# Random layout: formation scenario random {options}\n\n"
-    return header + tomli_w.dumps(random_scenario(seed, robots, obstacles))
+    return header + tomli_w.dumps(random_scenario(seed, robots, obstacles, moving))

@@ -133,3 +133,43 @@ def test_an_unwritable_out_exits_2_and_writes_nothing(tmp_path, capsys):
     code, _, err = run(["scenario", "random", "--seed", "1", "--out", str(f)], capsys)
     assert code == 2 and "--out" in err and len(err.strip().splitlines()) == 1
     assert not f.parent.exists()
+
+
+# --------------------------------------------------------------------------- moving obstacles
+@pytest.mark.parametrize("seed", range(12))
+def test_moving_obstacles_cross_the_path_and_leave_the_layout_as_it_was(seed):
+    """1 to 3 moving obstacles, up to 0.3 m/s, each through a point of the static plan's path that the
+    virtual centre passes within CROSS_OFFSET s of the obstacle; the fixed layout is the seed's static one."""
+    static = layouts.random_scenario(seed)
+    doc = layouts.random_scenario(seed, moving=None)
+    fixed = len(static["obstacles"])
+    assert doc["obstacles"][:fixed] == static["obstacles"] and {**doc, "obstacles": None} == {**static, "obstacles": None}
+    s = scenario_from_dict(doc, "random")
+    moving = [o for _, o in s.moving_obstacles()]
+    assert layouts.MOVING_COUNT[0] <= len(moving) <= layouts.MOVING_COUNT[1] and len(s.obstacles) == fixed + len(moving)
+    plan = planner.plan_cached(*s.planner_arguments())
+    t = np.arange(0.0, plan.arrival_time, 0.05)
+    c = plan.trajectory.sample(t)
+    centre = np.stack([c["x"], c["y"]], axis=-1)
+    for o in moving:
+        assert 0.1 - 1e-3 <= math.hypot(*o.velocity) <= 0.3 + 1e-3
+        assert layouts.MOVING_RADIUS[0] <= o.radius <= layouts.MOVING_RADIUS[1]
+        v = np.asarray(o.velocity)
+        rel = centre - np.asarray(o.center)
+        along = rel @ v / (v @ v)  # when the obstacle is nearest each point of the path
+        miss = np.hypot(*(rel - along[:, None] * v).T)
+        on_line = miss <= 0.02 + 0.05 * plan.trajectory.law.speed  # its line crosses the path here (samples 0.05 s apart)
+        assert np.any(on_line)
+        # at one of these crossings it is there when the centre is
+        assert np.min(np.abs(along - t)[on_line]) <= layouts.CROSS_OFFSET + 0.5
+    assert layouts.random_scenario(seed, moving=2)["obstacles"][fixed:] != []
+    assert len(layouts.random_scenario(seed, moving=2)["obstacles"]) == fixed + 2
+
+
+def test_moving_count_is_checked_and_the_cli_writes_it(capsys):
+    with pytest.raises(ValueError, match="moving"):
+        layouts.random_scenario(1, moving=9)
+    assert cli.main(["scenario", "random", "--seed", "3", "--moving", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("# Random layout: formation scenario random --seed 3 --robots 3 --moving 2\n")
+    assert len(scenario_from_dict(tomllib.loads(out), "x").moving_obstacles()) == 2
