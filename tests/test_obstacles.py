@@ -4,6 +4,7 @@ actual positions, and the scenario keys' errors."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 from pathlib import Path
 
@@ -16,6 +17,12 @@ from fmpy.validation import validate_fmu
 from matplotlib.patches import Circle
 
 from fmi_driver import DISCARD, Instance
+from orchestrator import cli, planning
+from orchestrator.cosim import interop
+from orchestrator.cosim.master import Master
+from orchestrator.cosim.recorder import MemoryRecorder
+from orchestrator.cosim.ssp import write_scenario_ssp
+from orchestrator.cosim.system import build_system
 from orchestrator.results.animation import _scene
 from orchestrator.results.metrics import RunTable, compute_metrics, obstacle_tracks
 from orchestrator.results.plots import plot_trajectory, time_marks
@@ -295,3 +302,53 @@ def test_examples_read_back_from_the_written_scenario(name):
     back = scenario_from_dict(tomllib.loads(scenario_to_toml(s)), "written")
     assert dataclasses.replace(back, source=s.source) == s
     assert [o.kind for _, o in s.moving_obstacles()] == ["velocity"] * {"crossing.toml": 1, "corridor.toml": 2}[name]
+
+
+# --------------------------------------------------------------------------- whole systems
+CROSSING_STOP = 12.0  # s: the planner starts slowing the formation for the obstacle at 7.35 s
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_crossing_obstacle_runs_in_libcosim_from_the_ssp_as_in_our_master(built_fmus, tmp_path):
+    """The SSP holds the Obstacle FMU instance and its connections to the planner; libcosim's Jacobi master
+    gives our master's results (robots and obstacle) to 1e-9, through the replanning."""
+    s = load_scenario(str(EXAMPLES / "crossing.toml"))
+    ssp = write_scenario_ssp(tmp_path / "crossing.ssp", s, built_fmus, CROSSING_STOP)
+    system = build_system(s, built_fmus)
+    assert {c.name: Path(c.fmu).stem for c in system.components}["obstacle3"] == "Obstacle"
+    rec = MemoryRecorder()
+    Master(system.components, system.connections, H, CROSSING_STOP, record=system.record).run(rec)
+    ours = RunTable.from_recorder(rec)
+    variables = [(r.name, v) for r in s.robots for v in ("x", "y", "phi", "wR", "wL")]
+    variables += [("obstacle3", v) for v, _, _ in STATE_SIGNALS] + [("planner", "vc_x"), ("planner", "vc_v")]
+    theirs = interop.run_libcosim(ssp, variables, H, CROSSING_STOP)
+    rows = len(theirs)
+    np.testing.assert_allclose(theirs.time, ours.time[:rows], atol=1e-9)
+    for name in theirs.columns:
+        if ours.has(name):
+            assert np.max(np.abs(theirs.column(name)[1:] - ours.column(name)[1:rows])) <= 1e-9, name
+    track = theirs.column("obstacle3.y")
+    np.testing.assert_allclose(track[1:], -6.0 + 0.25 * theirs.time[1:], atol=1e-12)  # no values before its step
+    slowed = theirs.column("planner.vc_v")[1:]
+    plan = planning.plan_scenario(s)
+    static = plan.trajectory.sample(theirs.time[1:])["sd"]
+    assert np.min(slowed - static) < -0.02  # the planner has begun to slow the formation down
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_crossing_run_with_fl_is_collision_free(fmu_dir, tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["run", "--scenario", str(EXAMPLES / "crossing.toml"), "--controller", "fl", "--out", str(out),
+                     "--fmu-dir", str(fmu_dir), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collision_free"] and m["goal_reached"] and m["safe"]
+    table = RunTable.from_csv(out / "trajectories.csv")
+    s = load_scenario(out / "scenario.toml")
+    np.testing.assert_allclose(np.stack([table.column("obstacle3.x"), table.column("obstacle3.y")], -1),
+                               s.obstacles[2].state(table.time)[:, :2], atol=1e-12)  # recorded from its FMU
+    bodies = np.stack([np.stack([table.column(f"{r.name}.x"), table.column(f"{r.name}.y")], -1) for r in s.robots])
+    gap = np.hypot(*(bodies - obstacle_tracks(table, s)[None, :, 2]).transpose(2, 0, 1)) - 0.4 - s.robot.body_radius
+    assert gap.min() > 0.1  # the robots themselves, at the obstacle's actual positions
+    assert m["min_obstacle_clearance"] <= gap.min() + 1e-9
