@@ -19,6 +19,7 @@ from matplotlib.patches import Circle
 from fmi_driver import DISCARD, Instance
 from orchestrator import cli, planning
 from orchestrator.cosim import interop
+from orchestrator.cosim.diagram import draw_diagram, scenario_diagram
 from orchestrator.cosim.master import Master
 from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.cosim.ssp import write_scenario_ssp
@@ -352,3 +353,15 @@ def test_the_crossing_run_with_fl_is_collision_free(fmu_dir, tmp_path):
     gap = np.hypot(*(bodies - obstacle_tracks(table, s)[None, :, 2]).transpose(2, 0, 1)) - 0.4 - s.robot.body_radius
     assert gap.min() > 0.1  # the robots themselves, at the obstacle's actual positions
     assert m["min_obstacle_clearance"] <= gap.min() + 1e-9
+
+
+def test_the_diagram_shows_each_moving_obstacle_feeding_the_planner(tmp_path):
+    d = scenario_diagram(load_scenario(str(EXAMPLES / "corridor.toml")))
+    blocks = {b.name: b for b in d.blocks}
+    planner = blocks["planner"]
+    for name in ("obstacle25", "obstacle26"):
+        assert blocks[name].model == "Obstacle" and blocks[name].column == planner.column
+        assert blocks[name].row > max(b.row for b in d.blocks if b.model == "Robot")
+        arrow = next(a for a in d.arrows if a.src == name)
+        assert (arrow.dst, arrow.group, arrow.count) == ("planner", "obstacle states", len(STATE_SIGNALS))
+    assert draw_diagram(d, tmp_path / "d.svg").read_text().count("obstacle states") >= 1

@@ -181,7 +181,7 @@ def _anchor(block: Block, towards: Block, lane: float) -> tuple[float, float]:
 #: (lane offset on the edges, curvature) per group: arrows of different groups between the same blocks apart
 _ROUTES = {"references + preview": (0.2, 0.0), "neighbour references": (-0.25, 0.12), "torques": (0.25, 0.0),
            "measured state": (-0.25, 0.0), "neighbour states": (-0.4, -0.18), "plans": (0.6, 0.55),
-           "obstacle states": (0.0, 0.3), "other signals": (0.0, 0.2)}
+           "obstacle states": (0.0, 0.6), "other signals": (0.0, 0.2)}
 
 
 def draw_diagram(diagram: Diagram, path: str | PathLike, title: str = "") -> Path:
@@ -216,8 +216,12 @@ def draw_diagram(diagram: Diagram, path: str | PathLike, title: str = "") -> Pat
             src, dst = blocks[a.src], blocks[a.dst]
             lane, rad = _ROUTES[a.group]
             if src.column == dst.column:
-                far = abs(dst.row - src.row) > 1
-                rad = (0.9 if far else rad) * (1 if dst.row > src.row else -1)
+                rows = abs(dst.row - src.row)
+                if a.group == "obstacle states":  # up the left of the planner's column, bulging the same whatever the rows
+                    rad = rad / max(rows, 1.0)
+                elif rows > 1:
+                    rad = 0.9
+                rad *= 1 if dst.row > src.row else -1
             start, end = _anchor(src, dst, lane), _anchor(dst, src, lane)
             colour = _COLOURS[a.group]
             ax.add_patch(FancyArrowPatch(start, end, connectionstyle=f"arc3,rad={rad}", arrowstyle="-|>",
