@@ -24,7 +24,6 @@ has no such key (:func:`avoidance_available`), the controllers have no avoidance
 from __future__ import annotations
 
 import copy
-import json
 import statistics
 import sys
 from pathlib import Path
@@ -37,7 +36,7 @@ from ..layouts import MOVING_COUNT, MOVING_SPEED, random_scenario
 from ..scenario import ScenarioError, scenario_from_dict
 from ..studies.executor import Job, run_local
 from ..studies.run_folder import OK
-from .route_bench import _seeds
+from .route_bench import _seeds, report
 
 #: the ``[controller]`` key that switches the controllers' own collision avoidance
 AVOIDANCE_KEY = "avoidance"
@@ -173,11 +172,7 @@ def main(argv=None) -> int:
     records += simulate(jobs, fmus, workers=args.workers, progress=lambda r: print(
         f"  run {next(counter)} of {len(jobs)}: {r['variant']}, seed {r['seed']}: {r['run_status']}, goal reached "
         f"{r['goal_reached']}, collision-free {r['collision_free']}", flush=True))
-    for line in summary(records):
-        print(line)
-    if args.json is not None:
-        args.json.write_text(json.dumps(records, indent=1), encoding="utf-8")
-    return 0
+    return report(summary(records), records, args.json)
 
 
 if __name__ == "__main__":

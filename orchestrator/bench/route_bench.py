@@ -212,10 +212,15 @@ def main(argv=None) -> int:
         simulate(records, args.simulate, args.out, fmus, workers=args.workers,
                  progress=lambda r: print(f"  run {next(count)}: seed {r['seed']} {r['run_status']}, goal reached "
                                           f"{r['goal_reached']}, collision-free {r['collision_free']}", flush=True))
-    for line in summary(records):
+    return report(summary(records), records, args.json)
+
+
+def report(lines: list[str], records: list[dict], path: Path | None) -> int:
+    """Print ``lines``, write ``records`` as JSON to ``path`` (if given); exit status 0."""
+    for line in lines:
         print(line)
-    if args.json is not None:
-        args.json.write_text(json.dumps(records, indent=1), encoding="utf-8")
+    if path is not None:
+        path.write_text(json.dumps(records, indent=1), encoding="utf-8")
     return 0
 
 
