@@ -365,3 +365,43 @@ def test_the_diagram_shows_each_moving_obstacle_feeding_the_planner(tmp_path):
         arrow = next(a for a in d.arrows if a.src == name)
         assert (arrow.dst, arrow.group, arrow.count) == ("planner", "obstacle states", len(STATE_SIGNALS))
     assert draw_diagram(d, tmp_path / "d.svg").read_text().count("obstacle states") >= 1
+
+
+@pytest.mark.integration
+def test_the_planner_fmu_replans_from_its_inputs_and_round_trips_that_state(built_fmus, tmp_path):
+    """The Planner FMU of the crossing system, its obstacle inputs set as the Obstacle FMU outputs them: it slows
+    down as the online planner does in-process, and a state saved after the change (10 s) restores exactly."""
+    s = load_scenario(str(EXAMPLES / "crossing.toml"))
+    spec = next(c for c in build_system(s, built_fmus).components if c.name == "planner")
+    motion = s.obstacles[2]
+    inputs = [planner_port(0, n) for n in OUTPUTS]
+
+    def run(inst, k0, k1):
+        rows = []
+        for k in range(k0, k1):
+            inst.fmu.setReal([inst.vr[n] for n in inputs], [*motion.state(k * H), motion.radius])
+            inst.fmu.doStep(currentCommunicationPoint=k * H, communicationStepSize=H)
+            rows.append(inst.reals(["vc_x", "vc_y", "vc_v", "arrival_time", "r1_ref_x[21]", "r3_ref_tauL[21]"]))
+        return rows
+
+    planner = Instance(spec.fmu, tmp_path, "planner")
+    planner.initialise(dict(spec.parameters))
+    before = run(planner, 0, 200)
+    rp = planning.online_planner(s)
+    at = planning.moving_states(s)
+    for k in range(200):
+        rp.step(k * H, at(k * H))
+    pose, _ = rp.preview(np.array([200 * H]))
+    assert before[-1][:3] == pytest.approx([pose["x"][0], pose["y"][0], pose["v"][0]], abs=1e-12)
+    assert before[-1][3] > planning.plan_scenario(s).arrival_time + 1.0  # the formation is later: it slowed down
+    state = planner.fmu.getFMUstate()
+    blob = planner.fmu.serializeFMUstate(state)
+    first = run(planner, 200, 280)
+    planner.fmu.setFMUstate(state)
+    assert run(planner, 200, 280) == first
+    fresh = Instance(spec.fmu, tmp_path, "fresh_planner")
+    fresh.fmu.setFMUstate(fresh.fmu.deSerializeFMUstate(blob))
+    assert run(fresh, 200, 280) == first
+    for inst in (planner, fresh):
+        assert inst.errors() == []
+        inst.free()
