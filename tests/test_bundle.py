@@ -20,7 +20,7 @@ SOURCES = bundle.Sources(REPO_ROOT, PACKAGES)
 #: the third-party packages each FMU imports (every controller FMU imports the registry, which
 #: imports every kind's algorithm: OSQP for the linear MPCs, DAQP for NMPC and for the linear
 #: MPCs' stalled solves)
-EXPECTED = {"Robot": {"numpy"}, "Planner": {"numpy", "scipy"},
+EXPECTED = {"Robot": {"numpy"}, "Obstacle": {"numpy"}, "Planner": {"numpy", "scipy"},
             **{name: {"numpy", "scipy", "osqp", "daqp"} for name in
                ("FeedbackLinearization", "HoldTorque", "LinearMPC", "LaguerreMPC", "NonlinearMPC")}}
 
@@ -59,6 +59,11 @@ def test_the_static_trace_contains_what_importing_the_script_loads():
 def test_robot_bundles_only_its_closure():
     assert set(closure("Robot").modules) == {"fmus", "fmus.base", "fmus.host", "fmus.robot_fmu", "wmr",
                                              "wmr.params", "wmr.config", "wmr.robot"}
+
+
+def test_obstacle_bundles_only_its_motion():
+    assert set(closure("Obstacle").modules) == {"fmus", "fmus.base", "fmus.host", "fmus.obstacle_fmu", "wmr",
+                                                "wmr.params", "wmr.config", "wmr.obstacles"}
 
 
 def test_every_source_file_rewrites_with_only_module_names_changed():
