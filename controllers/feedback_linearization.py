@@ -17,6 +17,14 @@ so a disturbed robot drags its neighbours with it and the formation's shape is
 kept (the FL analogue of the formation cost of eq. 70).  The heading is the
 zero dynamics, stable for forward motion because C lies ahead of the axle.
 
+Avoidance (``avoidance``, :mod:`controllers.avoidance`): a control barrier on C's
+acceleration ``p''``: for every obstacle (at constant velocity) and neighbour (at its
+measured position and velocity), ``h'' + 2 l h' + l^2 h >= 0`` with ``h`` the gap between
+C and the disc grown by ``body_radius + avoidance_margin`` and ``l = barrier_rate``.  When
+the law's acceleration violates a condition, the acceleration closest to it that meets
+them all (softened, slack reported) within the torque limits replaces it; otherwise the
+law is applied unchanged.  The published plan is the nominal law's.
+
 The command is then limited: wheel accelerations are clipped so that the wheel
 speeds stay within ``max_wheel_speed`` one step ahead, and torques are clipped
 to ``max_torque``.  Under Jacobi stepping (``delay_steps = 1``) the state is
@@ -34,9 +42,10 @@ from wmr.config import ConfigError
 from wmr.formation import tracking_error
 from wmr.params import RobotParams
 
+from . import avoidance
 from . import state as st
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
-from .settings import NON_NEGATIVE, POSITIVE, gain, setting
+from .settings import NON_NEGATIVE, POSITIVE, AvoidanceSettings, gain, setting
 
 #: RK4 sub-steps per sample used for the one-step prediction and the published plan
 PREDICTION_SUBSTEPS = 4
@@ -50,16 +59,19 @@ MAX_DECOUPLING_CONDITION = 1.0 / math.sqrt(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
-class FLGains:
+class FLGains(AvoidanceSettings):
     """Gains of the feedback-linearisation law (see module docstring): the ``fl`` kind's settings."""
 
     kp: float = setting(4.0, "1/s2", "Proportional gain on the position error of C", POSITIVE)
     kd: float = setting(4.0, "1/s", "Derivative gain on the velocity error of C", POSITIVE)
     kf: float = setting(2.0, "1/s2", "Formation coupling gain on neighbour position errors", NON_NEGATIVE)
     kfd: float = setting(2.0, "1/s", "Formation coupling gain on neighbour velocity errors", NON_NEGATIVE)
+    barrier_rate: float = setting(4.0, "1/s", "Rate l of the avoidance's control barrier h'' + 2 l h' + l^2 h >= 0",
+                                  POSITIVE)
 
     def __post_init__(self) -> None:
-        for name in ("kp", "kd", "kf", "kfd"):
+        super().__post_init__()
+        for name in ("kp", "kd", "kf", "kfd", "barrier_rate"):
             gain(self, name)
 
     def check_robot(self, p: RobotParams) -> None:
@@ -274,14 +286,44 @@ class FeedbackLinearization:
                                     np.asarray(inp.nb_ref, float).tolist())
         else:
             cx = cy = 0.0
-        t0, t1, saturated = self._limit(x[3], x[4], *self._law(x, ref, cx, cy))
+        t0, t1 = self._law(x, ref, cx, cy)
+        slack = 0.0
+        if self.gains.avoidance:
+            (t0, t1), slack = self.avoid(np.array(x), (t0, t1), inp)
+        t0, t1, saturated = self._limit(x[3], x[4], t0, t1)
         saturated = bool(saturated)
         plan = self._predict(x, ref_arr, rows, (t0, t1), k0)
         tau = np.array([t0, t1])
         self.u_prev = tau
         return ControllerOutputs(tau=tau, plan_t0=inp.t + k0 * self.ts, plan=plan,
                                  status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=0, saturated=saturated)
+                                 iterations=0, saturated=saturated, slack=slack)
+
+    def discs(self, inp: ControllerInputs) -> avoidance.Discs:
+        """The obstacles and neighbours at the time the command applies (``delay_steps``
+        samples after the measurement; moved at their velocities), one sample each."""
+        g, p, dt = self.gains, self.p, self.delay * self.ts
+        parts = [avoidance.obstacle_discs(inp.obstacles, np.array([dt]), p, g.avoidance_margin)]
+        if len(inp.nb_state):
+            nb = np.asarray(inp.nb_state, float)
+            vel = np.array([self._model.c_velocity(*row[2:5]) for row in nb.tolist()]).reshape(-1, 2)
+            parts.append(avoidance.neighbour_discs(nb[:, None, 0:2] + dt * vel[:, None], vel, p, g.avoidance_margin))
+        return avoidance.Discs.join(*parts)
+
+    def avoid(self, x: np.ndarray, tau: tuple[float, float], inp: ControllerInputs):
+        """The law's torques ``tau`` with the control barrier applied (module docstring), at the
+        (delay-compensated) state ``x`` (5,).  Returns ``((tauR, tauL), slack)``: ``tau`` itself
+        when every barrier condition holds."""
+        g = self.gains
+        vel, drift, b = output_terms(x, self.p)
+        normals, lower = avoidance.barrier_rows(x[0:2], vel, self.discs(inp), g.barrier_rate, np.inf)
+        nominal = drift + b @ np.asarray(tau, float)
+        accel, slack = avoidance.closest_acceleration(nominal, normals, lower, drift, b, self._tau_max,
+                                                      g.avoidance_weight)
+        if accel is nominal:
+            return tau, 0.0
+        t0, t1 = np.linalg.solve(b, accel - drift).tolist()
+        return (t0, t1), slack
 
 
 def feedback_linearization(params: RobotParams, step_size: float, settings: FLGains, *, horizon: int,

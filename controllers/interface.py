@@ -17,17 +17,23 @@ Inputs
   measured state ``nb<j>_<s>`` (5 states), current reference
   ``nb<j>_ref_<s>`` (5 states) and the neighbour's latest published plan of
   predicted tracking errors ``nb<j>_plan_e<s>[k+1]`` with its time stamp
-  ``nb<j>_plan_t0`` [s] (time of sample ``[1]``).
+  ``nb<j>_plan_t0`` [s] (time of sample ``[1]``);
+- for each moving obstacle ``j = 1..MAX_MOVING``: its state ``moving<j>_<s>`` for ``s`` in
+  :data:`wmr.obstacles.STATE_SIGNALS` (centre, velocity, radius: the Obstacle FMU's outputs,
+  the Planner's input names); the controller predicts it at constant velocity.
 
 Outputs
 -------
 ``tauR, tauL`` [N.m]; the controller's own plan (``plan_t0``,
 ``plan_e<s>[k+1]``: predicted tracking error, state minus reference);
 diagnostics ``solve_time`` [s], ``iterations``, ``status`` (see
-:class:`Status`), ``saturated``.
+:class:`Status`), ``saturated``, and the avoidance's ``avoidance_slack`` [m] (the largest
+softening of a clearance constraint in the last step, > 0: a violation predicted).
 
 Parameters common to all controllers: robot parameters, ``step_size`` [s],
-``horizon`` (Np), ``n_neighbours``, ``formation_cost`` (Boolean),
+``horizon`` (Np), ``n_neighbours``, ``formation_cost`` (Boolean), the fixed obstacles
+(``n_obstacles`` and ``obstacle_x[k], obstacle_y[k], obstacle_r[k]`` [m], k up to
+MAX_OBSTACLES, as the Planner's), ``n_moving`` (moving-obstacle inputs in use),
 ``delay_steps`` (0 under Gauss-Seidel stepping, 1 under Jacobi: the torque
 computed from the state at t is applied from t + step_size on).
 """
@@ -37,6 +43,11 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
+
+# the moving obstacles' inputs are named as the Planner's: moving<j>_<signal> (re-exported)
+from wmr.obstacles import MAX_MOVING  # noqa: F401
+from wmr.obstacles import STATE_SIGNALS as OBSTACLE_SIGNALS
+from wmr.obstacles import planner_port as moving_port  # noqa: F401
 
 #: number of preview samples (k = 0..PREVIEW-1); largest usable horizon is PREVIEW-1
 PREVIEW = 21
@@ -79,6 +90,8 @@ TORQUES = ("tauR", "tauL")
 PLAN_T0 = "plan_t0"
 #: diagnostic outputs: solve_time [s], status (Status), iterations, saturated (Boolean)
 DIAGNOSTICS = ("solve_time", "status", "iterations", "saturated")
+#: output: the largest slack of the avoidance constraints in the last step [m] (0: none softened)
+AVOIDANCE_SLACK = "avoidance_slack"
 
 
 def element(array: str, k: int) -> str:
@@ -116,6 +129,20 @@ def nb_plan_array(j: int, signal: str) -> str:
 
 def nb_plan_t0_port(j: int) -> str:
     return f"{nb_prefix(j)}{PLAN_T0}"
+
+
+#: the fixed obstacles' parameter arrays ``obstacle_<c>[k]``: centre x, centre y, radius [m]
+FIXED_OBSTACLE_FIELDS = (("x", "centre x"), ("y", "centre y"), ("r", "radius"))
+
+
+def obstacle_array(field_name: str) -> str:
+    """Parameter array of the fixed obstacles' ``field_name`` (of :data:`FIXED_OBSTACLE_FIELDS`)."""
+    return f"obstacle_{field_name}"
+
+
+def obstacle_parameter(k: int, field_name: str) -> str:
+    """Parameter ``obstacle_<field_name>[k+1]`` of fixed obstacle ``k`` (0-based)."""
+    return element(obstacle_array(field_name), k)
 
 
 def ref_port(signal: str, k: int) -> str:
@@ -159,6 +186,9 @@ class ControllerInputs:
         (FMI values must be finite, so "no plan" is :data:`NO_PLAN`).
     nb_plan : (M, PREVIEW, 5) array
         Neighbours' predicted tracking errors.
+    obstacles : (K, 5) array
+        State at ``t`` of every obstacle, the fixed ones (zero velocity) then the moving ones,
+        columns :data:`wmr.obstacles.STATE_SIGNALS` (x, y [m], vx, vy [m/s], radius [m]).
     """
 
     t: float
@@ -168,6 +198,7 @@ class ControllerInputs:
     nb_ref: np.ndarray
     nb_plan_t0: np.ndarray
     nb_plan: np.ndarray
+    obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, len(OBSTACLE_SIGNALS))))
 
 
 @dataclass
@@ -180,4 +211,6 @@ class ControllerOutputs:
     status: Status = Status.OK
     iterations: int = 0
     saturated: bool = False
+    #: largest slack of the avoidance constraints [m]; > 0: a clearance was predicted to be violated
+    slack: float = 0.0
     extra: dict = field(default_factory=dict)

@@ -71,7 +71,7 @@ class LaguerreMPC(IncrementalMPC):
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, pole: float = 0.5, terms: int = 3, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
-                 du_max: float | None = None, solver_settings: dict | None = None):
+                 du_max: float | None = None, solver_settings: dict | None = None, avoid=None):
         if not (np.isfinite(pole) and 0.0 <= float(pole) < 1.0):
             raise ValueError(f"pole must be in [0, 1), got {pole!r}")
         if int(terms) < 1:
@@ -81,7 +81,7 @@ class LaguerreMPC(IncrementalMPC):
         self._np_init = int(horizon)
         self.a_l, _ = laguerre_network(self.pole, self.terms)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings)
+                         wheel_speed_constraint, du_max, solver_settings, avoid)
 
     def parameterisation(self) -> np.ndarray:
         return laguerre_parameterisation(self.pole, self.terms, self._np_init)
@@ -97,4 +97,5 @@ def laguerre_mpc(params: RobotParams, step_size: float, settings: LaguerreSettin
     """The ``laguerre`` kind's factory (:mod:`controllers.registry`)."""
     return LaguerreMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                        pole=settings.laguerre_pole, terms=settings.laguerre_terms, formation_cost=formation_cost,
-                       delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)
+                       delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
+                       avoid=settings if settings.avoidance else None)

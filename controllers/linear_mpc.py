@@ -54,13 +54,13 @@ class LinearMPC(IncrementalMPC):
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, control_horizon: int = 5, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
-                 du_max: float | None = None, solver_settings: dict | None = None):
+                 du_max: float | None = None, solver_settings: dict | None = None, avoid=None):
         if not 1 <= int(control_horizon) <= int(horizon):
             raise ValueError(f"control_horizon must be 1..horizon ({horizon}), got {control_horizon!r}")
         self.nc = int(control_horizon)
         self._np_init = int(horizon)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings)
+                         wheel_speed_constraint, du_max, solver_settings, avoid)
 
     def parameterisation(self) -> np.ndarray:
         return mpc_parameterisation(self._np_init, self.nc)
@@ -77,4 +77,5 @@ def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSetting
     """The ``mpc`` kind's factory (:mod:`controllers.registry`)."""
     return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                      control_horizon=settings.control_horizon, formation_cost=formation_cost,
-                     delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint)
+                     delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
+                     avoid=settings if settings.avoidance else None)

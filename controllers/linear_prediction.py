@@ -100,6 +100,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import daqp
 import numpy as np
 import osqp
 import scipy.linalg
@@ -109,9 +110,12 @@ from wmr import robot
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
+from . import avoidance
 from . import qp as qp_solver
 from . import state as st
+from .discretisation import RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
+from .nmpc import _CondensedQP
 
 NX = robot.NX  #: error states
 NU = robot.NU  #: inputs
@@ -610,12 +614,15 @@ class IncrementalMPC:
     wheel_speed_constraint : bool  constrain the predicted wheel speeds
     du_max : float or None  bound on each increment [N.m] (default max_torque)
     solver_settings : dict or None  OSQP settings (default :data:`OSQP_SETTINGS`)
+    avoid : AvoidanceSettings or None
+        Keep clear of the obstacles and neighbours (:meth:`_avoidance_qp`; its margin and
+        slack weight); None: no avoidance (the QP of the paper's eqs. 70-78 alone).
     """
 
     def __init__(self, params: RobotParams, step_size: float, weights: MPCWeights = MPCWeights(),
                  horizon: int = 10, formation_cost: bool = True, delay_steps: int = 1,
                  wheel_speed_constraint: bool = True, du_max: float | None = None,
-                 solver_settings: dict | None = None):
+                 solver_settings: dict | None = None, avoid=None):
         check_common_arguments(step_size, horizon, delay_steps)
         self.p = params
         self.ts = float(step_size)
@@ -641,6 +648,10 @@ class IncrementalMPC:
         if self.wheel_speed_constraint:
             phi_w_mask = phi_pattern(self.np_)[self._wheel_rows]
             a_masks.append((phi_w_mask.astype(int) @ s_mask.astype(int)) > 0)
+        self.avoid = avoid
+        if avoid is not None:  # the nonlinear prediction the clearance rows are linearised about
+            self._map = RK4Map(params, self.ts, 1)
+            self._sensitivity = _CondensedQP(self.np_, np.zeros(NU), False)
         self.qp = FixedPatternQP(np.ones((self.n_theta, self.n_theta), bool), np.vstack(a_masks),
                                  solver_settings)
         self.u_prev = np.zeros(NU)  #: command being applied (the last output)
@@ -650,6 +661,7 @@ class IncrementalMPC:
         self._u_plan: np.ndarray | None = None  #: absolute torques planned for samples 0..Np-1
         self._plan: np.ndarray | None = None  #: last published plan
         self._fallback_shift = 0
+        self._theta: np.ndarray | None = None  #: with avoidance: the last solution (its warm start)
         self.last = Prediction()
 
     # -- hidden state (FMU get/set state) ----------------------------------------
@@ -664,6 +676,7 @@ class IncrementalMPC:
             "u_plan": st.dump(self._u_plan),
             "plan": st.dump(self._plan),
             "fallback_shift": int(self._fallback_shift),
+            "theta": st.dump(self._theta),
             "last": self.last.to_dict(),
             "qp": self.qp.get_state(),
         }
@@ -672,7 +685,7 @@ class IncrementalMPC:
         """Restore a :meth:`get_state` result of a controller with the same parameters
         (the dict is neither mutated nor kept)."""
         st.fields(state, type(self).__name__, ["u_prev", "x_model", "e_last", "uref_last", "u_plan",
-                                               "plan", "fallback_shift", "last", "qp"])
+                                               "plan", "fallback_shift", "theta", "last", "qp"])
         values = dict(
             u_prev=st.load(state["u_prev"], (NU,), "u_prev"),
             _x_model=st.load(state["x_model"], (NX,), "x_model"),
@@ -681,6 +694,7 @@ class IncrementalMPC:
             _u_plan=st.load(state["u_plan"], (self.np_, NU), "u_plan"),
             _plan=st.load(state["plan"], (PREVIEW, NX), "plan"),
             _fallback_shift=int(state["fallback_shift"]),
+            _theta=st.load(state["theta"], (self.n_theta,), "theta"),
             last=Prediction.from_dict(state["last"]),
         )
         self.qp.set_state(state["qp"])  # validates before it changes anything
@@ -784,15 +798,22 @@ class IncrementalMPC:
         cons = constraint_rows(self.s_du, self.t_s, self.u_groups, w_rows, self.du_max,
                                refh[:n, NX:NX + NU], u_tilde_prev, p.max_torque, refh[1:, 3:5],
                                free[self._wheel_rows].reshape(n, NU), self._w_max)
-        x_ws = None if self.qp.x is None else self.shift(self.qp.x)
-        y_ws = None if self.qp.y is None else shift_duals(self.qp.y, cons.kinds)
-        res = self.qp.solve(hess, grad, cons.a, cons.lower, cons.upper, x_ws, y_ws)
+        if self.avoid is None:
+            x_ws = None if self.qp.x is None else self.shift(self.qp.x)
+            y_ws = None if self.qp.y is None else shift_duals(self.qp.y, cons.kinds)
+            res = self.qp.solve(hess, grad, cons.a, cons.lower, cons.upper, x_ws, y_ws)
+        else:
+            x_ws = None if self._theta is None else self.shift(self._theta)
+            res, n_rows = self._solve_avoiding(inp, x0, refh, free, phi_s, t_first, u_tilde_prev, hess, grad, cons,
+                                               x_ws)
         self.last = Prediction(xi0=xi0, a=aa, b=ba, f=f, phi=phi, s=self.s, nb=nb,
                                u_tilde_prev=u_tilde_prev, ref=refh, status=int(res.info.status_val),
                                iterations=int(res.info.iter))
         if res.info.status_val not in ACCEPTED or not np.all(np.isfinite(res.x)):
             return None
-        theta = np.array(res.x)
+        theta = np.array(res.x[:self.n_theta])
+        self._theta = theta
+        slack = 0.0 if self.avoid is None else avoidance.reported_slack(res.x[self.n_theta:])
         du = self.s @ theta
         self.last.theta, self.last.du = theta, du
         u_plan = refh[:n, NX:NX + NU] + u_tilde_prev + np.cumsum(du.reshape(n, NU), axis=0)
@@ -812,8 +833,60 @@ class IncrementalMPC:
         saturated = bool(changed or at_limit or wheel_bound)
         return ControllerOutputs(tau=tau, plan_t0=t_first, plan=plan,
                                  status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=int(res.info.iter), saturated=saturated,
-                                 extra={"osqp_status": int(res.info.status_val)})
+                                 iterations=int(res.info.iter), saturated=saturated, slack=slack,
+                                 extra={"osqp_status": int(res.info.status_val),
+                                        "avoidance_rows": n_rows if self.avoid is not None else 0})
+
+    # -- avoidance (controllers.avoidance) ----------------------------------------------
+    def _solve_avoiding(self, inp, x0, refh, free, phi_s, t_first, u_tilde_prev, hess, grad, cons, x_ws):
+        """The QP with the softened clearance rows (:mod:`controllers.avoidance`), solved by DAQP.
+
+        The rows are linearised about the *nonlinear* prediction of the warm start (the previous
+        solution shifted; none: the torques held) from ``x0`` (the RK4 map of eq. 34,
+        :class:`controllers.discretisation.RK4Map`) with its exact sensitivities to theta:
+        ``n_k' G_k T S (theta - theta_ws) >= -gap_k`` (``G_k`` = d p_k / d u, ``T S`` the torques'
+        dependence on theta).  The linear model about the reference predicts the position badly
+        when the robot is far from its reference (heading errors enter it linearly; a robot
+        turning on the spot moves its centre of mass on a circle): its rows were imposed on the
+        wrong place and a robot wedged between two obstacles spun into one.  The softened QP is solved exactly by DAQP (as
+        the NMPC's): OSQP's ADMM needed thousands of iterations on it (the slack weight is four
+        orders above the tracking weights).  Returns an OSQP-like result and the rows used."""
+        n, nt = self.np_, self.n_theta
+        av = self.avoid
+        times = t_first + self.ts * np.arange(1, n + 1)
+        parts = [avoidance.obstacle_discs(inp.obstacles, times - inp.t, self.p, av.avoidance_margin)]
+        if len(inp.nb_state):
+            nb = neighbour_errors(inp, times, self.ts)
+            pos = avoidance.neighbour_positions(refh[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, nb)
+            parts.append(avoidance.neighbour_discs(pos, np.zeros((len(pos), 2)), self.p, av.avoidance_margin))
+        discs = avoidance.Discs.join(*parts)
+        theta_lin = np.zeros(nt) if x_ws is None else x_ws
+        u_lin = refh[:n, NX:NX + NU] + u_tilde_prev + np.cumsum((self.s @ theta_lin).reshape(n, NU), axis=0)
+        xs = np.empty((n + 1, NX))
+        xs[0] = x0
+        for k in range(n):
+            xs[k + 1] = self._map.step(xs[k:k + 1], u_lin[k:k + 1])[0]
+        _, sens = self._map.linearise_compact(xs[:-1], u_lin)
+        g = self._sensitivity.sensitivities(sens, np.zeros((n, NX)))[:, 0:2, :NU * n]  # d p_k / d u (N, 2, 2N)
+        jac = g @ self.t_s  # d position / d theta (N, 2, n_theta)
+        points = xs[1:, 0:2]
+        rows = avoidance.select(points, discs, avoidance.reach_within(self.p, float(times[-1] - inp.t)))
+        big = avoidance.INFINITY
+        if len(rows):
+            a_av, lo_av = avoidance.constraint_rows(rows, jac)
+            lo_av = lo_av + a_av @ theta_lin
+            h, f, a, hi, lo, _ = avoidance.soften(hess, grad, np.full(nt, -big), np.full(nt, big), cons.a,
+                                                  cons.lower, cons.upper, a_av, lo_av, rows.stage,
+                                                  av.avoidance_weight)
+        else:
+            h, f, a = hess, grad, cons.a
+            hi = np.concatenate([np.full(nt, big), cons.upper])
+            lo = np.concatenate([np.full(nt, -big), cons.lower])
+        h = 0.5 * (h + h.T)
+        z, _, flag, info = daqp.solve(h, f, np.ascontiguousarray(a), np.minimum(hi, big), np.maximum(lo, -big),
+                                      np.zeros(len(hi), dtype=np.intc))
+        status = osqp.SolverStatus.OSQP_SOLVED if flag == 1 else osqp.SolverStatus.OSQP_NON_CVX
+        return _Result(np.asarray(z, float), np.zeros(0), _Info(int(status), int(info["iterations"]))), len(rows)
 
     def _fallback(self, x0, xi0, t_first) -> ControllerOutputs:
         """Solver failure: the previous plan's next input (saturated), its plan shifted."""

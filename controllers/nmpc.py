@@ -158,7 +158,7 @@ from wmr.config import ConfigError
 from wmr.formation import tracking_error, wrap_angle
 from wmr.params import RobotParams
 
-from . import nmpc_codegen
+from . import avoidance, nmpc_codegen
 from . import state as st
 from .discretisation import NU, NX, RK4Map
 from .interface import PREVIEW, ControllerInputs, ControllerOutputs, Status, check_common_arguments
@@ -401,6 +401,8 @@ class NonlinearMPC:
         self._lim_w = np.full(2 * n, params.max_wheel_speed)
         self._rotation = np.eye(NX)  # the terminal weight's rotation (workspace)
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
+        #: avoidance: rows are kept for discs whose gap is below this [m] (controllers.avoidance)
+        self.avoid_within = avoidance.reach_within(params, float(self._step_times[-1]))
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
 
@@ -584,6 +586,50 @@ class NonlinearMPC:
         status = _DAQP_STATUS.get(int(flag), f"exit flag {int(flag)}")
         return (x if flag == 1 else None), int(info["iterations"]), status
 
+    # -- avoidance (controllers.avoidance) ----------------------------------------------------
+    def discs(self, inp: ControllerInputs, rr: np.ndarray, ej: np.ndarray | None = None) -> avoidance.Discs:
+        """The obstacles and neighbours to keep clear of at the times of x_1..x_N (reference rows
+        ``rr`` (N + 1, 7) of x_0..x_N; ``ej`` the neighbours' predicted errors, computed when None)."""
+        margin = self.tuning.avoidance_margin
+        parts = [avoidance.obstacle_discs(inp.obstacles, self._step_times, self.p, margin)]
+        if len(inp.nb_state):
+            if ej is None:
+                ej = self.neighbour_errors(inp)
+            pos = avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej)
+            parts.append(avoidance.neighbour_discs(pos, np.zeros((len(pos), 2)), self.p, margin))
+        return avoidance.Discs.join(*parts)
+
+    def avoidance_rows(self, gc: np.ndarray, xb: np.ndarray, discs: avoidance.Discs):
+        """The linearised clearance rows of one SQP iteration: ``(rows, a, lower)`` with
+        ``a du >= lower`` (before the slacks), from ``gc`` = [G | c] ((N, 5, 2N + 1) or
+        (5N, 2N + 1)) and the iterate's states ``xb`` (N, 5): C's positions at du = 0 are
+        ``xb + c``, their sensitivities the position rows of G (:mod:`controllers.avoidance`)."""
+        n, nu = self.horizon, self.qp.nu
+        g = np.asarray(gc).reshape(n, NX, nu + 1)
+        rows = avoidance.select(xb[:, 0:2] + g[:, 0:2, nu], discs, self.avoid_within)
+        a, lower = avoidance.constraint_rows(rows, g[:, 0:2, :nu])
+        return rows, a, lower
+
+    def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, discs):
+        """:meth:`_solve_qp` with the clearance rows of ``discs`` added, softened
+        (:func:`controllers.avoidance.soften`); without discs (or rows) the plain QP.  Sets
+        :attr:`_slack` [m], the largest slack, and :attr:`_avoid_rows`."""
+        if discs is None or len(discs) == 0:
+            return self._solve_qp(h, f, a, hi, lo)
+        rows, av_a, av_lo = self.avoidance_rows(gc, xb, discs)
+        if not len(rows):
+            return self._solve_qp(h, f, a, hi, lo)
+        nu = self.qp.nu
+        h2, f2, a2, up, low, ns = avoidance.soften(h, f, lo[:nu], hi[:nu], a, lo[nu:], hi[nu:], av_a, av_lo,
+                                                   rows.stage, self.tuning.avoidance_weight)
+        x, _, flag, info = daqp.solve(h2, f2, a2, up, low, np.zeros(len(up), dtype=np.intc))
+        status = _DAQP_STATUS.get(int(flag), f"exit flag {int(flag)}")
+        self._avoid_rows = len(rows)
+        if flag != 1:
+            return None, int(info["iterations"]), status
+        self._slack = avoidance.reported_slack(x[nu:])
+        return x[:nu], int(info["iterations"]), status
+
     # -- cost ------------------------------------------------------------------------------
     def errors(self, xbar: np.ndarray, xr: np.ndarray) -> np.ndarray:
         e = xbar - xr
@@ -658,11 +704,13 @@ class NonlinearMPC:
         rr = ref[self.rows]
         buffer = None if self._gen is None else self._gen.qp.arg["ej"]
         ej = self.neighbour_errors(inp, buffer) if self.formation_cost else np.zeros((0, n, NX))
+        discs = self.discs(inp, rr, ej if self.formation_cost else None) if self.tuning.avoidance else None
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
         self._guess(x0)
         self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
         sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
-        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf)
+        self._slack, self._avoid_rows = 0.0, 0
+        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf, discs)
         if e_plan is None:
             return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
@@ -674,16 +722,18 @@ class NonlinearMPC:
             return self._fallback(inp, "non-finite solution", x0=x0)
         extra = {"qp_iterations": total_iter, "qp_status": status,
                  "step_norm": step, "terminal_updated": pf_new, "guard": guarded,
-                 "x0": x0, "xbar": xbar, "ubar": ubar}  # (replaced, never changed, by the shift)
+                 "x0": x0, "xbar": xbar, "ubar": ubar,  # (replaced, never changed, by the shift)
+                 "avoidance_rows": self._avoid_rows}
         self._backup = None
         self._prepare_next(tau)
         return ControllerOutputs(tau=tau, plan_t0=inp.t + self.delay * self.ts, plan=plan,
                                  status=Status.SATURATED if saturated else Status.OK,
-                                 iterations=it, saturated=saturated, extra=extra)
+                                 iterations=it, saturated=saturated, slack=self._slack, extra=extra)
 
-    def _sqp_numpy(self, x0, rr, ej, pf):
+    def _sqp_numpy(self, x0, rr, ej, pf, discs=None):
         """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on
-        success), for the reference rows ``rr`` (N + 1, 7) of x_0..x_N.
+        success), for the reference rows ``rr`` (N + 1, 7) of x_0..x_N, keeping clear of
+        ``discs`` (:meth:`discs`; None: no avoidance).
 
         Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
         the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N + 1, 5) the
@@ -745,7 +795,7 @@ class NonlinearMPC:
                 hi = np.concatenate([lim_u - uf, lim_w - wf])
             else:
                 rows, lo, hi = qp.no_rows, -lim_u - uf, lim_u - uf
-            dz, iters, status = self._solve_qp(h, lin, rows, hi, lo)
+            dz, iters, status = self._solve_avoiding(h, lin, rows, hi, lo, gc, xbar, discs)
             total_iter += iters
             it += 1
             if dz is None or not np.isfinite(dz).all():
@@ -759,7 +809,7 @@ class NonlinearMPC:
         self.xbar, self.ubar = xbar, ubar
         return it, total_iter, status, step, s[0][3:5, 3:5], tracking_error(np.vstack([x0, xbar]), rr)
 
-    def _sqp_generated(self, x0, rr, ej, pf):
+    def _sqp_generated(self, x0, rr, ej, pf, discs=None):
         """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
         data and the step come from C, the QP is solved by DAQP as there."""
         gen, nu = self._gen, self.qp.nu
@@ -794,9 +844,11 @@ class NonlinearMPC:
         while it < self.max_iter:
             qp()
             if self.qp.wheel:
-                dz, iters, status = self._solve_qp(r["h"], r["f"], r["a"], r["hi"], r["lo"])
+                dz, iters, status = self._solve_avoiding(r["h"], r["f"], r["a"], r["hi"], r["lo"], r["gc"], r["xb"],
+                                                         discs)
             else:
-                dz, iters, status = self._solve_qp(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu])
+                dz, iters, status = self._solve_avoiding(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu],
+                                                         r["gc"], r["xb"], discs)
             total_iter += iters
             it += 1
             if dz is None or not np.isfinite(dz).all():

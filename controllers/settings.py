@@ -20,7 +20,7 @@ from wmr.config import DESCRIPTION, NON_NEGATIVE, POSITIVE, UNIT, ConfigError, R
     described, range_of
 
 __all__ = ["UNIT", "DESCRIPTION", "POSITIVE", "NON_NEGATIVE", "Range", "setting", "check_integer", "check_bool",
-           "integer", "weights", "gain", "finite", "MPCSettings"]
+           "integer", "weights", "gain", "finite", "AvoidanceSettings", "MPCSettings"]
 
 
 def setting(default, unit: str | None, description: str, range_: Range | None = None):
@@ -67,9 +67,28 @@ def finite(x) -> bool:
 
 
 @dataclass(frozen=True)
-class MPCSettings:
+class AvoidanceSettings:
+    """Collision avoidance in the controller, shared by every kind (:mod:`controllers.avoidance`):
+    keep the robot's body clear of the obstacles and of the neighbours (docs/choices.md)."""
+
+    avoidance: bool = setting(True, None, "Keep the predicted body clear of every obstacle and neighbour "
+                                          "(softened constraints in the MPCs, a control barrier in fl)")
+    avoidance_margin: float = setting(0.05, "m", "Clearance the avoidance keeps beyond body_radius (from an "
+                                                 "obstacle's surface, or between two bodies)", NON_NEGATIVE)
+    avoidance_weight: float = setting(1e5, "1", "Weight w of the avoidance slack s [m] in the cost, w (s + s^2) "
+                                                "per sample (an exact L1 penalty, made strictly convex)",
+                                      Range(0.0, low_open=True))
+
+    def __post_init__(self) -> None:
+        check_bool("avoidance", self.avoidance)
+        gain(self, "avoidance_weight")
+        gain(self, "avoidance_margin")
+
+
+@dataclass(frozen=True)
+class MPCSettings(AvoidanceSettings):
     """The weights of eq. 70 and the wheel-speed constraint, shared by every MPC kind
-    (defaults: the paper's simulation section; P is the paper's L)."""
+    (defaults: the paper's simulation section; P is the paper's L), and the avoidance."""
 
     q: tuple = setting((110.0, 140.0, 50.0, 0.05, 0.05), "1",
                        "Tracking weight Q = diag(q) on the error [x, y, phi, wR, wL] (eq. 70)", NON_NEGATIVE)
@@ -81,6 +100,7 @@ class MPCSettings:
                                                        "max_wheel_speed (eqs. 74, 76)")
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name, n in (("q", 5), ("p", 5), ("r", 2)):
             weights(self, name, n)
         check_bool("wheel_speed_constraint", self.wheel_speed_constraint)

@@ -22,10 +22,11 @@ import typing
 import numpy as np
 
 from controllers import registry
-from controllers.interface import (DIAGNOSTICS, MAX_HORIZON, MAX_NEIGHBOURS, NO_PLAN, PLAN_T0, PREVIEW,
-                                   REF_SIGNALS, REF_UNITS, STATE_SIGNALS, STATE_UNITS, TORQUES, ControllerInputs,
-                                   nb_plan_array, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_array,
-                                   ref_array)
+from controllers.interface import (AVOIDANCE_SLACK, DIAGNOSTICS, FIXED_OBSTACLE_FIELDS, MAX_HORIZON,
+                                   MAX_MOVING, MAX_NEIGHBOURS, MAX_OBSTACLES, NO_PLAN, OBSTACLE_SIGNALS, PLAN_T0,
+                                   PREVIEW, REF_SIGNALS, REF_UNITS, STATE_SIGNALS, STATE_UNITS, TORQUES,
+                                   ControllerInputs, moving_port, nb_plan_array, nb_plan_t0_port, nb_ref_port,
+                                   nb_state_port, obstacle_array, plan_array, ref_array)
 from controllers.settings import DESCRIPTION, UNIT
 from fmus.base import FormationSlave
 from wmr.params import RobotParams
@@ -63,6 +64,14 @@ class ControllerSlave(FormationSlave):
         self.add_integer("horizon", "parameter", f"Prediction horizon Np (1..{MAX_HORIZON})", start=10)
         self.add_integer("n_neighbours", "parameter",
                          f"Number of neighbour slots in use (0..{MAX_NEIGHBOURS})", start=0)
+        self.add_integer("n_obstacles", "parameter",
+                         f"Number of fixed obstacles the avoidance keeps clear of (0..{MAX_OBSTACLES})", start=0)
+        self._fixed = np.array([
+            np.arange(sl.start, sl.stop) for sl in (
+                self.add_real_array(obstacle_array(c), MAX_OBSTACLES, "parameter", "m",
+                                    f"Fixed obstacle {d} (avoidance) [m]") for c, d in FIXED_OBSTACLE_FIELDS)])
+        self.add_integer("n_moving", "parameter",
+                         f"Number of moving-obstacle inputs in use (0..{MAX_MOVING})", start=0)
         self.add_integer("delay_steps", "parameter",
                          "Steps between measurement and application of the command: 1 under "
                          "Jacobi stepping, 0 under Gauss-Seidel", start=1)
@@ -91,6 +100,9 @@ class ControllerSlave(FormationSlave):
             self._nb_plan.append(_block(
                 self, [nb_plan_array(j, s) for s in STATE_SIGNALS], PREVIEW, "input", STATE_UNITS,
                 [f"Neighbour {j + 1} predicted tracking error in {s}" for s in STATE_SIGNALS]))
+        self._moving = np.array([[self.add_real(moving_port(j, s), "input", u, f"Moving obstacle {j + 1}'s {d} "
+                                                                               f"(its Obstacle FMU's output) [{u}]")
+                                  for s, u, d in OBSTACLE_SIGNALS] for j in range(MAX_MOVING)])
         self._nb_state, self._nb_ref = np.array(self._nb_state), np.array(self._nb_ref)
         self._nb_t0, self._nb_plan = np.array(self._nb_t0), np.array(self._nb_plan)
         # outputs
@@ -113,9 +125,13 @@ class ControllerSlave(FormationSlave):
                          initial="exact")
         self.add_boolean(saturated, "output", "The last command was clipped to a limit",
                          start=False, initial="exact")
+        self._slack = self.add_real(AVOIDANCE_SLACK, "output", "m",
+                                    "Largest slack of the avoidance constraints in the last step; > 0: a "
+                                    "clearance was predicted to be violated [m]", initial="exact")
         self.ctrl = None
         self.params: RobotParams | None = None
         self.n_nb = 0
+        self.n_obs = self.n_moving = 0
 
     def add_settings(self, cls) -> dict[str, tuple[str, object]]:
         """Register one parameter per field of the settings dataclass ``cls`` (a tuple of n
@@ -174,6 +190,12 @@ class ControllerSlave(FormationSlave):
         self.n_nb = int(self.iv["n_neighbours"])
         if not 0 <= self.n_nb <= MAX_NEIGHBOURS:
             raise ValueError(f"n_neighbours must be 0..{MAX_NEIGHBOURS}, got {self.n_nb}")
+        self.n_obs = int(self.iv["n_obstacles"])
+        if not 0 <= self.n_obs <= MAX_OBSTACLES:
+            raise ValueError(f"n_obstacles must be 0..{MAX_OBSTACLES}, got {self.n_obs}")
+        self.n_moving = int(self.iv["n_moving"])
+        if not 0 <= self.n_moving <= MAX_MOVING:
+            raise ValueError(f"n_moving must be 0..{MAX_MOVING}, got {self.n_moving}")
         delay = int(self.iv["delay_steps"])
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
@@ -202,7 +224,16 @@ class ControllerSlave(FormationSlave):
             nb_ref=self.r[self._nb_ref[:m]],
             nb_plan_t0=self.r[self._nb_t0[:m]],
             nb_plan=np.transpose(self.r[self._nb_plan[:m]], (0, 2, 1)),
+            obstacles=self.obstacles(),
         )
+
+    def obstacles(self) -> np.ndarray:
+        """Every obstacle's state (K, 5) now: the fixed ones (zero velocity), then the moving inputs."""
+        out = np.zeros((self.n_obs + self.n_moving, len(OBSTACLE_SIGNALS)))
+        x, y, r = self.r[self._fixed[:, :self.n_obs]]
+        out[:self.n_obs, 0], out[:self.n_obs, 1], out[:self.n_obs, 4] = x, y, r
+        out[self.n_obs:] = self.r[self._moving[:self.n_moving]]
+        return out
 
     def step(self, t: float, h: float) -> None:
         start = time.perf_counter()
@@ -215,3 +246,4 @@ class ControllerSlave(FormationSlave):
         self.iv[status] = int(out.status)
         self.iv[iterations] = int(out.iterations)
         self.iv[saturated] = bool(out.saturated)
+        self.r[self._slack] = out.slack

@@ -173,7 +173,7 @@ def test_float_path_equals_the_numpy_formulation(delay):
     references (saturating), and random far-off states: same torques, plans and flags."""
     rng = np.random.default_rng(3 + delay)
     refs = [lambda t, rho=rho: circle_reference(t, 0.3, rho) for rho in (1.5, 2.0, 2.5)]
-    ctrls = [FeedbackLinearization(P, TS, delay_steps=delay, horizon=h) for h in (10, 20, 3)]
+    ctrls = [FeedbackLinearization(P, TS, FLGains(avoidance=False), delay_steps=delay, horizon=h) for h in (10, 20, 3)]
     xs = [ref(np.array([0.0]))[0, :5] + np.array([0.3, -0.2, 0.6, 0.0, 0.0]) for ref in refs]
     u = [np.zeros(2)] * 3
     flags = set()

@@ -8,6 +8,11 @@ velocity and radius, :data:`wmr.obstacles.STATE_SIGNALS`).  Instance names:
 ``planner``, the robots' names, ``<robot>_controller``, ``obstacle<k>`` for the
 moving ``obstacles[k]`` (docs/design.md).  Fixed obstacles stay the planner's
 parameters.
+
+With ``[controller] avoidance`` on, every controller also knows every obstacle: the fixed
+ones as parameters (:func:`obstacle_parameters`, as the planner's), the moving ones through
+inputs connected from their Obstacle FMUs (:func:`obstacle_connections`, the planner's input
+names).  With avoidance off the system is the one without these.
 """
 from __future__ import annotations
 
@@ -15,9 +20,9 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from controllers import registry
-from controllers.interface import (DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS, TORQUES,
-                                   nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port,
-                                   planner_ref_port, ref_port)
+from controllers.interface import (AVOIDANCE_SLACK, DIAGNOSTICS, PLAN_T0, PREVIEW, REF_SIGNALS, STATE_SIGNALS,
+                                   TORQUES, moving_port, nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port,
+                                   obstacle_parameter, plan_port, planner_ref_port, ref_port)
 from wmr import obstacles
 from wmr.params import parameter_names
 
@@ -100,6 +105,30 @@ def _obstacle_component(k: int, ob: obstacles.Obstacle, fmu: Path) -> ComponentS
     return ComponentSpec(obstacle_instance(k), fmu, par)
 
 
+def avoiding(s: Scenario) -> bool:
+    """Whether the scenario's controllers avoid obstacles and neighbours (``[controller] avoidance``)."""
+    return bool(s.controller.settings_for(s.controller.kind).avoidance)
+
+
+def obstacle_parameters(s: Scenario) -> dict:
+    """A controller's obstacle parameters: the fixed obstacles (``n_obstacles``, centre and radius
+    of each, in the order of :meth:`Scenario.fixed_obstacles`) and ``n_moving``, its moving-obstacle
+    inputs in use (:func:`obstacle_connections`)."""
+    fixed = s.fixed_obstacles()
+    par: dict = {"n_obstacles": len(fixed), "n_moving": len(s.moving_obstacles())}
+    for k, (_, ob) in enumerate(fixed):
+        par[obstacle_parameter(k, "x")], par[obstacle_parameter(k, "y")] = ob.center
+        par[obstacle_parameter(k, "r")] = ob.radius
+    return par
+
+
+def obstacle_connections(instance: str, slot: int, controllers) -> list[Connection]:
+    """Wire the Obstacle FMU instance ``instance`` (outputs :data:`wmr.obstacles.STATE_SIGNALS`) to the
+    moving-obstacle inputs ``slot`` (0-based among the moving ones) of each of the ``controllers``."""
+    return [Connection(instance, sig, ctrl, moving_port(slot, sig))
+            for ctrl in controllers for sig, _, _ in obstacles.STATE_SIGNALS]
+
+
 def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     c = s.controller
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
@@ -114,6 +143,8 @@ def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
                 par[f"{name}[{k}]"] = float(v)
         else:
             par[name] = value
+    if avoiding(s):
+        par.update(obstacle_parameters(s))
     return ComponentSpec(controller_name(s.robots[index].name), fmu, par)
 
 
@@ -138,6 +169,8 @@ def _connections(s: Scenario) -> list[Connection]:
     for j, (k, _) in enumerate(s.moving_obstacles()):
         conns += [Connection(obstacle_instance(k), sig, PLANNER, obstacles.planner_port(j, sig))
                   for sig, _, _ in obstacles.STATE_SIGNALS]
+        if avoiding(s):
+            conns += obstacle_connections(obstacle_instance(k), j, [controller_name(n) for n in names])
     return conns
 
 
@@ -151,6 +184,8 @@ def _record(s: Scenario) -> list[tuple[str, str]]:
         rec += [(rs.name, f"{v}_meas") for v in STATE_SIGNALS]
         ctrl = controller_name(rs.name)
         rec += [(ctrl, v) for v in TORQUES + DIAGNOSTICS]
+        if avoiding(s):
+            rec.append((ctrl, AVOIDANCE_SLACK))
     rec += [(obstacle_instance(k), v) for k, _ in s.moving_obstacles() for v in ("x", "y")]
     return rec
 
