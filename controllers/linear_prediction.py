@@ -651,6 +651,7 @@ class IncrementalMPC:
         self.avoid = avoid
         if avoid is not None:  # the nonlinear prediction the clearance rows are linearised about
             self._map = RK4Map(params, self.ts, 1)
+            self._scalar = robot.scalar_model(params)
             self._sensitivity = _CondensedQP(self.np_, np.zeros(NU), False)
         self.qp = FixedPatternQP(np.ones((self.n_theta, self.n_theta), bool), np.vstack(a_masks),
                                  solver_settings)
@@ -862,10 +863,11 @@ class IncrementalMPC:
         discs = avoidance.Discs.join(*parts)
         theta_lin = np.zeros(nt) if x_ws is None else x_ws
         u_lin = refh[:n, NX:NX + NU] + u_tilde_prev + np.cumsum((self.s @ theta_lin).reshape(n, NU), axis=0)
-        xs = np.empty((n + 1, NX))
-        xs[0] = x0
-        for k in range(n):
-            xs[k + 1] = self._map.step(xs[k:k + 1], u_lin[k:k + 1])[0]
+        xs = [tuple(np.asarray(x0, float).tolist())]
+        step = self._scalar.step
+        for u0, u1 in u_lin.tolist():  # (floats: NumPy's overhead would dominate)
+            xs.append(step(xs[-1], u0, u1, self.ts, 1))
+        xs = np.array(xs)
         _, sens = self._map.linearise_compact(xs[:-1], u_lin)
         g = self._sensitivity.sensitivities(sens, np.zeros((n, NX)))[:, 0:2, :NU * n]  # d p_k / d u (N, 2, 2N)
         jac = g @ self.t_s  # d position / d theta (N, 2, n_theta)

@@ -36,8 +36,8 @@ def wheel_speeds(table: RunTable) -> np.ndarray:
 @pytest.mark.slow
 def test_a_robot_starting_across_an_obstacle_from_its_slot_reaches_the_goal_but_not_safely(tmp_path, fmu_dir, capsys):
     """robot3 starts at (-1.25, 3.2), beyond obstacles[1] (centre (-1.25, 1.3), radius 1.5) from its slot:
-    it drives through the obstacle, then the formation reaches the goal."""
-    doc = mutated(("robots", 2, "initial_pose"), [-1.25, 3.2, -1.57])
+    without the controllers' avoidance it drives through the obstacle, then the formation reaches the goal."""
+    doc = changed(mutated(("robots", 2, "initial_pose"), [-1.25, 3.2, -1.57]), ("controller", "avoidance"), False)
     m, lines, table = run(doc, tmp_path, fmu_dir, capsys)
     assert m["completed"] and m["goal_reached"] is True
     assert m["collision_free"] is False and m["safe"] is False
@@ -49,6 +49,21 @@ def test_a_robot_starting_across_an_obstacle_from_its_slot_reaches_the_goal_but_
     k = int(np.argmax(distance <= 1.65))
     assert table.time[k - 1] < m["first_collision"]["time"] <= table.time[k]
     assert m["min_obstacle_clearance"] == pytest.approx(distance.min() - 1.65, abs=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["nmpc", "fl"])
+def test_with_avoidance_the_robot_started_across_an_obstacle_keeps_clear_of_it(tmp_path, fmu_dir, capsys, kind):
+    """The same start with [controller] avoidance = true: robot3's body never touches an obstacle
+    (its controller holds it at the obstacle's edge; its slot lies beyond), and the slack it reports
+    is recorded."""
+    doc = changed(changed(mutated(("robots", 2, "initial_pose"), [-1.25, 3.2, -1.57]), ("controller", "avoidance"),
+                          True), ("controller", "kind"), kind)
+    m, lines, table = run(doc, tmp_path, fmu_dir, capsys)
+    assert m["completed"] and m["min_obstacle_clearance"] > 0.0, lines[:6]
+    assert m["limits_respected"]["torque"] is True
+    slack = table.column("robot3_controller.avoidance_slack")
+    assert np.all(slack >= 0.0) and np.isfinite(slack).all()
 
 
 @pytest.mark.slow
