@@ -14,6 +14,7 @@ import math
 import os
 import re
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -24,6 +25,7 @@ from . import scenario_doc
 from .bench import bench
 from .cosim.build import DEFAULT_FMU_DIR, build
 from .cosim.diagram import DIAGRAM_FORMATS, draw_diagram, scenario_diagram
+from .cosim.container import ContainerUnavailable, write_container_fmu
 from .cosim.ssp import check_exportable, write_scenario_ssp
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, OneLineParser, UsageError, one_line
 from .layouts import random_text
@@ -165,10 +167,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     run.add_argument("--stepping", choices=("jacobi", "gauss-seidel"), help="master algorithm")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive "
-                                           "(for libcosim, ecos and `run --system`)")
+    system = sub.add_parser("system", help="write the scenario's system as an SSP 1.0 archive (for libcosim, ecos "
+                                           "and `run --system`) or as one container FMU (for any FMI 2.0 tool)")
     _scenario_arguments(system)
-    system.add_argument("--out", type=Path, metavar="FILE.ssp", help="the SSP file to write")
+    system.add_argument("--out", type=Path, metavar="FILE.ssp|FILE.fmu",
+                        help="the file to write; its suffix chooses: .ssp an SSP archive, .fmu a co-simulation "
+                             "container FMU of the whole system")
     system.add_argument("--diagram", type=Path, metavar="FILE.svg",
                         help="draw the system's block diagram (every instance and connection group) into this file "
                              "(.svg, .png or .pdf)")
@@ -273,9 +277,16 @@ def cmd_run(args) -> int:
     return 0
 
 
+#: what ``formation system --out`` writes, by suffix
+SYSTEM_FORMATS = {".ssp": "an SSP archive", ".fmu": "a co-simulation container FMU of the whole system"}
+
+
 def cmd_system(args) -> int:
     if args.out is None and args.diagram is None:
-        raise UsageError("formation system: give --out FILE.ssp, --diagram FILE.svg or both (see --help)")
+        raise UsageError("formation system: give --out FILE.ssp|FILE.fmu, --diagram FILE.svg or both (see --help)")
+    if args.out is not None and args.out.suffix.lower() not in SYSTEM_FORMATS:
+        raise UsageError(f"formation system: --out {args.out}: expected a file name ending in "
+                         + " or ".join(f"{k} ({v})" for k, v in SYSTEM_FORMATS.items()))
     s = _scenario(args)
     if args.diagram is not None:
         diagram = scenario_diagram(s)
@@ -291,9 +302,21 @@ def cmd_system(args) -> int:
     check_exportable(s)
     stop = stop_time_for(s, plan_scenario(s))
     fmus = build(args.fmu_dir or DEFAULT_FMU_DIR, quiet=args.quiet)
-    path = write_scenario_ssp(args.out, s, fmus, stop)
-    print(f"wrote {path}: {len(s.robots)} robots, controller {s.controller.kind}, "
-          f"step {s.simulation.step_size:g} s, stop time {stop:g} s, parameter set 'initial'")
+    what = (f"{len(s.robots)} robots, controller {s.controller.kind}, step {s.simulation.step_size:g} s, "
+            f"stop time {stop:g} s")
+    if args.out.suffix.lower() == ".ssp":
+        path = write_scenario_ssp(args.out, s, fmus, stop)
+        print(f"wrote {path}: {what}, parameter set 'initial'")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="formation_system_") as tmp:
+        ssp = write_scenario_ssp(Path(tmp) / "system.ssp", s, fmus, stop)
+        try:
+            info = write_container_fmu(ssp, args.out)
+        except ContainerUnavailable as exc:
+            print(f"formation system: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+    print(f"wrote {info.path}: {what}; {info.instances} FMU instances, {info.links} links, "
+          f"{info.start_values} start values, {info.outputs} outputs")
     return 0
 
 
