@@ -108,6 +108,16 @@ when the QP's prediction is within 0.2 rad/s of the limit).  ``status`` is
 SATURATED when the command is at a limit (torque at its bound, a wheel at its
 speed limit one sample ahead, or the guard acted).
 
+Avoidance (``avoidance``, :mod:`controllers.avoidance`): each QP also keeps the predicted
+positions of C clear of every obstacle (predicted at constant velocity) and neighbour (at
+the positions of its published plan): at each predicted sample k, the nearest discs' clearance
+``|p_k - c_k| >= reach`` linearised about the iterate's ``p_k = xb_k + c_k`` (rows ``n_k' G_k du
+>= reach - |p_k - c_k|`` from the position rows of the condensed sensitivities G, computed by
+one NumPy function, :meth:`NonlinearMPC.avoidance_rows`, for both paths), softened with one
+slack per sample priced ``avoidance_weight (s + s^2)``; the QP then has 2N + (samples with
+rows) variables.  The largest slack is the output's ``slack`` (``avoidance_slack``).  Without
+a disc within reach the QP is the plain one.
+
 Failures never raise: if DAQP does not return "optimal" (an infeasible QP,
 cycling, its iteration limit), or the result is not finite, the controller applies the shifted
 previous plan's next input, saturated to the limits (``status`` FALLBACK), and
@@ -444,6 +454,7 @@ class NonlinearMPC:
         self._fresh_shift = False
         self._backup = None
         self._weights = None
+        self._slack, self._avoid_rows = 0.0, 0
 
     def get_state(self) -> dict:
         """Everything that affects the next outputs (module docstring), JSON-serialisable."""
