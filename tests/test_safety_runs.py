@@ -52,7 +52,7 @@ def test_a_robot_starting_across_an_obstacle_from_its_slot_reaches_the_goal_but_
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["nmpc", "fl"])
+@pytest.mark.parametrize("kind", ["nmpc", "mpc", "laguerre", "fl"])
 def test_with_avoidance_the_robot_started_across_an_obstacle_keeps_clear_of_it(tmp_path, fmu_dir, capsys, kind):
     """The same start with [controller] avoidance = true: robot3's body never touches an obstacle
     (its controller holds it at the obstacle's edge; its slot lies beyond), and the slack it reports
