@@ -66,10 +66,11 @@ def finite(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AvoidanceSettings:
     """Collision avoidance in the controller, shared by every kind (:mod:`controllers.avoidance`):
-    keep the robot's body clear of the obstacles and of the neighbours (docs/choices.md)."""
+    keep the robot's body clear of the obstacles and of the neighbours (docs/choices.md).
+    Keyword-only: a kind's own settings keep their positions in its constructor."""
 
     avoidance: bool = setting(True, None, "Keep the predicted body clear of every obstacle and neighbour "
                                           "(softened constraints in the MPCs, a control barrier in fl)")
