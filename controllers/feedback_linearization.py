@@ -106,7 +106,8 @@ def decoupling_condition(p: RobotParams) -> float:
     """
     m, inertia, b, d = p.mass, p.inertia, p.half_track, p.com_offset
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        rho = (m * d * d + inertia) / (m * b * d) if d > 0.0 else math.inf
+        den = m * b * d  # (Python floats: an underflow to 0 raises, whatever np.errstate says)
+        rho = (m * d * d + inertia) / den if den > 0.0 else math.inf
     if not math.isfinite(rho) or rho == 0.0:
         return math.inf
     return max(rho, 1.0 / rho)
