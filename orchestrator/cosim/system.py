@@ -106,8 +106,9 @@ def _obstacle_component(k: int, ob: obstacles.Obstacle, fmu: Path) -> ComponentS
 
 
 def avoiding(s: Scenario) -> bool:
-    """Whether the scenario's controllers avoid obstacles and neighbours (``[controller] avoidance``)."""
-    return bool(s.controller.settings_for(s.controller.kind).avoidance)
+    """Whether the scenario's controllers avoid obstacles and neighbours (``[controller] avoidance``; a
+    kind whose settings have no such key does not)."""
+    return bool(getattr(s.controller.settings_for(s.controller.kind), "avoidance", False))
 
 
 def obstacle_parameters(s: Scenario) -> dict:
