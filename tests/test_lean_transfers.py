@@ -1,23 +1,26 @@
 """Lean transfers (issue 18): a system connects only the inputs its controllers read, the
 controller FMUs read preview rows beyond those as the last one, and a run with the lean
 connections equals one with every preview sample connected, bit for bit."""
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from controllers.interface import (MAX_NEIGHBOURS, PREVIEW, REF_SIGNALS, STATE_SIGNALS, nb_plan_port,
-                                   preview_used, ref_port)
+from controllers.interface import (MAX_NEIGHBOURS, PREVIEW, REF_SIGNALS, STATE_SIGNALS, moving_port,
+                                   nb_plan_port, preview_used, ref_port)
 from fmus.hold_fmu import HoldTorque
 from orchestrator.cosim import system as system_module
 from orchestrator.cosim.master import Master
 from orchestrator.cosim.recorder import MemoryRecorder
 from orchestrator.cosim.system import build_system, controller_name
-from orchestrator.scenario import load_scenario
+from orchestrator.scenario import BUILTIN_DIR, Scenario, load_scenario, obstacle_instance, scenario_from_dict
+from wmr.obstacles import STATE_SIGNALS as OBSTACLE_SIGNALS
 
 FAKE = {m: Path(f"{m}.fmu") for m in ("Planner", "Robot", "FeedbackLinearization", "LinearMPC", "LaguerreMPC",
-                                      "NonlinearMPC")}
+                                      "NonlinearMPC", "Obstacle")}
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _inputs_of(system, component):
@@ -46,14 +49,58 @@ def test_the_paper_system_connects_only_the_preview_samples_and_neighbours_in_us
     assert not any(v.startswith("nb3_") for v in inputs)  # two neighbours: slot 3 unused
 
 
-def test_without_the_formation_term_no_neighbour_is_connected():
-    s = load_scenario("paper").with_overrides(formation_cost=False)
+def _scenario(path: Path, *changes) -> Scenario:
+    """The scenario file ``path`` with each (table, key, value) of ``changes`` set."""
+    doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    for table, key, value in changes:
+        doc.setdefault(table, {})[key] = value
+    return scenario_from_dict(doc, path.name)
+
+
+def test_without_the_formation_term_or_avoidance_no_neighbour_is_connected():
+    s = _scenario(BUILTIN_DIR / "paper.toml", ("controller", "formation_cost", False),
+                  ("controller", "avoidance", False))
     system = build_system(s, FAKE)
     for rs in s.robots:
         ctrl = controller_name(rs.name)
         assert not any(v.startswith("nb") for v in _inputs_of(system, ctrl))
         spec = next(c for c in system.components if c.name == ctrl)
         assert spec.parameters["n_neighbours"] == 0
+
+
+def test_with_avoidance_the_neighbours_are_connected_without_the_formation_term():
+    """Avoidance keeps each body clear of its neighbours' predicted positions: it reads them."""
+    s = _scenario(BUILTIN_DIR / "paper.toml", ("controller", "formation_cost", False))
+    assert system_module.avoiding(s)
+    system = build_system(s, FAKE)
+    used = preview_used(s.controller.horizon)
+    for rs in s.robots:
+        ctrl = controller_name(rs.name)
+        inputs = set(_inputs_of(system, ctrl))
+        assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(used)} <= inputs
+        spec = next(c for c in system.components if c.name == ctrl)
+        assert spec.parameters["n_neighbours"] == len(s.robots) - 1
+
+
+@pytest.mark.parametrize("avoidance", [True, False])
+def test_every_moving_obstacle_is_wired_to_every_controller_when_avoiding(avoidance):
+    """The corridor's two moving discs: with avoidance each one's every output reaches every
+    controller's moving-obstacle inputs of its slot (n_moving of them in use); without, only the planner."""
+    s = _scenario(EXAMPLES / "corridor.toml", ("controller", "avoidance", avoidance))
+    moving = s.moving_obstacles()
+    assert len(moving) == 2
+    system = build_system(s, FAKE)
+    for rs in s.robots:
+        ctrl = controller_name(rs.name)
+        wired = {(c.src, c.src_var, c.dst_var) for c in system.connections if c.dst == ctrl
+                 and c.src.startswith("obstacle")}
+        want = {(obstacle_instance(k), sig, moving_port(j, sig)) for j, (k, _) in enumerate(moving)
+                for sig, _, _ in OBSTACLE_SIGNALS}
+        assert wired == (want if avoidance else set())
+        spec = next(c for c in system.components if c.name == ctrl)
+        assert spec.parameters.get("n_moving", 0) == (len(moving) if avoidance else 0)
+    to_planner = {(c.src, c.src_var) for c in system.connections if c.dst == "planner" and c.src.startswith("obstacle")}
+    assert to_planner == {(obstacle_instance(k), sig) for k, _ in moving for sig, _, _ in OBSTACLE_SIGNALS}
 
 
 def test_controller_fmu_reads_preview_rows_beyond_those_in_use_as_the_last_one():
