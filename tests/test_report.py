@@ -12,11 +12,12 @@ import io
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from orchestrator import cli
 from orchestrator.studies.report import report
-from orchestrator.studies.report.report import (FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
+from orchestrator.studies.report.report import (ACROSS_POSE, ACROSS_ROBOT, AVOIDANCE_FIGURE, FIGURES, NOT_REPRODUCED, NOT_RUN, REPRODUCED, STUDY_KINDS, StudyRun,
                                  build_report, choices_tables, claims_from_runs, default_study, load_runs)
 from orchestrator.scenario import load_scenario
 from orchestrator.studies import run_folder
@@ -25,7 +26,8 @@ from system_tools import require
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 STOP_TIME = 15.0
 BAD = "fl_bad_horizon"
-FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constraint")
+FL_RUNS = ("fl_formation", "fl_no_formation", "fl_noise", "fl_no_wheel_constraint", "fl_across_avoidance",
+           "fl_across_no_avoidance")
 
 
 @pytest.fixture(scope="module")
@@ -55,12 +57,34 @@ def test_default_study_covers_the_paper():
     for kind in STUDY_KINDS:
         assert {f"{kind}_formation", f"{kind}_no_formation"} <= names
     assert {"nmpc_noise", "fl_noise", "nmpc_no_wheel_constraint"} <= names
-    assert len(runs) == 11 and len(names) == 11
+    assert {f"{kind}_across{on}_avoidance" for kind in STUDY_KINDS for on in ("", "_no")} <= names
+    assert len(runs) == 19 and len(names) == 19
     free = next(r for r in runs if r.name == "nmpc_no_wheel_constraint")
     assert free.apply(load_scenario("paper")).controller.wheel_speed_constraint is False
     noisy = next(r for r in runs if r.name == "fl_noise").apply(load_scenario("paper"))
     assert noisy.noise.position_std > 0 and noisy.controller.formation_cost
-    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise"]
+    assert [r.name for r in default_study(["fl"])] == ["fl_formation", "fl_no_formation", "fl_noise",
+                                                      "fl_across_avoidance", "fl_across_no_avoidance"]
+
+
+def test_the_avoidance_runs_start_a_robot_across_an_obstacle_with_avoidance_on_and_off():
+    paper = load_scenario("paper")
+    on, off = (next(r for r in default_study(["mpc"]) if r.name == f"mpc_across{x}_avoidance").apply(paper)
+               for x in ("", "_no"))
+    for s, value in ((on, True), (off, False)):
+        moved = next(r for r in s.robots if r.name == ACROSS_ROBOT)
+        assert moved.initial_pose == ACROSS_POSE
+        assert s.controller.settings_for().avoidance is value
+        # the straight segment from the start to the slot goes through an obstacle
+        start, slot = np.array(ACROSS_POSE[:2]), np.array(paper.planner.start[:2]) + np.array(moved.offset)
+        t = np.linspace(0.0, 1.0, 201)[:, None]
+        points = start + t * (slot - start)
+        assert any(np.min(np.hypot(*(points - ob.center).T)) < ob.radius for ob in s.obstacles)
+        others = [r for r in s.robots if r.name != ACROSS_ROBOT]
+        assert others == [r for r in paper.robots if r.name != ACROSS_ROBOT]
+    bad = StudyRun("x", "fl", overrides=(("robots", "robot9.initial_pose", ACROSS_POSE),))
+    with pytest.raises(ValueError, match="robot9"):
+        bad.apply(paper)
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -149,6 +173,23 @@ def test_report_holds_table5_claims_and_figures(study):
     u1 = m["robots"]["robot1"]["control_effort"]["tauR"]
     e3 = m["robots"]["robot1"]["tracking_iae"]["phi"]
     assert f"| FL | robot1 | {u1:.4f} |" in md and f"{e3:.4f}" in md
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_avoidance_section_compares_on_and_off_from_the_metrics(study):
+    """FL started across an obstacle: with its barrier the body stays outside every obstacle, without it
+    drives in; the section's rows hold the runs' clearances and its figure is drawn."""
+    out, _, _ = study
+    md = (out / "report.md").read_text()
+    assert "## Collision avoidance in the controllers" in md and f"figures/{AVOIDANCE_FIGURE}.png" in md
+    assert (out / "figures" / f"{AVOIDANCE_FIGURE}.png").read_bytes()[:8] == PNG_SIGNATURE
+    clearance = {}
+    for on, name in ((True, "fl_across_avoidance"), (False, "fl_across_no_avoidance")):
+        m = json.loads((out / "runs" / name / "metrics.json").read_text())
+        clearance[on] = m["min_obstacle_clearance"]
+        assert f"| FL | {'on' if on else 'off'} | {clearance[on]:.3g} |" in md
+    assert clearance[True] > 0.0 > clearance[False], clearance
 
 
 @pytest.mark.slow

@@ -48,9 +48,9 @@ from ...results.metrics import (EFFORT_COMPONENTS, LIMIT_RTOL, TRACKING_COMPONEN
 from ...scenario import Scenario, scenario_label
 from ..executor import Job, record_failure, run_local
 from ..run_folder import OK, RUNNING, fresh_folder
-from .study import (CONSTRAINT_KIND, KIND_LABELS, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE,  # noqa: F401
-                    ROLE_NOMINAL, ROLES, STUDY_KINDS, STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study,
-                    load_runs)
+from .study import (ACROSS_POSE, ACROSS_ROBOT, CONSTRAINT_KIND, KIND_LABELS,  # noqa: F401
+                    ROLE_AVOIDANCE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_NOISE, ROLE_NOMINAL, ROLES, STUDY_KINDS,
+                    STUDY_NOISE, RunRecord, StudyRun, _read_json, default_study, load_runs)
 
 __all__ = [
     "STUDY_KINDS", "KIND_LABELS", "STUDY_NOISE", "ROLES", "StudyRun", "default_study", "RunRecord", "load_runs",
@@ -347,7 +347,10 @@ def claims_from_records(records: Sequence[RunRecord]) -> list[Claim]:
     formation error), ``b`` (limits), ``c`` (NMPC tracks best of the MPCs), ``d`` (NMPC
     against FL under noise), ``e`` (no collision).  A claim whose runs are missing or did not
     complete is "not run"; the evidence of a, c and d names the runs behind it that were not safe.
+    The avoidance runs (a start the paper does not have, run without avoidance on purpose) back no
+    claim: they have their own section.
     """
+    records = [r for r in records if r.run.role != ROLE_AVOIDANCE]
     claims = [_claim_formation(records, kind) for kind in STUDY_KINDS]
     claims += [_claim_limits(records), _claim_nmpc_best(records), _claim_noise(records), _claim_collisions(records)]
     return claims
@@ -807,6 +810,66 @@ def _animation_section(doc: _Doc, records: Sequence[RunRecord], out_dir: Path) -
               "centre's path, 5 simulated seconds per second. `formation animate RUN_DIR` draws any run.")
 
 
+#: the figure of the avoidance runs (not a paper figure: issue 17's study)
+AVOIDANCE_FIGURE = "avoidance_paths"
+
+
+def _avoidance_run(records: Sequence[RunRecord], kind: str, on: bool) -> RunRecord | None:
+    """The avoidance run of ``kind`` with ``[controller] avoidance`` = ``on``, or None."""
+    for r in records:
+        if r.run.role == ROLE_AVOIDANCE and r.run.kind == kind and (
+                any(tuple(o[:2]) == ("controller", "avoidance") and o[2] is on for o in r.run.overrides)):
+            return r
+    return None
+
+
+def _avoidance_row(kind: str, on: bool, rec: RunRecord | None) -> list[str]:
+    head = [KIND_LABELS.get(kind, kind), "on" if on else "off"]
+    if rec is None or not rec.usable:
+        why = "not run" if rec is None else ("failed" if rec.status != RUNNING else "unfinished")
+        return head + [why] + ["n/a"] * 5
+    m = rec.metrics
+    hit = m.get("first_collision")
+    first = "none" if not hit else f"{hit['robot']} with {hit['with']} at {hit['time']:.2f} s"
+    goal = m.get("time_to_goal")
+    return head + [_g(m.get("min_obstacle_clearance"), 3), _g(m.get("min_robot_gap"), 3), first,
+                   {True: "yes", False: "no"}.get(m.get("goal_reached"), "n/a") + (f" ({goal:.1f} s)" if goal else ""),
+                   _g(m.get("formation_error_rms"))]
+
+
+def _avoidance_section(doc: _Doc, records: Sequence[RunRecord], scenario: Scenario, out_dir: Path) -> None:
+    """Issue 17's comparison: the robot started across an obstacle, every controller with its own collision
+    avoidance on and off (a table from the runs' metrics and a figure of their paths)."""
+    from . import figures as rf  # matplotlib (~0.4 s to import): only when drawing
+
+    kinds = [k for k in STUDY_KINDS if any(r.run.role == ROLE_AVOIDANCE and r.run.kind == k for r in records)]
+    doc.h(2, "Collision avoidance in the controllers")
+    if not kinds:
+        doc.p("The study has no avoidance run (`<kind>_across_avoidance`, `<kind>_across_no_avoidance`).")
+        return
+    doc.p(f"{ACROSS_ROBOT} starts at (x, y, phi) = {_vec(ACROSS_POSE)} (m, m, rad): across an obstacle from its "
+          "slot, so the reference drives it through the obstacle. Each controller runs it with `[controller] "
+          "avoidance = true` (the predicted body kept clear of every obstacle and neighbour: linearised clearance "
+          "rows with a slack in the MPCs, a control barrier in FL; docs/choices.md) and `false` (the tracking "
+          "controller alone). Clearance: the smallest distance between a robot's body and an obstacle's edge "
+          "(negative: inside); robot gap: between two bodies.")
+    doc.table(["controller", "avoidance", "min clearance [m]", "min robot gap [m]", "first contact", "goal reached",
+               "formation RMS [m]"],
+              [_avoidance_row(k, on, _avoidance_run(records, k, on)) for k in kinds for on in (True, False)])
+    tables = _load_tables([r for r in records if r.run.role == ROLE_AVOIDANCE])
+    traces = [_trace(_avoidance_run(records, k, on), f"{KIND_LABELS.get(k, k)}, avoidance {'on' if on else 'off'}",
+                     rf.kind_style(k), tables) for k in kinds for on in (True, False)]
+    path = out_dir / "figures" / f"{AVOIDANCE_FIGURE}.png"
+    path.unlink(missing_ok=True)
+    if not any(t.has_data for t in traces):
+        doc.p("Not drawn: no avoidance run recorded any data (see Runs).")
+        return
+    picture = rf.plot_paths(traces, scenario, path, f"{ACROSS_ROBOT} started across an obstacle from its slot: "
+                                                     "avoidance on (left) and off (right)")
+    doc.image(_rel(picture, out_dir), f"**Avoidance on and off** (`{picture.name}`): the robots' paths (solid) and "
+              "references (dotted), a row per controller.")
+
+
 def _windows_text(scenario: Scenario, stop_time: float) -> str:
     """The zoom windows of the time figures, in words, from the scenario."""
     from .figures import time_windows  # matplotlib (~0.4 s to import): only when drawing
@@ -899,6 +962,7 @@ def build_report(out_dir: str | PathLike, scenario: Scenario, *, stop_time: floa
         else:
             doc.p(f"{caption} {result}")
 
+    _avoidance_section(doc, records, scenario, out_dir)
     _runs_section(doc, records, out_dir)
     _scenario_section(doc, scenario, stop_time)
     _study_choices(doc, out_dir, records)

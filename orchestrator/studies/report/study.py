@@ -36,8 +36,14 @@ NOISE_KINDS = ("nmpc", "fl")
 ROLE_NOMINAL = "nominal"  # the scenario as given (disturbance on), formation term on or off
 ROLE_NOISE = "noise"  # formation term on, with STUDY_NOISE
 ROLE_NO_WHEEL_CONSTRAINT = "no_wheel_constraint"  # formation term on, wheel-speed constraint off
+ROLE_AVOIDANCE = "avoidance"  # a robot started across an obstacle from its slot, avoidance on or off
 ROLE_EXTRA = "extra"  # anything else: reported, used by no claim
-ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_EXTRA)
+ROLES = (ROLE_NOMINAL, ROLE_NOISE, ROLE_NO_WHEEL_CONSTRAINT, ROLE_AVOIDANCE, ROLE_EXTRA)
+#: the avoidance runs' start: the paper's robot3 put above Obs1 (centre (-1.25, 1.3) m, radius 1.5 m),
+#: heading south, so that the straight way to its slot crosses the obstacle (issue 17: without the
+#: controllers' avoidance it drives through it)
+ACROSS_ROBOT = "robot3"
+ACROSS_POSE = (-1.25, 3.2, -1.57)
 
 
 # =========================================================================== the study
@@ -60,8 +66,8 @@ class StudyRun:
     role : str
         One of :data:`ROLES`: which claims may use the run.
     overrides : tuple of (table, field, value)
-        Further replacements, e.g. ``(("controller", "horizon", 5),)``; applied (and
-        validated) in the worker.
+        Further replacements, e.g. ``(("controller", "horizon", 5),)``; a robot's key is
+        ``("robots", "<name>.<field>", value)``.  Applied (and validated) in the worker.
     """
 
     name: str
@@ -86,6 +92,9 @@ class StudyRun:
         if self.noise is not None:
             s = replace(s, noise=self.noise)
         for table, name, value in self.overrides:
+            if table == "robots":
+                s = replace(s, robots=_robot_changed(s, name, value))
+                continue
             record = getattr(s, table)
             changed = record.with_values(**{name: value}) if table == "controller" else replace(record, **{name: value})
             s = replace(s, **{table: changed})
@@ -118,6 +127,22 @@ class StudyRun:
         return cls(**d)
 
 
+def _robot_changed(s: Scenario, key: str, value) -> tuple:
+    """The robots of ``s`` with ``key`` (``"<name>.<field>"``) set to ``value``."""
+    robot, _, name = key.partition(".")
+    if robot not in {r.name for r in s.robots}:
+        raise ValueError(f"robots.{key}: the scenario has no robot {robot!r}")
+    return tuple(replace(r, **{name: value}) if r.name == robot else r for r in s.robots)
+
+
+def avoidance_runs(kind: str) -> list[StudyRun]:
+    """The robot started across an obstacle from its slot (:data:`ACROSS_POSE`), with the controllers'
+    ``[controller] avoidance`` on and off: ``<kind>_across_avoidance``, ``<kind>_across_no_avoidance``."""
+    start = ("robots", f"{ACROSS_ROBOT}.initial_pose", ACROSS_POSE)
+    return [StudyRun(f"{kind}_across{'' if on else '_no'}_avoidance", kind, role=ROLE_AVOIDANCE,
+                     overrides=(start, ("controller", "avoidance", on))) for on in (True, False)]
+
+
 def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfig = STUDY_NOISE,
                   constraint_kind: str = CONSTRAINT_KIND, noise_kinds: Sequence[str] = NOISE_KINDS) -> list[StudyRun]:
     """The runs of the paper's simulation results for the given controllers.
@@ -139,7 +164,8 @@ def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfi
     -------
     list of StudyRun
         For every kind: ``<kind>_formation`` and ``<kind>_no_formation``; for the
-        noise kinds ``<kind>_noise``; for the constraint kind ``<kind>_no_wheel_constraint``.
+        noise kinds ``<kind>_noise``; for the constraint kind ``<kind>_no_wheel_constraint``;
+        for every kind the two :func:`avoidance_runs`.
     """
     kinds = [k for k in STUDY_KINDS if k in set(controllers)]
     runs: list[StudyRun] = []
@@ -152,6 +178,8 @@ def default_study(controllers: Iterable[str] = STUDY_KINDS, *, noise: NoiseConfi
     if constraint_kind in kinds:
         runs.append(StudyRun(f"{constraint_kind}_no_wheel_constraint", constraint_kind,
                              wheel_speed_constraint=False, role=ROLE_NO_WHEEL_CONSTRAINT))
+    for kind in kinds:
+        runs += avoidance_runs(kind)
     return runs
 
 
