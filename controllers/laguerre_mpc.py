@@ -73,7 +73,7 @@ class LaguerreMPC(IncrementalMPC):
                  horizon: int = 10, pole: float = 0.5, terms: int = 3, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
                  du_max: float | None = None, solver_settings: dict | None = None,
-                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
+                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS, avoid=None):
         if not (np.isfinite(pole) and 0.0 <= float(pole) < 1.0):
             raise ValueError(f"pole must be in [0, 1), got {pole!r}")
         if int(terms) < 1:
@@ -83,7 +83,7 @@ class LaguerreMPC(IncrementalMPC):
         self._np_init = int(horizon)
         self.a_l, _ = laguerre_network(self.pole, self.terms)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas)
+                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas, avoid)
 
     def parameterisation(self) -> np.ndarray:
         return laguerre_parameterisation(self.pole, self.terms, self._np_init)
@@ -101,4 +101,5 @@ def laguerre_mpc(params: RobotParams, step_size: float, settings: LaguerreSettin
     return LaguerreMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                        pole=settings.laguerre_pole, terms=settings.laguerre_terms, formation_cost=formation_cost,
                        delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
-                       margin_sigmas=margin_sigmas)
+                       margin_sigmas=margin_sigmas,
+                       avoid=settings if settings.avoidance else None)

@@ -56,13 +56,13 @@ class LinearMPC(IncrementalMPC):
                  horizon: int = 10, control_horizon: int = 5, formation_cost: bool = True,
                  delay_steps: int = 1, wheel_speed_constraint: bool = True,
                  du_max: float | None = None, solver_settings: dict | None = None,
-                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS):
+                 margin_sigmas: float = DEFAULT_MARGIN_SIGMAS, avoid=None):
         if not 1 <= int(control_horizon) <= int(horizon):
             raise ValueError(f"control_horizon must be 1..horizon ({horizon}), got {control_horizon!r}")
         self.nc = int(control_horizon)
         self._np_init = int(horizon)
         super().__init__(params, step_size, weights, horizon, formation_cost, delay_steps,
-                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas)
+                         wheel_speed_constraint, du_max, solver_settings, margin_sigmas, avoid)
 
     def parameterisation(self) -> np.ndarray:
         return mpc_parameterisation(self._np_init, self.nc)
@@ -81,4 +81,5 @@ def linear_mpc(params: RobotParams, step_size: float, settings: LinearMPCSetting
     return LinearMPC(params, step_size, MPCWeights(settings.q, settings.p, settings.r), horizon=horizon,
                      control_horizon=settings.control_horizon, formation_cost=formation_cost,
                      delay_steps=delay_steps, wheel_speed_constraint=settings.wheel_speed_constraint,
-                     margin_sigmas=margin_sigmas)
+                     margin_sigmas=margin_sigmas,
+                     avoid=settings if settings.avoidance else None)

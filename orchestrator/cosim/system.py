@@ -3,8 +3,16 @@
 planner -> every controller (own reference and preview, neighbours' current
 references); robot i -> controller i (measured state) and -> every other
 controller (neighbour state); controller i -> robot i (torques) and -> every
-other controller (its plan).  Instance names: ``planner``, the robots' names,
-``<robot>_controller`` (docs/design.md).
+other controller (its plan); every moving obstacle -> the planner (its centre,
+velocity and radius, :data:`wmr.obstacles.STATE_SIGNALS`).  Instance names:
+``planner``, the robots' names, ``<robot>_controller``, ``obstacle<k>`` for the
+moving ``obstacles[k]`` (docs/design.md).  Fixed obstacles stay the planner's
+parameters.
+
+With ``[controller] avoidance`` on, every controller also knows every obstacle: the fixed
+ones as parameters (:func:`obstacle_parameters`, as the planner's), the moving ones through
+inputs connected from their Obstacle FMUs (:func:`obstacle_connections`, the planner's input
+names).  With avoidance off the system is the one without these.
 
 With a state estimator (``[estimator] kind = "ekf"``) an ``<robot>_estimator``
 stands between robot i and the controllers: robot i -> estimator i (measured
@@ -20,15 +28,19 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from controllers import estimation, registry
-from controllers.interface import (DIAGNOSTICS, PLAN_T0, REF_SIGNALS, STATE_SIGNALS, TORQUES, nb_plan_port,
-                                   nb_plan_t0_port, nb_ref_port, nb_state_port, plan_port, planner_ref_port,
-                                   preview_used, ref_port, std_port)
+from controllers.interface import (AVOIDANCE_SLACK, DIAGNOSTICS, PLAN_T0, REF_SIGNALS, STATE_SIGNALS, TORQUES,
+                                   moving_port, nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port,
+                                   obstacle_parameter, plan_port, planner_ref_port, preview_used, ref_port,
+                                   std_port)
+from wmr import obstacles
 from wmr.params import parameter_names
 
-from ..scenario import Scenario
+from ..scenario import Scenario, obstacle_instance
 from .master import ComponentSpec, Connection
 
 PLANNER = "planner"
+#: the FMU model of a moving obstacle
+OBSTACLE_MODEL = "Obstacle"
 MAX_SEED_BASE = 2**31 - 1 - 16
 #: robot parameters of the plant (the robot FMU) and of the planner and controllers (with the limits)
 ROBOT_PARAMETER_NAMES = parameter_names(limits=False)
@@ -65,7 +77,7 @@ class System:
     components: tuple[ComponentSpec, ...]
     connections: tuple[Connection, ...]
     record: tuple[tuple[str, str], ...]
-    order: tuple[str, ...]  #: Gauss-Seidel order: planner, estimators, controllers, robots
+    order: tuple[str, ...]  #: Gauss-Seidel order: planner, estimators, controllers, robots, obstacles
 
 
 def _robot_parameters(s: Scenario, names) -> dict:
@@ -77,11 +89,11 @@ def _planner_component(s: Scenario, fmu: Path) -> ComponentSpec:
     par = _robot_parameters(s, SHARED_ROBOT_NAMES)
     par.update(start_x=pc.start[0], start_y=pc.start[1], start_phi=pc.start[2],
                goal_x=pc.goal[0], goal_y=pc.goal[1], preview_step=s.simulation.step_size,
-               n_obstacles=len(s.obstacles), n_robots=len(s.robots))
+               n_obstacles=len(s.fixed_obstacles()), n_robots=len(s.robots))
     for f in fields(pc):
         if f.name not in ("start", "goal"):
             par[f.name] = float(getattr(pc, f.name))
-    for k, ob in enumerate(s.obstacles, start=1):
+    for k, (_, ob) in enumerate(s.fixed_obstacles(), start=1):
         par[f"obs_x[{k}]"], par[f"obs_y[{k}]"] = ob.center
         par[f"obs_r[{k}]"] = ob.radius
     for i, rs in enumerate(s.robots, start=1):
@@ -104,10 +116,50 @@ def _robot_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
     return ComponentSpec(rs.name, fmu, par)
 
 
+
+
+def _obstacle_component(k: int, ob: obstacles.Obstacle, fmu: Path) -> ComponentSpec:
+    """Moving ``obstacles[k]`` (0-based) as an Obstacle FMU instance."""
+    par = {"x0": ob.center[0], "y0": ob.center[1], "radius": ob.radius}
+    if ob.velocity is not None:
+        par["velocity_x"], par["velocity_y"] = ob.velocity
+    if ob.waypoints is not None:
+        par.update(n_waypoints=len(ob.waypoints), speed=ob.speed, closed=ob.closed)
+        for i, (x, y) in enumerate(ob.waypoints, start=1):
+            par[f"waypoint_x[{i}]"], par[f"waypoint_y[{i}]"] = x, y
+    return ComponentSpec(obstacle_instance(k), fmu, par)
+
+
+def avoiding(s: Scenario) -> bool:
+    """Whether the scenario's controllers avoid obstacles and neighbours (``[controller] avoidance``; a
+    kind whose settings have no such key does not)."""
+    return bool(getattr(s.controller.settings_for(s.controller.kind), "avoidance", False))
+
+
 def n_neighbours(s: Scenario) -> int:
-    """Neighbour slots each controller uses: every other robot under the formation term, none
-    without it (no controller reads its neighbours then)."""
-    return len(s.robots) - 1 if s.controller.formation_cost else 0
+    """Neighbour slots each controller uses: every other robot under the formation term or with
+    avoidance on (it keeps clear of each neighbour), none otherwise (no controller reads its
+    neighbours then)."""
+    return len(s.robots) - 1 if s.controller.formation_cost or avoiding(s) else 0
+
+
+def obstacle_parameters(s: Scenario) -> dict:
+    """A controller's obstacle parameters: the fixed obstacles (``n_obstacles``, centre and radius
+    of each, in the order of :meth:`Scenario.fixed_obstacles`) and ``n_moving``, its moving-obstacle
+    inputs in use (:func:`obstacle_connections`)."""
+    fixed = s.fixed_obstacles()
+    par: dict = {"n_obstacles": len(fixed), "n_moving": len(s.moving_obstacles())}
+    for k, (_, ob) in enumerate(fixed):
+        par[obstacle_parameter(k, "x")], par[obstacle_parameter(k, "y")] = ob.center
+        par[obstacle_parameter(k, "r")] = ob.radius
+    return par
+
+
+def obstacle_connections(instance: str, slot: int, controllers) -> list[Connection]:
+    """Wire the Obstacle FMU instance ``instance`` (outputs :data:`wmr.obstacles.STATE_SIGNALS`) to the
+    moving-obstacle inputs ``slot`` (0-based among the moving ones) of each of the ``controllers``."""
+    return [Connection(instance, sig, ctrl, moving_port(slot, sig))
+            for ctrl in controllers for sig, _, _ in obstacles.STATE_SIGNALS]
 
 
 def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
@@ -123,6 +175,8 @@ def _controller_component(s: Scenario, index: int, fmu: Path) -> ComponentSpec:
                 par[f"{name}[{k}]"] = float(v)
         else:
             par[name] = value
+    if avoiding(s):
+        par.update(obstacle_parameters(s))
     return ComponentSpec(controller_name(s.robots[index].name), fmu, par)
 
 
@@ -180,6 +234,11 @@ def _connections(s: Scenario) -> list[Connection]:
             conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
             conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
                       for sig in STATE_SIGNALS for k in samples]
+    for j, (k, _) in enumerate(s.moving_obstacles()):
+        conns += [Connection(obstacle_instance(k), sig, PLANNER, obstacles.planner_port(j, sig))
+                  for sig, _, _ in obstacles.STATE_SIGNALS]
+        if avoiding(s):
+            conns += obstacle_connections(obstacle_instance(k), j, [controller_name(n) for n in names])
     return conns
 
 
@@ -195,6 +254,9 @@ def _record(s: Scenario) -> list[tuple[str, str]]:
         rec += [(ctrl, v) for v in TORQUES + DIAGNOSTICS]
         if has_estimator(s):
             rec += [(estimator_name(rs.name), v) for v in ESTIMATOR_RECORD]
+        if avoiding(s):
+            rec.append((ctrl, AVOIDANCE_SLACK))
+    rec += [(obstacle_instance(k), v) for k, _ in s.moving_obstacles() for v in ("x", "y")]
     return rec
 
 
@@ -204,6 +266,9 @@ def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
     model = registry.get(kind).model
     if model not in fmus:
         raise ValueError(f"controller {kind!r} needs the {model} FMU, which is not built")
+    moving = s.moving_obstacles()
+    if moving and OBSTACLE_MODEL not in fmus:
+        raise ValueError(f"moving obstacles need the {OBSTACLE_MODEL} FMU, which is not built")
     components = [_planner_component(s, fmus["Planner"])]
     components += [_robot_component(s, i, fmus["Robot"]) for i in range(len(s.robots))]
     components += [_controller_component(s, i, fmus[model]) for i in range(len(s.robots))]
@@ -214,6 +279,9 @@ def build_system(s: Scenario, fmus: dict[str, Path]) -> System:
             raise ValueError(f"estimator {s.estimator.kind!r} needs the {est_model} FMU, which is not built")
         components += [_estimator_component(s, i, fmus[est_model]) for i in range(len(s.robots))]
         estimators = tuple(estimator_name(r.name) for r in s.robots)
+    components += [_obstacle_component(k, ob, fmus[OBSTACLE_MODEL]) for k, ob in moving]
+    # the obstacles step last under Gauss-Seidel: the planner sees their state at the start of each step,
+    # as under Jacobi (and as the stop time's rollout assumes, orchestrator.planning.online_arrival)
     order = ((PLANNER,) + estimators + tuple(controller_name(r.name) for r in s.robots)
-             + tuple(r.name for r in s.robots))
+             + tuple(r.name for r in s.robots) + tuple(obstacle_instance(k) for k, _ in moving))
     return System(tuple(components), tuple(_connections(s)), tuple(_record(s)), order)
