@@ -135,6 +135,7 @@ def _ring_scenario(n, obstacles=""):
     return robots + "[planner]\nstart = [0.0, 0.0, 0.0]\ngoal = [3.0, 0.0]\n" + obstacles
 
 
+@pytest.mark.slow
 def test_eight_robots_use_every_neighbour_slot(fmu_dir, tmp_path):
     f = tmp_path / "eight.toml"
     f.write_text(_ring_scenario(8))

@@ -265,6 +265,7 @@ def test_built_fmu_bundles_and_runs_its_library(built_fmus, tmp_path):
     np.testing.assert_allclose(tau, tau_py, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_build_without_a_compiler_says_so_once_and_bundles_no_library(tmp_path, monkeypatch):
     from fmus import build

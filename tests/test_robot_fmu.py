@@ -245,6 +245,7 @@ def test_non_finite_start_value_through_fmi_is_refused_and_logged(built_fmus, tm
     assert "fmi2DoStep on an unusable instance" in messages[-1][1]
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_staleness_and_incremental_builds(tmp_path):
     messages = []

@@ -255,6 +255,7 @@ def fmu_copy(built_fmus, tmp_path):
     return folder
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("damage", ["flipped byte", "cut short", "no digest", "garbage"])
 def test_a_damaged_or_foreign_fmu_is_rebuilt(fmu_copy, damage, capsys):
@@ -294,6 +295,7 @@ def test_the_master_refuses_a_corrupted_fmu_naming_it(fmu_copy):
 NMPC_LIBRARY = "resources/formation_nmpc_"
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_damaged_generated_nmpc_library_inside_its_fmu_is_found(fmu_copy, capsys):
     """The NMPC's compiled library is a member of NonlinearMPC.fmu like any other: the digest and
@@ -618,6 +620,7 @@ def test_a_failed_csv_write_leaves_whole_rows_only(tmp_path, code):
     assert file_sha256(path) == recorder.sha256
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_full_disk_ends_the_run_saying_where_the_csv_stops(built_fmus, tmp_path, capsys):
     out = tmp_path / "out"
@@ -936,6 +939,7 @@ def test_a_scenario_stop_time_off_the_grid_names_its_key(tmp_path):
                                "10 s or 10.05 s), got 10.02")
 
 
+@pytest.mark.slow
 def test_a_closed_stdout_ends_quietly_with_141(fmu_dir, tmp_path):
     """``formation build | head -0``: the reader is gone before the first line (it used to end
     with "internal error: BrokenPipeError")."""

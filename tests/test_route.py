@@ -168,6 +168,7 @@ def test_a_heading_aware_route_leaves_along_the_start_heading():
     assert_g1(rt)
 
 
+@pytest.mark.slow
 def test_random_circles_agree_with_the_reference():
     """The tangent graph's length is the exact shortest: the grid reference is never shorter
     (beyond rounding) and at most 1.5 % longer; both agree on whether a route exists."""

@@ -600,6 +600,7 @@ noise_seed = [1, 2]
     assert len(rows) == 6  # the crash rows stay in results.csv; the summary covers the current runs
 
 
+@pytest.mark.slow
 def test_formation_sweep_command_on_a_local_cluster(tmp_path, capsys, fmu_dir):
     path = write(tmp_path, QUICK.replace("stop_time = 2.0", "stop_time = 0.5") + "[axes]\nformation_cost = [true]\n")
     out = tmp_path / "out"
