@@ -515,6 +515,19 @@ def plot_torques(traces: Sequence[Trace], scenario: Scenario, path: str | PathLi
 
 
 # --------------------------------------------------------------------------- Figs. 13 and 14
+def _label_wheel_panel(ax, n: int, c: int, names: Sequence[str], trace: Trace, fontsize: float) -> None:
+    """Grid and labels of the wheel-speed panel of robot ``names[n]`` (row) and ``trace`` (column ``c``):
+    the robot on the first column, ``(a)``, ``(b)``, ... and the trace's legend on the first row, the
+    time axis on the last."""
+    ax.grid(True, linewidth=0.5, alpha=0.6)
+    if c == 0:
+        ax.set_ylabel(f"{names[n]}\nwheel speed [rad/s]")
+    if n == 0:
+        ax.set_title(f"({chr(ord('a') + c)}) {trace.legend}", fontsize=fontsize)
+    if n == len(names) - 1:
+        ax.set_xlabel("time [s]")
+
+
 def _wheel_panels(columns: Sequence[Trace], scenario: Scenario, path, title: str, *, desired: bool) -> Path:
     names = [r.name for r in scenario.robots]
     limit = scenario.robot.max_wheel_speed
@@ -536,13 +549,7 @@ def _wheel_panels(columns: Sequence[Trace], scenario: Scenario, path, title: str
                                 linestyle="--", linewidth=1.0, alpha=0.8, label=f"{side} wheel {wheel} desired")
             else:
                 _not_run(ax, trace)
-            ax.grid(True, linewidth=0.5, alpha=0.6)
-            if c == 0:
-                ax.set_ylabel(f"{name}\nwheel speed [rad/s]")
-            if n == 0:
-                ax.set_title(f"({chr(ord('a') + c)}) {trace.legend}", fontsize=10)
-            if n == len(names) - 1:
-                ax.set_xlabel("time [s]")
+            _label_wheel_panel(ax, n, c, names, trace, fontsize=10)
     fig.suptitle(title)
     _legend_below(fig, axes)
     return _save(fig, path)
@@ -589,15 +596,9 @@ def plot_estimated_wheel_speeds(columns: Sequence[Trace], scenario: Scenario, pa
                 ax.set_ylim(low, high)
             else:
                 _not_run(ax, trace)
-            ax.grid(True, linewidth=0.5, alpha=0.6)
             if until is not None:
                 ax.set_xlim(0.0, until)
-            if c == 0:
-                ax.set_ylabel(f"{name}\nwheel speed [rad/s]")
-            if n == 0:
-                ax.set_title(f"({chr(ord('a') + c)}) {trace.legend}", fontsize=9)
-            if n == len(names) - 1:
-                ax.set_xlabel("time [s]")
+            _label_wheel_panel(ax, n, c, names, trace, fontsize=9)
     fig.suptitle(title)
     _legend_below(fig, axes, ncol=3)
     return _save(fig, path)
