@@ -10,7 +10,6 @@ tests/test_soak.py.
 from __future__ import annotations
 
 import errno
-import io
 import json
 import os
 import re
@@ -31,7 +30,7 @@ import pytest
 from orchestrator import cli, signals
 from orchestrator.cosim import build as build_module
 from orchestrator.cosim.build import build, digest_path, file_sha256, integrity_problem
-from orchestrator.cosim.master import ComponentSpec, Master, RunInterrupted
+from orchestrator.cosim.master import ComponentSpec, Master
 from orchestrator.cosim.recorder import CsvRecorder
 from orchestrator.cosim.ssp import SCENARIO_RESOURCE, SSD_FILE
 from orchestrator.outputs import (LOCK_FILE, TEMP_PREFIX, FolderLock, make_temp_dir, purge_stale_temp_dirs,
@@ -272,7 +271,7 @@ def test_a_damaged_or_foreign_fmu_is_rebuilt(fmu_copy, damage, capsys):
     untouched = {p.name: p.stat().st_mtime_ns for p in fmu_copy.glob("*.fmu") if p.name != "Planner.fmu"}
     paths = build(fmu_copy)
     out = capsys.readouterr().out
-    assert f"Planner.fmu: it" in out and "rebuilding it" in out and "building Planner.fmu" in out
+    assert "Planner.fmu: it" in out and "rebuilding it" in out and "building Planner.fmu" in out
     assert integrity_problem(paths["Planner"]) is None
     assert {name: (fmu_copy / name).stat().st_mtime_ns for name in untouched} == untouched  # the others kept
     assert not [p.name for p in fmu_copy.iterdir() if "partial" in p.name or p.name == build_module.BUILD_TEMP]
@@ -717,6 +716,17 @@ def _wait_for_rows(csv: Path, rows: int, proc: subprocess.Popen) -> None:
     _wait_until(lambda: len(RunTable.from_csv(csv)) >= rows, proc, "the run did not get going")
 
 
+def _start_long_run(fmu_dir, tmp_path):
+    """A 60 s ``formation run`` started in the background with its own TMPDIR:
+    (that temporary folder, the run's --out, the process)."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "out"
+    proc = formation("run", "--quiet", "--stop-time", "60", "--out", out, "--fmu-dir", fmu_dir, env=env_for(tmp),
+                     cwd=tmp_path)
+    return tmp, out, proc
+
+
 @pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("sig, status, rows", [(signal.SIGTERM, 143, 61), (signal.SIGINT, 130, 21),
@@ -725,11 +735,7 @@ def test_a_signal_ends_a_run_with_its_files_saying_so(fmu_dir, tmp_path, sig, st
     """SIGTERM and Ctrl-C at several moments: never blamed on an FMU (Ctrl-C used to end as
     "component 'planner' failed ... KeyboardInterrupt"), the metrics say when, no temporary
     folder is left (3 of 3.7 MB used to be)."""
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
-    out = tmp_path / "out"
-    proc = formation("run", "--quiet", "--stop-time", "60", "--out", out, "--fmu-dir", fmu_dir, env=env_for(tmp),
-                     cwd=tmp_path)
+    tmp, out, proc = _start_long_run(fmu_dir, tmp_path)
     try:
         _wait_for_rows(out / "trajectories.csv", rows, proc)
         assert [p.name for p in tmp.iterdir() if p.name.startswith(TEMP_PREFIX)]  # FMUs extracted there
@@ -757,11 +763,7 @@ def test_a_signal_ends_a_run_with_its_files_saying_so(fmu_dir, tmp_path, sig, st
 def test_ctrl_c_while_the_fmus_load_is_not_blamed_on_an_fmu(fmu_dir, tmp_path):
     """Ctrl-C while the master extracts and instantiates the FMUs used to end as "component
     'planner' failed ... KeyboardInterrupt" or "fmi2Instantiate failed"."""
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
-    out = tmp_path / "out"
-    proc = formation("run", "--quiet", "--stop-time", "60", "--out", out, "--fmu-dir", fmu_dir, env=env_for(tmp),
-                     cwd=tmp_path)
+    tmp, out, proc = _start_long_run(fmu_dir, tmp_path)
     try:
         deadline = time.monotonic() + 180
         while not any(p.name.startswith(TEMP_PREFIX) for p in tmp.iterdir()):  # the first FMU is being extracted
