@@ -12,6 +12,11 @@ is not there.  While one is there, or the plan has changed, every step replans o
 (:meth:`wmr.replan.ReactivePlanner.step`, changes after the preview already output); with none,
 the outputs are the static plan's, as before.
 
+The static plan's outputs are a function of the output time alone: they are evaluated for
+:data:`AHEAD` communication points of the master's grid ``t0 + k h`` at once (one vectorised
+evaluation, the same floats sample by sample), and a step whose output time is one of them
+writes its row; any other time (another grid, a restored instance) is evaluated alone.
+
 Hidden state (FMU get/set state): the online planner's (its rate profile and detours,
 :meth:`wmr.replan.ReactivePlanner.get_state`).  The static plan is a function of the
 parameters; a restored instance whose parameters differ from those it was set up with (e.g. a
@@ -29,6 +34,8 @@ from wmr.planner import plan_cached
 from wmr.replan import Moving, ReactivePlanner
 
 _PLANNER = PlannerConfig()
+#: communication points whose static-plan outputs one evaluation computes (1.6 s at Ts = 0.05 s)
+AHEAD = 32
 
 _GAINS = (
     ("xi", "1", "Attractive scaling xi (eq. 49)"),
@@ -91,6 +98,13 @@ class Planner(FormationSlave):
         self.plan = None
         self.online: ReactivePlanner | None = None
         self.n_robots = 0
+        self._start_time = 0.0  # the master's grid t0 + k h (setup_experiment)
+        self._out = np.zeros(0, np.intp)  # buffer indices of the outputs, in the order of _rows
+        self._ahead: dict[float, np.ndarray] = {}  # output time -> static-plan output row
+
+    def setup_experiment(self, start_time: float, stop_time=None, tolerance=None) -> None:
+        super().setup_experiment(start_time, stop_time, tolerance)
+        self._start_time = float(start_time)
 
     def setup(self) -> None:
         """Validate the parameters and compute the plan."""
@@ -114,6 +128,9 @@ class Planner(FormationSlave):
         self.plan = plan_cached(cfg, centers, orad, offsets, p)
         self.online = ReactivePlanner(self.plan, cfg, centers, orad, (PREVIEW - 1) * self.r[self._preview_step])
         self.n_robots = n
+        self._out = np.concatenate([[self._arrival], self._vc, [self._vc_v, self._vc_omega],
+                                    *(self._ref[i].ravel() for i in range(n))]).astype(np.intp)
+        self._ahead = {}
         self._write(0.0)
 
     def get_hidden_state(self) -> dict:
@@ -130,18 +147,51 @@ class Planner(FormationSlave):
             raise ValueError(f"moving obstacle radii must be >= 0, got {state[:, 4].tolist()}")
         present = state[state[:, 4] > 0]
         self.online.step(t, Moving.of(present[:, :2], present[:, 2:4], present[:, 4]))
-        self._write(t + h)
+        self._write(t + h, (t, h))
 
-    def _write(self, t: float) -> None:
+    def _write(self, t: float, step: tuple[float, float] | None = None) -> None:
         """Outputs at time ``t``: centre pose and every robot's reference preview
-        (one evaluation of the plan for all robots and preview samples; sample 0 is at ``t``)."""
-        times = t + self.r[self._preview_step] * np.arange(PREVIEW)
-        online = self.online.changed
-        pose, refs = (self.online if online else self.plan).preview(times)
-        arrival = self.online.trajectory().arrival_time if online else self.plan.arrival_time
-        self.r[self._arrival] = arrival if np.isfinite(arrival) else -1.0
-        self.r[self._vc] = (pose["x"][0], pose["y"][0], pose["phi"][0])
-        self.r[self._vc_v] = pose["v"][0]
-        self.r[self._vc_omega] = pose["omega"][0]
-        for i in range(self.n_robots):
-            self.r[self._ref[i]] = refs[i].T
+        (one evaluation of the plan for all robots and preview samples; sample 0 is at ``t``).
+
+        After the step ``(t_k, h)`` (``t = t_k + h``) from a point of the grid ``t0 + k h``, the
+        static plan's outputs for the next :data:`AHEAD` steps are evaluated with these
+        (:meth:`_static_rows`)."""
+        if self.online.changed:
+            pose, refs = self.online.preview(self._preview_times([t]))
+            self.r[self._out] = self._rows(pose, refs, self.online.trajectory().arrival_time)[0]
+            return
+        row = self._ahead.get(t)
+        if row is None:
+            row = self._static_rows(t, step)
+        self.r[self._out] = row
+
+    def _preview_times(self, t):
+        """Preview sample times: (..., PREVIEW) for output times ``t`` (...)."""
+        return np.asarray(t, float)[..., None] + self.r[self._preview_step] * np.arange(PREVIEW)
+
+    def _static_rows(self, t: float, step: tuple[float, float] | None) -> np.ndarray:
+        """The static plan's output row at time ``t``; when ``t`` ends the step ``(t_k, h)`` from
+        ``t_k = t0 + k h``, those at the ends of the next steps of that grid too, kept in :attr:`_ahead`."""
+        t0 = self._start_time
+        times = np.array([t])
+        if step is not None:
+            tk, h = step
+            k = round((tk - t0) / h)
+            if t0 + k * h == tk and tk + h == t:
+                # the output times of the steps from t0 + k h, t0 + (k + 1) h, ..., as the master computes them
+                times = np.array([(t0 + j * h) + h for j in range(k, k + AHEAD)])
+        pose, refs = self.plan.preview(self._preview_times(times))
+        rows = self._rows(pose, refs, self.plan.arrival_time)
+        self._ahead = dict(zip(times.tolist(), rows))
+        return rows[0]
+
+    def _rows(self, pose: dict, refs: np.ndarray, arrival: float) -> np.ndarray:
+        """Output rows (B, len(_out)) from a preview at times (B, PREVIEW)."""
+        b = pose["x"].shape[0]
+        head = np.empty((b, 6))
+        head[:, 0] = arrival if np.isfinite(arrival) else -1.0
+        for c, name in enumerate(("x", "y", "phi", "v", "omega"), start=1):
+            head[:, c] = pose[name][:, 0]
+        # refs (N, B, PREVIEW, 7) -> per row: robot, signal, sample (the order of _ref)
+        ref = refs[: self.n_robots].transpose(1, 0, 3, 2).reshape(b, -1)
+        return np.concatenate([head, ref], axis=1)

@@ -109,6 +109,10 @@ class RatePiece:
         return [self.t0, self.duration, self.tau0, self.r0, self.dr0, self.ddr0, self.r1]
 
 
+#: the initial profile's one piece: r = 1 from t = 0 with tau = t
+_NOMINAL_PIECE = RatePiece(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0)
+
+
 class RateProfile:
     """The rate ``r(t) = dtau/dt`` in [0, 1], one :class:`RatePiece` after another (each until the next begins).
 
@@ -126,7 +130,7 @@ class RateProfile:
 
     @classmethod
     def nominal(cls) -> RateProfile:
-        return cls([RatePiece(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0)])
+        return cls([_NOMINAL_PIECE])
 
     @property
     def final_rate(self) -> float:
@@ -134,7 +138,7 @@ class RateProfile:
 
     @property
     def is_nominal(self) -> bool:
-        return len(self.pieces) == 1 and self.pieces[0] == RateProfile.nominal().pieces[0]
+        return len(self.pieces) == 1 and self.pieces[0] == _NOMINAL_PIECE
 
     def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         t = np.asarray(t, float)
