@@ -16,7 +16,10 @@ modelDescription ``version`` (an FMU whose stored hash differs from the current
 sources' is stale); ``resources/requirements.txt``, the Python packages it imports
 (:mod:`fmus.describe`: derived from the closure, the packages' metadata and
 ``pyproject.toml``), also said in one sentence of the model description; and
-``documentation/index.html``.
+``documentation/index.html``; and, for every ``.py`` file of ``resources/``, its
+bytecode as this Python caches it, checked against the source's hash at import
+(:func:`fmus.bundle.hash_pyc`: an optimisation, derived from the bundled sources,
+so the source hash covers it).
 
 A controller kind registered with an FMU script outside ``fmus/``
 (:attr:`controllers.registry.ControllerKind.fmu_script`) is built too; its
@@ -321,6 +324,18 @@ def _stage_fmu(script: Path, stage: Path, folder: Path, extra: Sequence[Path], d
     return entry, reqs
 
 
+def _add_bytecode(zf: zipfile.ZipFile) -> None:
+    """Write the checked hash-based pyc of every ``resources/**.py`` file of the archive ``zf``
+    (open for appending) where this Python looks for it (:func:`fmus.bundle.pyc_path`)."""
+    names = set(zf.namelist())
+    for name in sorted(names):
+        if not (name.startswith("resources/") and name.endswith(".py")):
+            continue
+        cached = bundle.pyc_path(name)
+        if cached is not None and cached not in names:
+            zf.writestr(cached, bundle.hash_pyc(zf.read(name), name))
+
+
 def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = (),
                digest: str | None = None, staging: _Staging | None = None) -> None:
     """Build ``script`` from the staged sources (and ``extra`` files: a kind's bundle, generated artefacts, put at the top of
@@ -348,6 +363,7 @@ def _build_one(script: Path, stage: Path, target: Path, extra: Sequence[Path] = 
         FmuBuilder.build_FMU(entry, dest=partial, project_files=project_files, **MODEL_OPTIONS)
         with zipfile.ZipFile(partial, "a", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr(DOCUMENTATION_FILE, describe.documentation_page(zf.read("modelDescription.xml"), reqs))
+            _add_bytecode(zf)
         os.replace(partial, target)
     finally:
         sys.path[:] = saved_path

@@ -15,11 +15,21 @@ Rules for bundled code (refused at build time, naming file and line): no import 
 module inside a function (a second load of the FMU reuses the modules of the first, whose
 folder may be gone by then), and no ``import wmr.x`` without ``as`` (it binds the name
 ``wmr``, which the bundle does not have).
+
+Bytecode (:func:`hash_pyc`): an FMU also carries, next to every ``.py`` file of its resources,
+the file the building Python would cache it in (``__pycache__/<name>.<cache tag>.pyc``), as a
+*checked hash-based* pyc (PEP 552): it holds a hash of the source it was compiled from, and the
+importing Python compares it with the source it finds, whatever the extracted files' times.
+So a host extracting the FMU into a fresh folder runs it without compiling its modules; another
+Python version looks for another cache tag (and checks another magic number) and compiles the
+sources, which stay the FMU's code; a pyc whose source differs is never used.
 """
 from __future__ import annotations
 
 import ast
 import functools
+import importlib.util
+import marshal
 import re
 import sys
 from dataclasses import dataclass, field
@@ -318,3 +328,27 @@ try:
 except Exception as _exc:  # noqa: BLE001 -- a missing package, too old a Python ...: said, not crashed
     {model} = _host.unavailable_slave(_exc)
 '''
+
+
+# --------------------------------------------------------------------------- bytecode
+#: PEP 552 flags of a pyc validated against its source's hash (bit 0: hash-based, bit 1: checked)
+CHECKED_HASH_FLAGS = 0b11
+
+
+def pyc_path(source: str) -> str | None:
+    """Where this Python looks for the bytecode of the module file ``source`` (a POSIX path
+    relative to a folder on ``sys.path``), relative likewise; None if it caches none."""
+    if sys.implementation.cache_tag is None:
+        return None
+    folder, _, name = source.rpartition("/")
+    cached = f"__pycache__/{name[:-3]}.{sys.implementation.cache_tag}.pyc"
+    return f"{folder}/{cached}" if folder else cached
+
+
+def hash_pyc(source: bytes, filename: str) -> bytes:
+    """The checked hash-based pyc of ``source`` as this Python's import system would compile it
+    (``compile(source, filename, "exec", dont_inherit=True)``, no optimisation: the file name
+    :func:`pyc_path` gives is the one read without ``-O``)."""
+    code = compile(source, filename, "exec", dont_inherit=True, optimize=0)
+    return (importlib.util.MAGIC_NUMBER + CHECKED_HASH_FLAGS.to_bytes(4, "little")
+            + importlib.util.source_hash(source) + marshal.dumps(code))
