@@ -289,13 +289,34 @@ def _load_models(components: Sequence[ComponentSpec]) -> dict[Path, object]:
             raise ValueError(f"component {spec.name!r}: FMU file not found: {spec.fmu}")
         _check_archive(spec)
         try:
-            model = read_model_description(str(path))
+            model = _model_description(path)
         except ValidationError as exc:
             raise ValueError(f"component {spec.name!r}: invalid {spec.fmu}: {exc}") from None
         if model.fmiVersion != "2.0" or model.coSimulation is None:
             raise ValueError(f"component {spec.name!r}: {spec.fmu} is not an FMI 2.0 co-simulation FMU")
         models[path] = model
     return models
+
+
+#: most FMU files whose model description :func:`_model_description` keeps
+_MODEL_CACHE_SIZE = 32
+_model_cache: dict[tuple, object] = {}
+
+
+def _model_description(path: Path):
+    """fmpy's model description of the FMU file ``path`` (resolved), read once per version of the
+    file and process (a file of another size, modification or change time or inode is read again:
+    a rebuilt FMU is a new file); the masters of one process (a bench, a study) share it, and
+    read it only."""
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
+    model = _model_cache.get(key)
+    if model is None:
+        model = read_model_description(str(path))
+        for k in [k for k in _model_cache if k[0] == key[0] or len(_model_cache) >= _MODEL_CACHE_SIZE]:
+            del _model_cache[k]  # the file's earlier versions (everything, when full)
+        _model_cache[key] = model
+    return model
 
 
 def _check_archive(spec: ComponentSpec) -> None:
