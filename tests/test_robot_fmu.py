@@ -17,6 +17,7 @@ from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
+from fmus import bundle
 from fmus.base import SOURCE_HASH_FILE
 from fmus.build import FMU_SCRIPTS, build_fmus, fmu_source_hash, is_stale, source_hash
 from fmus.robot_fmu import Robot
@@ -167,9 +168,11 @@ def test_fmu_contents(built_fmus):
     with zipfile.ZipFile(built_fmus["Robot"]) as zf:
         files = zf.namelist()
         stored = zf.read(f"resources/{SOURCE_HASH_FILE}").decode().strip()
-    assert not [f for f in files if "__pycache__" in f or f.endswith(".pyc")]
+    # bytecode only as the checked hash-based pyc of each of its sources (tests/test_bytecode.py)
+    cached = {f for f in files if "__pycache__" in f or f.endswith(".pyc")}
+    assert cached == {bundle.pyc_path(f) for f in files if f.startswith("resources/") and f.endswith(".py")}
     package = f"resources/formation_Robot_{stored[:12]}/"
-    bundled = {f[len(package):] for f in files if f.startswith(package)}
+    bundled = {f[len(package):] for f in files if f.startswith(package) and f not in cached}
     # exactly the Robot script's import closure (no controllers, no builder)
     assert bundled == {"__init__.py", "fmus/__init__.py", "fmus/base.py", "fmus/host.py", "fmus/robot_fmu.py",
                        "wmr/__init__.py", "wmr/params.py", "wmr/config.py", "wmr/robot.py"}
