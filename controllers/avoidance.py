@@ -43,6 +43,7 @@ is applied unchanged.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import daqp
@@ -78,6 +79,10 @@ class Discs:
 
     def __len__(self) -> int:
         return len(self.reach)
+
+    def now(self) -> list[tuple[float, float, float, float, float]]:
+        """``(cx, cy, vx, vy, reach)`` of each disc at its first sample (:func:`barrier_rows`)."""
+        return np.column_stack([self.centres[:, 0], self.velocity, self.reach]).tolist()
 
 
 def obstacle_discs(states: np.ndarray, dt: np.ndarray, p: RobotParams, margin: float) -> Discs:
@@ -136,31 +141,62 @@ class Rows:
         return len(self.stage)
 
 
-def select(points: np.ndarray, discs: Discs, within: float, per_sample: int = SLOTS_PER_SAMPLE) -> Rows:
-    """The rows at the predicted positions ``points`` (N, 2) [m]: per sample the ``per_sample``
-    discs with the smallest gap below ``within`` [m], nearest first (ties in disc order)."""
-    points = np.asarray(points, float)
+def gaps(points: np.ndarray, discs: Discs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(diff, dist, gap)`` of the predicted positions ``points`` (N, 2) [m] from every disc:
+    ``points - centres`` (D, N, 2), its length (D, N) and the gap ``dist - reach`` (D, N) [m]."""
+    diff = np.asarray(points, float)[None] - discs.centres
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    return diff, dist, dist - discs.reach[:, None]
+
+
+def select(points: np.ndarray, discs: Discs, within: float, per_sample: int = SLOTS_PER_SAMPLE,
+           measured: tuple | None = None) -> Rows:
+    """The rows at the predicted positions ``points`` (N, 2) [m]: per sample the discs whose gap
+    is below ``within`` [m], in disc order; where more than ``per_sample`` are, the
+    ``per_sample`` with the smallest gap, nearest first (ties in disc order).  Vectorised over
+    the samples (one sort only when a sample has more than ``per_sample`` candidates).
+    ``measured``: :func:`gaps` of ``points``, when already computed."""
     if len(discs) == 0:
         return _no_rows()
-    diff = points[None] - discs.centres  # (D, N, 2)
-    dist = np.hypot(diff[..., 0], diff[..., 1])
-    gap = dist - discs.reach[:, None]
-    stages, chosen = [], []
-    for k in range(points.shape[0]):
-        near = np.flatnonzero(gap[:, k] < within)
-        if len(near) > per_sample:
-            near = near[np.argsort(gap[near, k], kind="stable")[:per_sample]]
-        stages += [k] * len(near)
-        chosen += near.tolist()
-    if not stages:
+    diff, dist, gap = gaps(points, discs) if measured is None else measured
+    near = gap < within
+    stage, disc = np.nonzero(near.T)  # sample-major, disc order within a sample
+    if not len(stage):
         return _no_rows()
-    stage, disc = np.array(stages), np.array(chosen)
+    counts = np.count_nonzero(near, axis=0)
+    if counts.max() > per_sample:
+        start = np.cumsum(counts) - counts
+        rank = np.arange(len(stage)) - start[stage]  # position in disc order
+        order = np.lexsort((gap[disc, stage], stage))  # stable: ties stay in disc order
+        full = counts[stage[order]] > per_sample
+        rank[order[full]] = (np.arange(len(stage)) - start[stage[order]])[full]  # position by gap
+        keep = np.lexsort((rank, stage))
+        keep = keep[rank[keep] < per_sample]
+        stage, disc = stage[keep], disc[keep]
     d = dist[disc, stage]
+    normal = diff[disc, stage]
     safe = d > MIN_DISTANCE
-    normal = np.zeros((len(stage), 2))
-    normal[:, 0] = 1.0
-    normal[safe] = diff[disc[safe], stage[safe]] / d[safe, None]
+    if safe.all():
+        normal /= d[:, None]
+    else:
+        normal[safe] /= d[safe, None]
+        normal[~safe] = (1.0, 0.0)
     return Rows(stage, disc, normal, gap[disc, stage])
+
+
+def satisfied(rows: Rows, moved: np.ndarray) -> bool:
+    """Whether every row holds for the predicted positions moved by ``moved`` (N, 2) [m] from
+    their linearisation points: ``normal' moved_stage >= -gap``."""
+    n = rows.normal
+    m = moved[rows.stage]
+    return bool(np.all(n[:, 0] * m[:, 0] + n[:, 1] * m[:, 1] >= -rows.gap))
+
+
+def clear(gap: np.ndarray, moved: np.ndarray) -> bool:
+    """Whether the positions moved by ``moved`` (N, 2) [m] keep every row :func:`select` can form
+    from ``gap`` (D, N) (:func:`gaps`): true when each sample moves by no more than its least
+    gap, since ``|normal' m| <= |m|``.  A sufficient test, with no rows formed."""
+    return bool(np.all(gap.min(axis=0) >= np.hypot(moved[:, 0], moved[:, 1])))
 
 
 def _no_rows() -> Rows:
@@ -201,23 +237,28 @@ def soften(h: np.ndarray, f: np.ndarray, bound_lo: np.ndarray, bound_hi: np.ndar
     return h2, f2, rows, upper, lower, ns
 
 
-def barrier_rows(position: np.ndarray, velocity: np.ndarray, discs: Discs, rate: float,
-                 within: float) -> tuple[np.ndarray, np.ndarray]:
+def barrier_rows(position, velocity, discs, rate: float, within: float) -> list[tuple[float, float, float]]:
     """Control barrier conditions ``normal' a >= lower`` on C's acceleration ``a`` [m/s^2] for
-    the discs (their ``centres[:, 0]`` now) whose gap is below ``within`` [m]: (m, 2), (m,)
-    (module docstring; C at ``position`` (2,) [m] moving at ``velocity`` (2,) [m/s])."""
-    rel = np.asarray(position, float)[None] - discs.centres[:, 0]
-    dist = np.hypot(rel[:, 0], rel[:, 1])
-    gap = dist - discs.reach
-    near = np.flatnonzero(gap < within)
-    if len(near) == 0:
-        return np.zeros((0, 2)), np.zeros(0)
-    rel, dist, gap = rel[near], np.maximum(dist[near], MIN_DISTANCE), gap[near]
-    n = rel / dist[:, None]
-    w = np.asarray(velocity, float)[None] - discs.velocity[near]  # relative velocity
-    hdot = np.sum(n * w, axis=1)
-    curvature = (np.sum(w * w, axis=1) - hdot ** 2) / dist  # h'' = n'a + |w|^2 - (n'w)^2) / |rel|
-    return n, -2.0 * rate * hdot - rate ** 2 * gap - curvature
+    the discs whose gap is below ``within`` [m] (module docstring; C at ``position`` (2,) [m]
+    moving at ``velocity`` (2,) [m/s]).  ``discs``: ``(cx, cy, vx, vy, reach)`` per disc, its
+    centre now [m], velocity [m/s] and reach [m] (:meth:`Discs.now`).  Returns
+    ``(nx, ny, lower)`` per condition.  On floats: a handful of discs, evaluated every sample."""
+    px, py = float(position[0]), float(position[1])
+    ux, uy = float(velocity[0]), float(velocity[1])
+    out = []
+    for cx, cy, vx, vy, reach in discs:
+        rx, ry = px - cx, py - cy
+        dist = math.hypot(rx, ry)
+        gap = dist - reach
+        if not gap < within:
+            continue
+        dist = max(dist, MIN_DISTANCE)
+        nx, ny = rx / dist, ry / dist
+        wx, wy = ux - vx, uy - vy  # relative velocity
+        hdot = nx * wx + ny * wy
+        curvature = (wx * wx + wy * wy - hdot * hdot) / dist  # h'' = n'a + (|w|^2 - (n'w)^2) / |rel|
+        out.append((nx, ny, -2.0 * rate * hdot - rate * rate * gap - curvature))
+    return out
 
 
 def closest_acceleration(nominal: np.ndarray, normals: np.ndarray, lower: np.ndarray, drift: np.ndarray,

@@ -165,6 +165,8 @@ class FeedbackLinearization:
         self._g_inv = (g22 / det, -g12 / det, -g21 / det, g11 / det)
         self._w_lim = WHEEL_SPEED_GUARD * params.max_wheel_speed  #: of the last sample (tightened)
         self._tau_max = float(params.max_torque)
+        #: (obstacle inputs as bytes, their discs) of the last sample (:meth:`discs`)
+        self._obstacle_discs = None
 
     # -- hidden state (FMU get/set state) ----------------------------------------
     def get_state(self) -> dict:
@@ -311,27 +313,40 @@ class FeedbackLinearization:
                                  status=Status.SATURATED if saturated else Status.OK,
                                  iterations=0, saturated=saturated, slack=slack)
 
-    def discs(self, inp: ControllerInputs) -> avoidance.Discs:
+    def discs(self, inp: ControllerInputs) -> list[tuple[float, float, float, float, float]]:
         """The obstacles and neighbours at the time the command applies (``delay_steps``
-        samples after the measurement; moved at their velocities), one sample each."""
+        samples after the measurement; moved at their velocities), one sample each, as
+        :func:`controllers.avoidance.barrier_rows` takes them.  The obstacles' part is kept
+        while the obstacle inputs do not change (fixed obstacles)."""
         g, p, dt = self.gains, self.p, self.delay * self.ts
-        parts = [avoidance.obstacle_discs(inp.obstacles, np.array([dt]), p, g.avoidance_margin)]
+        obstacles = np.asarray(inp.obstacles, float)
+        key = obstacles.tobytes()
+        if self._obstacle_discs is None or self._obstacle_discs[0] != key:
+            now = avoidance.obstacle_discs(obstacles, np.array([dt]), p, g.avoidance_margin).now()
+            self._obstacle_discs = (key, now)
+        out = list(self._obstacle_discs[1])
         if len(inp.nb_state):
             nb = np.asarray(inp.nb_state, float)
             vel = np.array([self._model.c_velocity(*row[2:5]) for row in nb.tolist()]).reshape(-1, 2)
-            parts.append(avoidance.neighbour_discs(nb[:, None, 0:2] + dt * vel[:, None], vel, p, g.avoidance_margin))
-        return avoidance.Discs.join(*parts)
+            out += avoidance.neighbour_discs(nb[:, None, 0:2] + dt * vel[:, None], vel, p, g.avoidance_margin).now()
+        return out
 
     def avoid(self, x: np.ndarray, tau: tuple[float, float], inp: ControllerInputs):
         """The law's torques ``tau`` with the control barrier applied (module docstring), at the
         (delay-compensated) state ``x`` (5,).  Returns ``((tauR, tauL), slack)``: ``tau`` itself
-        when every barrier condition holds."""
+        when every barrier condition holds (checked on floats before any QP is set up)."""
         g = self.gains
-        vel, drift, b = output_terms(x, self.p)
-        normals, lower = avoidance.barrier_rows(x[0:2], vel, self.discs(inp), g.barrier_rate, np.inf)
-        nominal = drift + b @ np.asarray(tau, float)
-        accel, slack = avoidance.closest_acceleration(nominal, normals, lower, drift, b, self._tau_max,
-                                                      g.avoidance_weight)
+        vx, vy, ax, ay, b11, b12, b21, b22 = self._model.c_output_terms(float(x[2]), float(x[3]), float(x[4]))
+        rows = avoidance.barrier_rows(x[0:2], (vx, vy), self.discs(inp), g.barrier_rate, math.inf)
+        t0, t1 = tau
+        nx, ny = ax + (b11 * t0 + b12 * t1), ay + (b21 * t0 + b22 * t1)  # the nominal acceleration
+        if all(rx * nx + ry * ny >= lower for rx, ry, lower in rows):
+            return tau, 0.0
+        drift, b = np.array([ax, ay]), np.array([[b11, b12], [b21, b22]])
+        conditions = np.array(rows).reshape(-1, 3)
+        nominal = np.array([nx, ny])
+        accel, slack = avoidance.closest_acceleration(nominal, conditions[:, 0:2], conditions[:, 2], drift, b,
+                                                      self._tau_max, g.avoidance_weight)
         if accel is nominal:
             return tau, 0.0
         t0, t1 = np.linalg.solve(b, accel - drift).tolist()

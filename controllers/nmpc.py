@@ -430,6 +430,8 @@ class NonlinearMPC:
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         #: avoidance: rows are kept for discs whose gap is below this [m] (controllers.avoidance)
         self.avoid_within = avoidance.reach_within(params, float(self._step_times[-1]))
+        #: (obstacle inputs as bytes, their discs) of the last sample (:meth:`discs`)
+        self._obstacle_discs = None
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
 
@@ -619,7 +621,11 @@ class NonlinearMPC:
         """The obstacles and neighbours to keep clear of at the times of x_1..x_N (reference rows
         ``rr`` (N + 1, 7) of x_0..x_N; ``ej`` the neighbours' predicted errors, computed when None)."""
         margin = self.tuning.avoidance_margin
-        parts = [avoidance.obstacle_discs(inp.obstacles, self._step_times, self.p, margin)]
+        obstacles = np.asarray(inp.obstacles, float)
+        key = obstacles.tobytes()  # fixed obstacles: the same discs every sample
+        if self._obstacle_discs is None or self._obstacle_discs[0] != key:
+            self._obstacle_discs = (key, avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin))
+        parts = [self._obstacle_discs[1]]
         if len(inp.nb_state):
             if ej is None:
                 ej = self.neighbour_errors(inp)
@@ -632,31 +638,51 @@ class NonlinearMPC:
         ``a du >= lower`` (before the slacks), from ``gc`` = [G | c] ((N, 5, 2N + 1) or
         (5N, 2N + 1)) and the iterate's states ``xb`` (N, 5): C's positions at du = 0 are
         ``xb + c``, their sensitivities the position rows of G (:mod:`controllers.avoidance`)."""
+        points, g_pos = self._positions(gc, xb)
+        rows = avoidance.select(points, discs, self.avoid_within)
+        a, lower = avoidance.constraint_rows(rows, g_pos)
+        return rows, a, lower
+
+    def _positions(self, gc: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """C's predicted positions (N, 2) at du = 0 and their sensitivities (N, 2, 2N) to du
+        (:meth:`avoidance_rows`)."""
         n, nu = self.horizon, self.qp.nu
         g = np.asarray(gc).reshape(n, NX, nu + 1)
-        rows = avoidance.select(xb[:, 0:2] + g[:, 0:2, nu], discs, self.avoid_within)
-        a, lower = avoidance.constraint_rows(rows, g[:, 0:2, :nu])
-        return rows, a, lower
+        return xb[:, 0:2] + g[:, 0:2, nu], g[:, 0:2, :nu]
 
     def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, discs):
         """:meth:`_solve_qp` with the clearance rows of ``discs`` added, softened
         (:func:`controllers.avoidance.soften`); without discs (or rows) the plain QP.  Sets
-        :attr:`_slack` [m], the largest slack, and :attr:`_avoid_rows`."""
-        if discs is None or len(discs) == 0:
-            return self._solve_qp(h, f, a, hi, lo)
-        rows, av_a, av_lo = self.avoidance_rows(gc, xb, discs)
-        if not len(rows):
-            return self._solve_qp(h, f, a, hi, lo)
+        :attr:`_slack` [m], the largest slack, and :attr:`_avoid_rows` (the rows imposed).
+
+        The QP without the rows is solved first: when its solution satisfies every row it is
+        the softened QP's solution too (with zero slacks: the softened QP's feasible set holds
+        it and adds only cost), so the rows are formed only when no sample's step is within its
+        least gap (:func:`controllers.avoidance.clear`) and the softened QP is solved only when
+        a row would be violated."""
+        dz, iters, status = self._solve_qp(h, f, a, hi, lo)
+        if discs is None or len(discs) == 0 or dz is None:
+            return dz, iters, status
+        points, g_pos = self._positions(gc, xb)
+        measured = avoidance.gaps(points, discs)
+        moved = g_pos @ dz
+        if avoidance.clear(measured[2], moved):
+            return dz, iters, status
+        rows = avoidance.select(points, discs, self.avoid_within, measured=measured)
+        if not len(rows) or avoidance.satisfied(rows, moved):
+            return dz, iters, status
         nu = self.qp.nu
+        av_a, av_lo = avoidance.constraint_rows(rows, g_pos)
         h2, f2, a2, up, low, ns = avoidance.soften(h, f, lo[:nu], hi[:nu], a, lo[nu:], hi[nu:], av_a, av_lo,
                                                    rows.stage, self.tuning.avoidance_weight)
         x, _, flag, info = daqp.solve(h2, f2, a2, up, low, np.zeros(len(up), dtype=np.intc))
         status = _DAQP_STATUS.get(int(flag), f"exit flag {int(flag)}")
+        iters += int(info["iterations"])
         self._avoid_rows = len(rows)
         if flag != 1:
-            return None, int(info["iterations"]), status
+            return None, iters, status
         self._slack = avoidance.reported_slack(x[nu:])
-        return x[:nu], int(info["iterations"]), status
+        return x[:nu], iters, status
 
     # -- cost ------------------------------------------------------------------------------
     def errors(self, xbar: np.ndarray, xr: np.ndarray) -> np.ndarray:

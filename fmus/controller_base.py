@@ -134,6 +134,7 @@ class ControllerSlave(FormationSlave):
         self.params: RobotParams | None = None
         self.n_nb = 0
         self.n_obs = self.n_moving = 0
+        self._fixed_states = None  #: the fixed obstacles' states (:meth:`obstacles`)
 
     def add_settings(self, cls) -> dict[str, tuple[str, object]]:
         """Register one parameter per field of the settings dataclass ``cls``
@@ -166,6 +167,7 @@ class ControllerSlave(FormationSlave):
         if not 0 <= self.n_nb <= MAX_NEIGHBOURS:
             raise ValueError(f"n_neighbours must be 0..{MAX_NEIGHBOURS}, got {self.n_nb}")
         self.n_obs = int(self.iv["n_obstacles"])
+        self._fixed_states = None
         if not 0 <= self.n_obs <= MAX_OBSTACLES:
             raise ValueError(f"n_obstacles must be 0..{MAX_OBSTACLES}, got {self.n_obs}")
         self.n_moving = int(self.iv["n_moving"])
@@ -204,11 +206,17 @@ class ControllerSlave(FormationSlave):
         )
 
     def obstacles(self) -> np.ndarray:
-        """Every obstacle's state (K, 5) now: the fixed ones (zero velocity), then the moving inputs."""
-        out = np.zeros((self.n_obs + self.n_moving, len(OBSTACLE_SIGNALS)))
-        x, y, r = self.r[self._fixed[:, :self.n_obs]]
-        out[:self.n_obs, 0], out[:self.n_obs, 1], out[:self.n_obs, 4] = x, y, r
-        out[self.n_obs:] = self.r[self._moving[:self.n_moving]]
+        """Every obstacle's state (K, 5) now: the fixed ones (zero velocity), then the moving inputs
+        (read-only; without moving obstacles the same array every step, built at initialisation)."""
+        if self._fixed_states is None:  # the fixed obstacles are parameters: fixed after initialisation
+            out = np.zeros((self.n_obs, len(OBSTACLE_SIGNALS)))
+            out[:, 0], out[:, 1], out[:, 4] = self.r[self._fixed[:, :self.n_obs]]
+            out.setflags(write=False)
+            self._fixed_states = out
+        if not self.n_moving:
+            return self._fixed_states
+        out = np.concatenate([self._fixed_states, self.r[self._moving[:self.n_moving]]])
+        out.setflags(write=False)
         return out
 
     def step(self, t: float, h: float) -> None:
