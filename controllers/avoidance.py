@@ -102,7 +102,7 @@ def neighbour_discs(positions: np.ndarray, velocity: np.ndarray, p: RobotParams,
 
 
 def neighbour_positions(ref_rows: np.ndarray, ref_now: np.ndarray, nb_ref: np.ndarray,
-                        nb_errors: np.ndarray) -> np.ndarray:
+                        nb_errors: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Neighbours' predicted positions (M, N, 2) [m] from their published plans.
 
     A plan holds predicted tracking errors ``e_j,k``; the neighbour's reference at the
@@ -110,15 +110,22 @@ def neighbour_positions(ref_rows: np.ndarray, ref_now: np.ndarray, nb_ref: np.nd
     plus the current offset between the two references (``nb_ref`` (M, >= 2) minus ``ref_now``
     (>= 3)) turned with the own reference's heading since now: exact for a formation that
     translates, and for a virtual structure that turns as far as the own reference's heading
-    follows the virtual centre's.  Position = that reference + ``e_j,k`` (``nb_errors`` (M, N, >= 2))."""
+    follows the virtual centre's.  Position = that reference + ``e_j,k`` (``nb_errors`` (M, N, >= 2)).
+    Written into ``out`` (M, N, 2) when given."""
     ref_rows = np.asarray(ref_rows, float)
-    offset = np.asarray(nb_ref, float)[:, 0:2] - np.asarray(ref_now, float)[0:2]  # (M, 2)
-    turn = ref_rows[:, 2] - float(ref_now[2])
+    ref_now = np.asarray(ref_now, float)
+    offset = np.asarray(nb_ref, float)[:, 0:2] - ref_now[0:2]  # (M, 2)
+    turn = ref_rows[:, 2] - ref_now[2]
     c, s = np.cos(turn), np.sin(turn)
-    ox = c[None, :] * offset[:, 0:1] - s[None, :] * offset[:, 1:2]
-    oy = s[None, :] * offset[:, 0:1] + c[None, :] * offset[:, 1:2]
-    out = np.stack([ox, oy], axis=-1) + ref_rows[None, :, 0:2]
-    return out + np.asarray(nb_errors, float)[..., 0:2]
+    if out is None:
+        out = np.empty((len(offset), len(turn), 2))
+    outer = np.multiply.outer
+    x, y = out[..., 0], out[..., 1]
+    np.subtract(outer(offset[:, 0], c), outer(offset[:, 1], s), out=x)
+    np.add(outer(offset[:, 0], s), outer(offset[:, 1], c), out=y)
+    out += ref_rows[None, :, 0:2]
+    out += np.asarray(nb_errors, float)[..., 0:2]
+    return out
 
 
 def reach_within(p: RobotParams, horizon_time: float) -> float:

@@ -430,8 +430,8 @@ class NonlinearMPC:
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         #: avoidance: rows are kept for discs whose gap is below this [m] (controllers.avoidance)
         self.avoid_within = avoidance.reach_within(params, float(self._step_times[-1]))
-        #: (obstacle inputs as bytes, their discs) of the last sample (:meth:`discs`)
-        self._obstacle_discs = None
+        #: ((obstacle inputs as bytes, neighbours), their discs) of the last sample (:meth:`discs`)
+        self._discs = None
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
 
@@ -619,19 +619,28 @@ class NonlinearMPC:
     # -- avoidance (controllers.avoidance) ----------------------------------------------------
     def discs(self, inp: ControllerInputs, rr: np.ndarray, ej: np.ndarray | None = None) -> avoidance.Discs:
         """The obstacles and neighbours to keep clear of at the times of x_1..x_N (reference rows
-        ``rr`` (N + 1, 7) of x_0..x_N; ``ej`` the neighbours' predicted errors, computed when None)."""
-        margin = self.tuning.avoidance_margin
+        ``rr`` (N + 1, 7) of x_0..x_N; ``ej`` the neighbours' predicted errors, computed when None).
+
+        The discs are kept between samples while the obstacle inputs (fixed obstacles) and the
+        number of neighbours stay the same; each sample rewrites the neighbours' centres in place
+        (the result is valid until the next call)."""
         obstacles = np.asarray(inp.obstacles, float)
-        key = obstacles.tobytes()  # fixed obstacles: the same discs every sample
-        if self._obstacle_discs is None or self._obstacle_discs[0] != key:
-            self._obstacle_discs = (key, avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin))
-        parts = [self._obstacle_discs[1]]
-        if len(inp.nb_state):
+        m = len(inp.nb_state)
+        key = (obstacles.tobytes(), m)
+        if self._discs is None or self._discs[0] != key:
+            margin = self.tuning.avoidance_margin
+            n = self.horizon
+            parts = [avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)]
+            if m:
+                parts.append(avoidance.neighbour_discs(np.zeros((m, n, 2)), np.zeros((m, 2)), self.p, margin))
+            self._discs = (key, avoidance.Discs.join(*parts))
+        discs = self._discs[1]
+        if m:
             if ej is None:
                 ej = self.neighbour_errors(inp)
-            pos = avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej)
-            parts.append(avoidance.neighbour_discs(pos, np.zeros((len(pos), 2)), self.p, margin))
-        return avoidance.Discs.join(*parts)
+            avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej,
+                                          out=discs.centres[len(obstacles):])
+        return discs
 
     def avoidance_rows(self, gc: np.ndarray, xb: np.ndarray, discs: avoidance.Discs):
         """The linearised clearance rows of one SQP iteration: ``(rows, a, lower)`` with
