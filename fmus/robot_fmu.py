@@ -82,7 +82,9 @@ class Robot(FormationSlave):
         self.x = np.zeros(robot.NX)
         self.rng: np.random.Generator | None = None
         self._meas_std = np.zeros(robot.NX)
-        self._windows = (np.zeros(0), np.zeros(0), np.zeros((0, 2)))
+        self._windows: list[tuple[float, float, float, float]] = []
+        self._model = None
+        self._noisy = False
 
     def setup(self) -> None:
         """Robot parameters, initial state, noise generator and initial outputs."""
@@ -99,7 +101,10 @@ class Robot(FormationSlave):
         start, stop, amp_r, amp_l = (self.r[sl][:k].copy() for sl in self._sched)
         if (stop < start).any():
             raise ValueError("every disturbance window needs stop >= start")
-        self._windows = (start, stop, np.stack([amp_r, amp_l], axis=1))
+        #: (start, stop, tauR, tauL) per window, floats (the step reads them every step)
+        self._windows = list(zip(start.tolist(), stop.tolist(), amp_r.tolist(), amp_l.tolist()))
+        self._model = robot.scalar_model(self.params)
+        self._noisy = bool(self._meas_std.any())
         self._write_outputs()
 
     def get_hidden_state(self) -> dict:
@@ -115,19 +120,24 @@ class Robot(FormationSlave):
         self.x, self.rng = x, rng
 
     def step(self, t: float, h: float) -> None:
-        """Integrate eq. 34 over [t, t + h] with the input torques held."""
-        u = self.r[self._tau] + self.r[self._dist] + self.scheduled_disturbance(t)
-        self.x = robot.step(self.x, u, h, self.params)
+        """Integrate eq. 34 over [t, t + h] with the input torques held (:func:`wmr.robot.step`'s
+        float path for one robot, on the torques as floats)."""
+        (tr, tl), (dr, dl) = self.r[self._tau].tolist(), self.r[self._dist].tolist()
+        sr, sl = self.scheduled_disturbance(t)
+        x = self._model.step(tuple(self.x.tolist()), tr + dr + sr, tl + dl + sl, h, robot.substeps_for(h))
+        self.x = np.array(x)
         self._write_outputs()
 
-    def scheduled_disturbance(self, t: float) -> np.ndarray:
-        """Sum of the scheduled disturbance torques active over the step starting at ``t`` [N.m].
-
-        A window [start, stop) is active for the steps whose start time lies in it.
-        """
-        start, stop, amp = self._windows
-        active = (start <= t + 1e-9) & (t + 1e-9 < stop)
-        return amp[active].sum(axis=0) if active.any() else np.zeros(2)
+    def scheduled_disturbance(self, t: float) -> tuple[float, float]:
+        """Sum of the scheduled disturbance torques active over the step starting at ``t`` [N.m]
+        (right, left).  A window [start, stop) is active for the steps whose start time lies in it."""
+        active = [(ar, al) for start, stop, ar, al in self._windows if start <= t + 1e-9 < stop]
+        if not active:
+            return 0.0, 0.0
+        sr, sl = active[0]
+        for ar, al in active[1:]:
+            sr, sl = sr + ar, sl + al
+        return sr, sl
 
     def _write_outputs(self) -> None:
         """True state, body velocity and one fresh noisy measurement."""
@@ -135,5 +145,5 @@ class Robot(FormationSlave):
         v, omega = robot.body_velocity(self.x, self.params)
         self.r[self._v] = v
         self.r[self._omega] = omega
-        noise = self.rng.normal(0.0, self._meas_std) if self._meas_std.any() else 0.0
+        noise = self.rng.normal(0.0, self._meas_std) if self._noisy else 0.0
         self.r[self._meas] = self.x + noise
