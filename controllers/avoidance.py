@@ -28,6 +28,12 @@ are feasible), the quadratic part keeps the QP strictly convex; the QP is always
 the largest slack is the controller's ``avoidance_slack`` output (a violation predicted).
 :func:`soften` appends the slacks to a dense QP in DAQP's form.
 
+Cheap when nothing binds (issue 18): the MPCs may solve their QP without the rows first.  If
+its solution keeps every row (:func:`satisfied`), it is the softened QP's solution too: the
+softened QP's feasible set contains it with zero slacks and only adds cost.  Before any row is
+formed, :func:`clear` tests the sufficient condition that no predicted sample moves by more
+than its least gap (``|n' m| <= |m|``).
+
 Feedback linearisation: a control barrier
 -----------------------------------------
 With ``h = |p - c| - reach`` (c moving at constant velocity) and ``p'' = a`` the command of

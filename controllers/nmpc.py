@@ -121,7 +121,10 @@ the positions of its published plan): at each predicted sample k, the nearest di
 one NumPy function, :meth:`NonlinearMPC.avoidance_rows`, for both paths), softened with one
 slack per sample priced ``avoidance_weight (s + s^2)``; the QP then has 2N + (samples with
 rows) variables.  The largest slack is the output's ``slack`` (``avoidance_slack``).  Without
-a disc within reach the QP is the plain one.
+a disc within reach the QP is the plain one.  The plain QP is solved first: when no sample's
+step is longer than its least gap (:func:`controllers.avoidance.clear`), or its solution keeps
+every row, it is the softened QP's solution too (zero slacks) and no rows are imposed; only
+otherwise is the softened QP solved (:meth:`NonlinearMPC._solve_avoiding`).
 
 Failures never raise: if DAQP does not return "optimal" (an infeasible QP,
 cycling, its iteration limit), or the result is not finite, the controller applies the shifted

@@ -5,6 +5,7 @@ avoidance off the obstacles are ignored bit for bit."""
 import dataclasses
 import math
 
+import daqp
 import numpy as np
 import pytest
 
@@ -211,3 +212,114 @@ def test_two_robots_whose_slots_swap_pass_each_other_without_contact(kind):
     d_off, _, _ = swap(kind, False)
     assert d_on.min() > 2 * P.body_radius, d_on.min()
     assert d_off.min() < 2 * P.body_radius, d_off.min()
+
+
+# -- the pieces that keep avoidance cheap (issue 18) ---------------------------------------------
+def _select_by_definition(points, discs, within, per_sample):
+    """:func:`avoidance.select` written out sample by sample (its docstring): the discs with a
+    gap below ``within`` in disc order, the ``per_sample`` nearest (stable) where there are more."""
+    out = []
+    for k, p in enumerate(points):
+        gaps = [(math.dist(p, discs.centres[d, k]) - discs.reach[d], d) for d in range(len(discs))]
+        near = [(g, d) for g, d in gaps if g < within]
+        if len(near) > per_sample:
+            near = sorted(near, key=lambda gd: gd[0])[:per_sample]  # (sorted is stable)
+        out += [(k, d, g) for g, d in near]
+    return out
+
+
+def test_select_keeps_the_discs_its_docstring_names_in_its_order():
+    """Random layouts, with equal gaps (ties) and crowded samples: the same (sample, disc, gap)
+    rows in the same order as the per-sample definition, unit normals from the centre."""
+    rng = np.random.default_rng(18)
+    crowded = 0
+    for trial in range(400):
+        d, n = int(rng.integers(1, 10)), int(rng.integers(1, 10))
+        centres = rng.uniform(-1, 1, (d, n, 2))
+        if trial % 4 == 0:  # ties: discs on the same centres
+            centres[1::2] = centres[0]
+        reach = np.full(d, 0.3) if trial % 3 == 0 else rng.uniform(0, 0.5, d)
+        discs = avoidance.Discs(centres, np.zeros((d, 2)), reach)
+        points = rng.uniform(-1, 1, (n, 2))
+        within, per_sample = float(rng.uniform(0, 1.5)), int(rng.integers(1, 5))
+        rows = avoidance.select(points, discs, within, per_sample)
+        expected = _select_by_definition(points, discs, within, per_sample)
+        assert [(int(k), int(j)) for k, j in zip(rows.stage, rows.disc)] == [(k, j) for k, j, _ in expected]
+        np.testing.assert_allclose(rows.gap, [g for _, _, g in expected], rtol=0, atol=1e-14)
+        if len(rows):
+            away = points[rows.stage] - centres[rows.disc, rows.stage]
+            np.testing.assert_allclose(rows.normal * np.hypot(*away.T)[:, None], away, rtol=0, atol=1e-14)
+        crowded += any(np.bincount(rows.stage, minlength=n) == per_sample) if len(rows) else 0
+    assert crowded > 50  # the sorting branch was taken
+
+
+def test_clear_is_sufficient_for_every_row():
+    """Whenever :func:`avoidance.clear` says a step keeps every row, every row :func:`select`
+    forms holds for it; and a step into a disc is not called clear."""
+    rng = np.random.default_rng(3)
+    said_clear = 0
+    for _ in range(2000):
+        d, n = int(rng.integers(1, 6)), int(rng.integers(1, 8))
+        discs = avoidance.Discs(rng.uniform(-1, 1, (d, n, 2)), np.zeros((d, 2)), rng.uniform(0.05, 0.4, d))
+        points = rng.uniform(-1, 1, (n, 2))
+        moved = rng.normal(0, 0.05, (n, 2))
+        measured = avoidance.gaps(points, discs)
+        rows = avoidance.select(points, discs, 10.0, per_sample=d, measured=measured)
+        if avoidance.clear(measured[2], moved):
+            said_clear += 1
+            assert avoidance.satisfied(rows, moved)
+    assert said_clear > 200
+    discs = avoidance.Discs(np.array([[[1.0, 0.0]]]), np.zeros((1, 2)), np.array([0.5]))
+    measured = avoidance.gaps(np.array([[0.0, 0.0]]), discs)
+    assert not avoidance.clear(measured[2], np.array([[0.6, 0.0]]))
+
+
+def test_the_nmpc_solves_the_softened_qp_only_when_a_row_would_be_violated():
+    """An obstacle beside the path that no row binds: the QP without rows gives the softened
+    QP's solution (to DAQP's precision) with zero slack; one across the path: the softened QP
+    acts (rows imposed, the plain solution would have violated one)."""
+    ctrl = NonlinearMPC(P, TS, NMPCTuning(), delay_steps=0, codegen="off")
+    x0 = np.array([0.0, 0.0, 0.0, 6.0, 6.0])
+    u = np.tile([0.05, 0.05], (10, 1))
+    xbar = rollout(ctrl, x0, u)
+    f, s = ctrl.map.linearise_compact(np.vstack([x0, xbar[:-1]]), u)
+    gc = ctrl.qp.sensitivities(s, f - xbar)
+    g = gc[:, :, :ctrl.qp.nu]
+    nu = ctrl.qp.nu
+    h = g.reshape(-1, nu).T @ g.reshape(-1, nu) + np.eye(nu)
+    lin = g.reshape(-1, nu).T @ gc[:, :, nu].ravel() - 0.1 * np.ones(nu)  # pushes the torques up
+    lo, hi = np.full(nu, -1.0), np.full(nu, 1.0)
+    for centre, binds in (([0.5, 0.8], False), ([0.6, 0.0], True)):
+        discs = avoidance.Discs(np.tile(centre, (1, 10, 1)).astype(float), np.zeros((1, 2)), np.array([0.4]))
+        ctrl._slack, ctrl._avoid_rows = 0.0, 0
+        dz, _, status = ctrl._solve_avoiding(h, lin, ctrl.qp.no_rows, hi, lo, gc, xbar, discs)
+        rows, a, lower = ctrl.avoidance_rows(gc, xbar, discs)
+        assert len(rows) > 0
+        h2, f2, a2, up, low, ns = avoidance.soften(h, lin, lo, hi, ctrl.qp.no_rows, lo[:0], hi[:0], a, lower,
+                                                   rows.stage, ctrl.tuning.avoidance_weight)
+        full, *_ = daqp.solve(h2, f2, a2, up, low, np.zeros(len(up), dtype=np.intc))
+        np.testing.assert_allclose(dz, full[:nu], rtol=0, atol=1e-9)
+        assert (ctrl._avoid_rows > 0) == binds, (centre, ctrl._avoid_rows)
+        plain, *_ = daqp.solve(h, lin, ctrl.qp.no_rows, hi, lo, np.zeros(nu, dtype=np.intc))
+        assert bool(np.all(a @ plain >= lower)) != binds
+
+
+def test_fl_barrier_conditions_are_the_exponential_barrier_of_the_distance():
+    """``n'a >= lower`` of :func:`barrier_rows` is h'' + 2 l h' + l^2 h >= 0 for the gap h along
+    C's motion at constant acceleration a and the disc's at constant velocity: central
+    differences of h(t) at t = 0 give the same left-hand side for random states."""
+    rng = np.random.default_rng(11)
+    rate, eps = 4.0, 1e-4
+    for _ in range(200):
+        p, v, a = rng.uniform(-1, 1, 2), rng.uniform(-0.5, 0.5, 2), rng.uniform(-2, 2, 2)
+        c, w, reach = rng.uniform(-1, 1, 2), rng.uniform(-0.3, 0.3, 2), float(rng.uniform(0.1, 0.4))
+        (nx, ny, lower), = avoidance.barrier_rows(p, v, [(c[0], c[1], w[0], w[1], reach)], rate, math.inf)
+
+        def h(t):
+            return math.dist(p + v * t + 0.5 * a * t * t, c + w * t) - reach
+
+        hd = (h(eps) - h(-eps)) / (2 * eps)
+        hdd = (h(eps) - 2 * h(0.0) + h(-eps)) / eps ** 2
+        assert nx * a[0] + ny * a[1] - lower == pytest.approx(hdd + 2 * rate * hd + rate ** 2 * h(0.0), abs=2e-5)
+    far = avoidance.barrier_rows([0.0, 0.0], [0.0, 0.0], [(3.0, 0.0, 0.0, 0.0, 0.5)], rate, within=1.0)
+    assert far == []  # gap 2.5 m: not within 1 m
