@@ -29,8 +29,10 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
 The NumPy path (:mod:`controllers.discretisation` and :mod:`controllers.nmpc`)
 computes the same numbers; ``tests/test_nmpc_codegen.py`` checks the two against
 each other to 1e-12.  The library is named by :func:`spec_key`, a hash of the
-sources it is generated from (this module and :mod:`wmr.robot`) and of the
-spec, and so are its symbols: two builds never clash in one process.
+sources it is generated from (this module, :mod:`wmr.codegen` and :mod:`wmr.robot`)
+and of the spec, and so are its symbols: two builds never clash in one process.
+The machinery (compiling, the cache, the ctypes binding) is :mod:`wmr.codegen`'s,
+which also generates the plant's step for the Robot FMU.
 
 Where it comes from: ``formation build`` (:mod:`fmus.build`) compiles it into the
 NonlinearMPC FMU's resources, and the FMU loads it from there; in-process,
@@ -41,53 +43,26 @@ nothing is generated and the NMPC runs its NumPy path (:func:`load` says why).
 """
 from __future__ import annotations
 
-import ctypes
-import hashlib
-import importlib.util
 import math
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
-from dataclasses import astuple, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from wmr import robot
+from wmr import codegen, robot
+# the machinery is wmr.codegen's; its names are this module's too (the NMPC's callers use them)
+from wmr.codegen import (CACHE_ENV, CFLAGS, Call, CodegenUnavailable, cache_dir, cached_library,  # noqa: F401
+                         compile_library, find_compiler, library_name)
 
 from .interface import MAX_NEIGHBOURS
 
 NX, NU = robot.NX, robot.NU
 #: neighbour slots of the formation term (every slot the controller interface has)
 SLOTS = MAX_NEIGHBOURS
-#: compiler flags: -O1 (the qp function of N = 10 ran 9.6 us against -O2's 8.8 us, and compiled
-#: in 3 s against 8.5 s); no -march (the FMU's library must run on any machine of its
-#: platform); no contraction into FMAs (the same rounding from every compiler)
-CFLAGS = ("-O1", "-shared", "-fPIC", "-ffp-contract=off")
-#: environment variable naming the cache folder of compiled libraries
-CACHE_ENV = "FORMATION_CODEGEN_CACHE"
-#: what an FMU's bundled copy of this module is imported under, before ``controllers.``:
-#: "" in the repository, ``formation_<Model>_<hash12>.`` in an FMU (fmus/bundle.py)
-_BUNDLE_PREFIX = __name__.removesuffix("controllers.nmpc_codegen").encode()
-
-
-def _source_digest() -> str:
-    """SHA-256 of this module and :mod:`wmr.robot` as in the repository (a bundled copy's
-    import prefix removed)."""
-    texts = (Path(m).read_bytes() for m in (__file__, robot.__file__))
-    return hashlib.sha256(b"".join(t.replace(_BUNDLE_PREFIX, b"") if _BUNDLE_PREFIX else t for t in texts)).hexdigest()
-
-
-#: SHA-256 of the sources the generated code depends on, read once at import: the key names
-#: the code that runs, even if the files change later
-_SOURCE_DIGEST = _source_digest()
-_SUFFIX = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
-
-
-class CodegenUnavailable(RuntimeError):
-    """The generated library cannot be had here (no CasADi, no compiler, a failed compile)."""
+#: SHA-256 of the sources the generated code depends on (this module, :mod:`wmr.codegen` and
+#: :mod:`wmr.robot`, as in the repository), read once at import: the key names the code that
+#: runs, even if the files change later
+_SOURCE_DIGEST = codegen.source_digest(__name__, (__file__, codegen.__file__, robot.__file__))
 
 
 @dataclass(frozen=True)
@@ -98,17 +73,17 @@ class Spec:
     substeps: int  #: RK4 steps per sample of the SQP's prediction model
     prediction_substeps: int  #: RK4 steps of ``predict``
 
+    def prefix(self) -> str:
+        """The library's name and its symbols' prefix (:func:`wmr.codegen.library_name`)."""
+        return _prefix(self)
+
+    def functions(self) -> list:
+        return functions(self)
+
 
 def spec_key(spec: Spec) -> str:
-    """Hex SHA-256 of the generating sources (as imported), the spec and :data:`CFLAGS`."""
-    digest = hashlib.sha256(_SOURCE_DIGEST.encode())
-    digest.update(repr((astuple(spec), CFLAGS, SLOTS)).encode())
-    return digest.hexdigest()
-
-
-def library_name(spec: Spec) -> str:
-    """File name of the library of ``spec``: ``formation_nmpc_<key[:16]>.so`` (.dll, .dylib)."""
-    return f"{_prefix(spec)}{_SUFFIX}"
+    """Hex SHA-256 of the generating sources (as imported), the spec, :data:`CFLAGS` and :data:`SLOTS`."""
+    return codegen.library_key(f"{_SOURCE_DIGEST} {SLOTS}", spec)
 
 
 def _prefix(spec: Spec) -> str:
@@ -154,37 +129,9 @@ def update_outputs(n: int) -> dict[str, tuple[int, ...]]:
     return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n + 1, NX), "step": (1,)}
 
 
-_SMALL = {"predict": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)}, {"x": (NX,)}),
+_SMALL = {"predict": codegen.STEP_IO,
           "stage": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)},
                     {"f": (NX,), "a": (NX, NX), "b": (NX, NU)})}
-
-
-def _ca():
-    try:
-        import casadi
-    except ImportError:
-        raise CodegenUnavailable("CasADi is not installed (pip install casadi)") from None
-    return casadi
-
-
-def _symbols(ca, shapes: dict) -> dict:
-    """An SX symbol per input in CasADi's layout of the row-major NumPy array: the NumPy
-    (..., c) array is the CasADi matrix (c, prod(...)) (column k = NumPy row k), so a NumPy
-    matrix arrives transposed."""
-    out = {}
-    for name, shape in shapes.items():
-        cols = shape[-1]
-        rows = int(np.prod(shape[:-1])) if len(shape) > 1 else 1
-        out[name] = ca.SX.sym(name, cols, rows) if len(shape) > 1 else ca.SX.sym(name, cols)
-    return out
-
-
-def _function(ca, name: str, ins: dict, outs: dict, in_shapes: dict, out_shapes: dict):
-    """A CasADi Function with dense outputs ``outs`` given in the layout of :func:`_symbols`
-    (a matrix transposed), flattened."""
-    res = [ca.reshape(ca.densify(outs[key]), -1, 1) for key in out_shapes]
-    return ca.Function(name, [ins[k] for k in in_shapes], res, [f"i_{k}" for k in in_shapes],
-                       [f"o_{k}" for k in out_shapes])
 
 
 def _wrap(ca, a):
@@ -193,35 +140,17 @@ def _wrap(ca, a):
     return ca.if_else(t < 0, t + 2.0 * math.pi, t) - math.pi
 
 
-def _rk4(ca, x, u, par, substeps: int):
-    """``substeps`` RK4 steps of eq. 34 over ``par[-1]`` seconds (symbols)."""
-    k = [par[i] for i in range(len(robot.MODEL_PARAMETERS))]
-    hs = par[len(robot.MODEL_PARAMETERS)] / substeps
-    uu = ca.vertsplit(u)
-
-    def f(z):
-        return ca.vertcat(*robot.eq34(ca.vertsplit(z), uu, k, ca))
-
-    for _ in range(substeps):
-        k1 = f(x)
-        k2 = f(x + 0.5 * hs * k1)
-        k3 = f(x + 0.5 * hs * k2)
-        k4 = f(x + hs * k3)
-        x = x + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
-
-
 def _stage_function(ca, substeps: int):
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
     par = ca.SX.sym("par", len(robot.MODEL_PARAMETERS) + 1)
-    f = _rk4(ca, x, u, par, substeps)
+    f = codegen.rk4(ca, x, u, par, substeps)
     return ca.Function("stage", [x, u, par], [f, ca.jacobian(f, x), ca.jacobian(f, u)])
 
 
 def _qp_function(ca, spec: Spec, name: str):
     """The SX function ``qp`` (module docstring; the NumPy path is NonlinearMPC's SQP loop)."""
     n, nu = spec.horizon, NU * spec.horizon
-    s = _symbols(ca, qp_inputs(n))
+    s = codegen.symbols(ca, qp_inputs(n))
     stage = _stage_function(ca, spec.substeps)
     xs = ca.horzcat(s["x0"], s["xbar"][:, :n - 1])
     fk, ak, bk = [], [], []
@@ -295,12 +224,12 @@ def _qp_function(ca, spec: Spec, name: str):
     outs = {"h": h.T, "f": ca.vertcat(*fl) + ca.vec(gu), "a": rows.T,
             "lo": ca.vertcat(-lim_u - uf, -lim_w - wf), "hi": ca.vertcat(lim_u - uf, lim_w - wf),
             "gc": gc.T, "xb": xb, "s0": ca.horzcat(ak[0][:, 2:5], bk[0]).T}
-    return _function(ca, name, s, outs, qp_inputs(n), qp_outputs(n))
+    return codegen.dense_function(ca, name, s, outs, qp_inputs(n), qp_outputs(n))
 
 
 def _update_function(ca, spec: Spec, name: str):
     n, nu = spec.horizon, NU * spec.horizon
-    s = _symbols(ca, update_inputs(n))
+    s = codegen.symbols(ca, update_inputs(n))
     gc = s["gc"].T  # (5N, 2N + 1) from the row-major input
     dx = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]) + gc[:, nu], NX, n)
     xbar = s["xb"] + dx
@@ -308,24 +237,21 @@ def _update_function(ca, spec: Spec, name: str):
     e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
     step = ca.fmax(ca.mmax(ca.fabs(dx)), ca.mmax(ca.fabs(s["dz"])))
     outs = {"xbar": xbar, "ubar": s["ubar"] + ca.reshape(s["dz"], NU, n), "eplan": e, "step": step}
-    return _function(ca, name, s, outs, update_inputs(n), update_outputs(n))
+    return codegen.dense_function(ca, name, s, outs, update_inputs(n), update_outputs(n))
 
 
 def _small_functions(ca, spec: Spec, prefix: str) -> list:
-    ins, outs = _SMALL["predict"]
-    s = _symbols(ca, ins)
-    predict = _function(ca, f"{prefix}_predict", s, {"x": _rk4(ca, s["x"], s["u"], s["par"], spec.prediction_substeps)},
-                        ins, outs)
+    predict = codegen.step_function(ca, f"{prefix}_predict", spec.prediction_substeps)
     ins, outs = _SMALL["stage"]
-    s = _symbols(ca, ins)
+    s = codegen.symbols(ca, ins)
     f, a, b = _stage_function(ca, spec.substeps)(s["x"], s["u"], s["par"])
-    stage = _function(ca, f"{prefix}_stage", s, {"f": f, "a": a.T, "b": b.T}, ins, outs)
+    stage = codegen.dense_function(ca, f"{prefix}_stage", s, {"f": f, "a": a.T, "b": b.T}, ins, outs)
     return [predict, stage]
 
 
 def functions(spec: Spec) -> list:
     """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage`` of ``spec``."""
-    ca = _ca()
+    ca = codegen.casadi_module()
     prefix = _prefix(spec)
     return [_qp_function(ca, spec, f"{prefix}_qp"), _update_function(ca, spec, f"{prefix}_update")] \
         + _small_functions(ca, spec, prefix)
@@ -333,122 +259,10 @@ def functions(spec: Spec) -> list:
 
 def c_source(spec: Spec) -> str:
     """The C source of the library of ``spec`` (CasADi's code generator)."""
-    ca = _ca()
-    gen = ca.CodeGenerator(f"{_prefix(spec)}.c", {"with_header": False, "casadi_int": "long long int"})
-    for fn in functions(spec):
-        gen.add(fn)
-    with tempfile.TemporaryDirectory(prefix="formation_codegen_") as tmp:
-        gen.generate(tmp + os.sep)
-        return (Path(tmp) / f"{_prefix(spec)}.c").read_text()
-
-
-# --------------------------------------------------------------------------- compiling
-def find_compiler() -> list[str] | None:
-    """The C compiler command: ``$CC``, else the first of ``cc``, ``gcc``, ``clang`` on PATH,
-    else ``python -m ziglang cc -mcpu=baseline`` when the ``ziglang`` package is installed
-    (zig cc compiles for the build machine's own CPU unless told: its FMAs and vector
-    instructions would not run everywhere); None if none."""
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        path = shutil.which(name) if name else None
-        if path:
-            return [path]
-    if importlib.util.find_spec("ziglang") is not None:
-        return [sys.executable, "-m", "ziglang", "cc", "-mcpu=baseline"]
-    return None
-
-
-def compile_library(spec: Spec, out_dir: Path) -> Path:
-    """Generate and compile the library of ``spec`` into ``out_dir`` (atomically replaced).
-
-    Raises
-    ------
-    CodegenUnavailable
-        Without CasADi, without a compiler, or when the compiler fails (its last line).
-    """
-    compiler = find_compiler()
-    if compiler is None:
-        raise CodegenUnavailable("no C compiler found ($CC, cc, gcc, clang on PATH, or the ziglang "
-                                 "package: pip install ziglang)")
-    source = c_source(spec)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    target = out_dir / library_name(spec)
-    with tempfile.TemporaryDirectory(prefix="formation_codegen_", dir=out_dir) as tmp:
-        src = Path(tmp) / f"{_prefix(spec)}.c"
-        src.write_text(source)
-        partial = Path(tmp) / target.name
-        cmd = [*compiler, *CFLAGS, str(src), "-o", str(partial), "-lm"]
-        try:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise CodegenUnavailable(f"{' '.join(compiler)}: {exc}") from None
-        if done.returncode != 0 or not partial.is_file():
-            last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-            raise CodegenUnavailable(f"{' '.join(compiler)} failed (status {done.returncode}): {last}")
-        os.replace(partial, target)
-    return target
-
-
-def cache_dir() -> Path:
-    """Folder of the in-process library cache: ``$FORMATION_CODEGEN_CACHE``, else
-    ``formation-fmu-codegen`` in the temporary directory (libraries are named by their key)."""
-    return Path(os.environ.get(CACHE_ENV) or Path(tempfile.gettempdir()) / "formation-fmu-codegen")
-
-
-def cached_library(spec: Spec) -> Path:
-    """The library of ``spec`` in :func:`cache_dir`, compiled there if missing
-    (:class:`CodegenUnavailable` if it cannot be, also when the folder cannot be written)."""
-    path = cache_dir() / library_name(spec)
-    if path.is_file():
-        return path
-    try:
-        return compile_library(spec, cache_dir())
-    except OSError as exc:
-        raise CodegenUnavailable(f"cache folder {cache_dir()}: {exc.strerror or exc}") from None
+    return codegen.c_source(spec)
 
 
 # --------------------------------------------------------------------------- loading
-class _Call:
-    """One generated function bound through ctypes, with preallocated buffers.
-
-    ``arg[name]`` / ``res[name]`` are NumPy views (row-major shapes of the
-    :func:`qp_inputs` kind) of the buffers the C function reads and writes; an
-    input can instead be bound to another function's buffer (:meth:`bind`).
-    """
-
-    def __init__(self, lib, name: str, ins: dict, outs: dict):
-        fn = getattr(lib, name)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
-        work = getattr(lib, f"{name}_work")
-        work.restype = ctypes.c_int
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        if work(*[ctypes.byref(v) for v in sizes]) != 0:
-            raise CodegenUnavailable(f"{name}: work size query failed")
-        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
-        self.arg = {k: np.zeros(shape) for k, shape in ins.items()}
-        self.res = {k: np.zeros(shape) for k, shape in outs.items()}
-        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
-        self._w = np.zeros(max(n_w, 1))
-        self._argp = (ctypes.c_void_p * max(n_arg, len(ins)))(*[a.ctypes.data for a in self.arg.values()])
-        self._resp = (ctypes.c_void_p * max(n_res, len(outs)))(*[a.ctypes.data for a in self.res.values()])
-        self._names = list(ins)
-        self._fn = fn
-        self._call = (ctypes.addressof(self._argp), ctypes.addressof(self._resp), self._iw.ctypes.data,
-                      self._w.ctypes.data, 0)
-
-    def bind(self, name: str, buffer: np.ndarray) -> None:
-        """Read input ``name`` from ``buffer`` (C-contiguous float64 of its shape) instead."""
-        if buffer.shape != self.arg[name].shape or not buffer.flags.c_contiguous or buffer.dtype != np.float64:
-            raise ValueError(f"{name}: expected a C-contiguous float64 buffer of shape {self.arg[name].shape}")
-        self.arg[name] = buffer
-        self._argp[self._names.index(name)] = buffer.ctypes.data
-
-    def __call__(self) -> None:
-        if self._fn(*self._call) != 0:
-            raise FloatingPointError("generated function failed")
-
-
 class GeneratedNMPC:
     """The four functions of one generated library (module docstring), bound through ctypes.
 
@@ -465,16 +279,13 @@ class GeneratedNMPC:
     def __init__(self, path: Path, spec: Spec):
         self.path = Path(path)
         self.spec = spec
-        try:
-            lib = ctypes.CDLL(str(self.path))
-        except OSError as exc:
-            raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
+        lib = codegen.open_library(self.path)
         prefix, n = _prefix(spec), spec.horizon
         try:
-            self.qp = _Call(lib, f"{prefix}_qp", qp_inputs(n), qp_outputs(n))
-            self.update = _Call(lib, f"{prefix}_update", update_inputs(n), update_outputs(n))
-            self.predict = _Call(lib, f"{prefix}_predict", *_SMALL["predict"])
-            self.stage = _Call(lib, f"{prefix}_stage", *_SMALL["stage"])
+            self.qp = Call(lib, f"{prefix}_qp", qp_inputs(n), qp_outputs(n))
+            self.update = Call(lib, f"{prefix}_update", update_inputs(n), update_outputs(n))
+            self.predict = Call(lib, f"{prefix}_predict", *_SMALL["predict"])
+            self.stage = Call(lib, f"{prefix}_stage", *_SMALL["stage"])
         except AttributeError as exc:
             raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
         self._lib = lib
@@ -492,13 +303,6 @@ def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | N
     compiled on first use.  Returns ``(library, "")``, or ``(None, reason)`` when the NumPy
     path has to be used."""
     try:
-        if library_dir is not None:
-            path = Path(library_dir) / library_name(spec)
-            if not path.is_file():
-                return None, (f"no generated library {path.name} in {path.parent.name}/ (built without "
-                              "CasADi or a C compiler, or for another horizon)")
-        else:
-            path = cached_library(spec)
-        return GeneratedNMPC(path, spec), ""
+        return GeneratedNMPC(codegen.find_library(spec, library_dir), spec), ""
     except CodegenUnavailable as exc:
         return None, str(exc)

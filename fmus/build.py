@@ -170,9 +170,22 @@ def _nmpc_libraries(folder: Path) -> tuple[list[Path], str]:
     return files, f"hot path as generated C for horizon {', '.join(map(str, NMPC_HORIZONS))}"
 
 
+def _plant_library(folder: Path) -> tuple[list[Path], str]:
+    """The Robot's generated step (:data:`fmus.robot_fmu.PLANT_SPEC`) copied into ``folder``."""
+    from fmus.robot_fmu import PLANT_SPEC
+    from wmr.codegen import CodegenUnavailable, cached_library
+
+    try:
+        return [Path(shutil.copy2(cached_library(PLANT_SPEC), folder))], \
+            f"step as generated C ({PLANT_SPEC.substeps} RK4 sub-steps)"
+    except CodegenUnavailable as exc:
+        return [], f"no generated code ({exc}): the float path integrates"
+
+
 #: generated artefacts bundled into an FMU's ``resources/``, by FMU name: a function that
 #: writes them into a folder and returns (their paths, a one-line notice for the build)
-ARTEFACTS: dict[str, Callable[[Path], tuple[list[Path], str]]] = {"NonlinearMPC": _nmpc_libraries}
+ARTEFACTS: dict[str, Callable[[Path], tuple[list[Path], str]]] = {"NonlinearMPC": _nmpc_libraries,
+                                                                  "Robot": _plant_library}
 
 
 def fmu_source_hash(fmu_path: Path) -> str | None:

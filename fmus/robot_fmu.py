@@ -12,15 +12,20 @@ generator's bit-generator state; the rest derives from the parameters.
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 
 from fmus.base import FormationSlave
-from wmr import robot
+from wmr import codegen, robot
 from wmr.params import RobotParams, parameter_names
 
 #: the robot parameters the plant needs (the limits belong to the controllers)
 PHYSICAL = parameter_names(limits=False)
+
+#: the generated step bundled into the FMU's resources (fmus/build.py): the RK4 sub-steps of
+#: the default communication step; a step of another sub-step count runs the float path
+PLANT_SPEC = codegen.PlantSpec(robot.substeps_for(FormationSlave.default_experiment.step_size))
 
 #: scheduled disturbance windows per robot (parameters); more can come through the dist_* inputs
 MAX_DISTURBANCES = 4
@@ -85,6 +90,11 @@ class Robot(FormationSlave):
         self._windows: list[tuple[float, float, float, float]] = []
         self._model = None
         self._noisy = False
+        #: the generated step (:data:`PLANT_SPEC`) from the resources, or None: the float path
+        self._plant = None
+        #: why there is no generated step ("" with one)
+        self.plant_note = "not loaded yet"
+        self._plant_par = np.zeros(len(robot.MODEL_PARAMETERS) + 1)
 
     def setup(self) -> None:
         """Robot parameters, initial state, noise generator and initial outputs."""
@@ -104,6 +114,9 @@ class Robot(FormationSlave):
         #: (start, stop, tauR, tauL) per window, floats (the step reads them every step)
         self._windows = list(zip(start.tolist(), stop.tolist(), amp_r.tolist(), amp_l.tolist()))
         self._model = robot.scalar_model(self.params)
+        if self._plant is None and self.resources is not None:
+            self._plant, self.plant_note = codegen.load_plant(PLANT_SPEC, Path(self.resources))
+        self._plant_par = np.array(robot.model_parameters(self.params) + (0.0,))
         self._noisy = bool(self._meas_std.any())
         self._write_outputs()
 
@@ -124,8 +137,13 @@ class Robot(FormationSlave):
         float path for one robot, on the torques as floats)."""
         (tr, tl), (dr, dl) = self.r[self._tau].tolist(), self.r[self._dist].tolist()
         sr, sl = self.scheduled_disturbance(t)
-        x = self._model.step(tuple(self.x.tolist()), tr + dr + sr, tl + dl + sl, h, robot.substeps_for(h))
-        self.x = np.array(x)
+        ur, ul = tr + dr + sr, tl + dl + sl
+        n = robot.substeps_for(h)
+        if self._plant is not None and n == PLANT_SPEC.substeps:  # generated C (equal to 1e-12)
+            self._plant_par[-1] = h
+            self.x = self._plant.step(self.x, (ur, ul), self._plant_par)
+        else:
+            self.x = np.array(self._model.step(tuple(self.x.tolist()), ur, ul, h, n))
         self._write_outputs()
 
     def scheduled_disturbance(self, t: float) -> tuple[float, float]:

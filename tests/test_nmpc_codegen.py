@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from controllers import nmpc_codegen
+from wmr import codegen
 from controllers.interface import NO_PLAN, PREVIEW, Status
 from controllers.nmpc import NMPCTuning, NonlinearMPC, generated_spec
 from wmr import robot
@@ -151,7 +152,7 @@ def test_libraries_are_named_by_hash_and_coexist_in_one_process():
 
 def test_without_a_compiler_the_numpy_path_runs_and_says_why(monkeypatch, tmp_path):
     monkeypatch.setenv(nmpc_codegen.CACHE_ENV, str(tmp_path))
-    monkeypatch.setattr(nmpc_codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)  # (where the compiling is)
     ctrl = NonlinearMPC(P, TS, horizon=7)
     assert ctrl.backend == "numpy" and "no C compiler" in ctrl.backend_note
     assert list(tmp_path.iterdir()) == []  # nothing half-made left in the cache
@@ -178,7 +179,7 @@ def test_a_folder_without_the_library_gives_the_numpy_path(tmp_path):
 
 def test_a_failing_compiler_is_reported_with_its_message(monkeypatch, tmp_path):
     monkeypatch.setenv(nmpc_codegen.CACHE_ENV, str(tmp_path))
-    monkeypatch.setattr(nmpc_codegen, "find_compiler", lambda: ["false"])
+    monkeypatch.setattr(codegen, "find_compiler", lambda: ["false"])
     pytest.importorskip("casadi")
     gen, note = nmpc_codegen.load(generated_spec(2))
     assert gen is None and "false failed (status 1)" in note
@@ -195,9 +196,9 @@ def test_compiler_search_order(monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda name: f"found-{name}" if name == "mycc" else None)
     assert nmpc_codegen.find_compiler() == ["found-mycc"]
     monkeypatch.setattr(shutil, "which", lambda name: None)
-    monkeypatch.setattr(nmpc_codegen.importlib.util, "find_spec", lambda name: object() if name == "ziglang" else None)
+    monkeypatch.setattr(codegen.importlib.util, "find_spec", lambda name: object() if name == "ziglang" else None)
     assert nmpc_codegen.find_compiler()[1:] == ["-m", "ziglang", "cc", "-mcpu=baseline"]
-    monkeypatch.setattr(nmpc_codegen.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr(codegen.importlib.util, "find_spec", lambda name: None)
     assert nmpc_codegen.find_compiler() is None
 
 
@@ -271,11 +272,14 @@ def test_build_without_a_compiler_says_so_once_and_bundles_no_library(tmp_path, 
     from fmus import build
 
     monkeypatch.setenv(nmpc_codegen.CACHE_ENV, str(tmp_path / "empty_cache"))
-    monkeypatch.setattr(nmpc_codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)  # (where the compiling is)
     notices = []
     plain = build.build_fmus(tmp_path / "plain", names=["NonlinearMPC", "Robot"], progress=notices.append)
+    why = "no C compiler found ($CC, cc, gcc, clang on PATH, or the ziglang package: pip install ziglang)"
     assert [m for m in notices if "generated" in m] == [
-        "NonlinearMPC.fmu: no generated code (no C compiler found ($CC, cc, gcc, clang on PATH, or the "
-        "ziglang package: pip install ziglang)): its NMPC runs the NumPy path"]
+        f"NonlinearMPC.fmu: no generated code ({why}): its NMPC runs the NumPy path",
+        f"Robot.fmu: no generated code ({why}): the float path integrates"]
     with zipfile.ZipFile(plain["NonlinearMPC"]) as zf:
         assert not [n for n in zf.namelist() if "formation_nmpc_" in n]
+    with zipfile.ZipFile(plain["Robot"]) as zf:
+        assert not [n for n in zf.namelist() if "formation_plant_" in n]

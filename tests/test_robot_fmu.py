@@ -175,7 +175,7 @@ def test_fmu_contents(built_fmus):
     bundled = {f[len(package):] for f in files if f.startswith(package) and f not in cached}
     # exactly the Robot script's import closure (no controllers, no builder)
     assert bundled == {"__init__.py", "fmus/__init__.py", "fmus/base.py", "fmus/host.py", "fmus/robot_fmu.py",
-                       "wmr/__init__.py", "wmr/params.py", "wmr/config.py", "wmr/robot.py"}
+                       "wmr/__init__.py", "wmr/params.py", "wmr/config.py", "wmr/robot.py", "wmr/codegen.py"}
     assert not [f for f in files if f.startswith(("resources/wmr/", "resources/fmus/", "resources/controllers/"))]
     assert f"resources/formation_Robot_{stored[:12]}_entry.py" in files
     assert {"resources/requirements.txt", "documentation/index.html"} <= set(files)
@@ -258,7 +258,9 @@ def test_staleness_and_incremental_builds(tmp_path):
     mtime = path.stat().st_mtime_ns
     build_fmus(tmp_path, ["Robot"], progress=messages.append)
     assert path.stat().st_mtime_ns == mtime
-    assert messages == ["building Robot.fmu", "Robot.fmu is up to date"]
+    # (the generated step's notice after the first: generated C, or why the float path runs)
+    assert messages[0] == "building Robot.fmu" and messages[1].startswith("Robot.fmu: ")
+    assert messages[2:] == ["Robot.fmu is up to date"]
 
     other = tmp_path / "other" / "Robot.fmu"
     other.parent.mkdir()
@@ -273,8 +275,9 @@ def test_staleness_and_incremental_builds(tmp_path):
     assert build_fmus(other.parent, ["Robot"])["Robot"] == other
     assert not is_stale(other)
 
+    messages.clear()
     build_fmus(tmp_path, ["Robot"], force=True, progress=messages.append)
-    assert messages[-1] == "building Robot.fmu"
+    assert messages[0] == "building Robot.fmu"
 
 
 def test_unknown_fmu_name_is_rejected(tmp_path):
