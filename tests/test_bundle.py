@@ -58,7 +58,7 @@ def test_the_static_trace_contains_what_importing_the_script_loads():
 
 def test_robot_bundles_only_its_closure():
     assert set(closure("Robot").modules) == {"fmus", "fmus.base", "fmus.host", "fmus.robot_fmu", "wmr",
-                                             "wmr.params", "wmr.config", "wmr.robot"}
+                                             "wmr.params", "wmr.config", "wmr.robot", "wmr.codegen"}
 
 
 def test_obstacle_bundles_only_its_motion():
