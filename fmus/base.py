@@ -100,13 +100,14 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import struct
 import traceback
 from abc import abstractmethod
 from dataclasses import fields
 from functools import partial
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 from xml.etree.ElementTree import Element, SubElement
 
 import numpy as np
@@ -208,13 +209,72 @@ def _settable_modes(causality: Fmi2Causality, variability: Fmi2Variability,
 
 class _RealRefs(NamedTuple):
     """A checked list of Real value references: buffer indices, whether all of them may be set
-    in each mode, and the ``struct`` of as many doubles :meth:`FormationSlave.set_real` packs
-    their values with."""
+    in each mode, the ``struct`` of as many doubles :meth:`FormationSlave.set_real` packs
+    their values with, and the cheapest way to read and write them: ``span``, the byte range
+    of :attr:`FormationSlave.r` they fill when the indices are consecutive and increasing (else None), and
+    ``get``, a function of the buffer and its memoryview that returns their values as a list."""
 
     index: np.ndarray
     vr: np.ndarray
     settable: dict[str, bool]
     pack: struct.Struct
+    span: slice | None
+    get: Callable[[np.ndarray, memoryview], list]
+
+
+#: value-reference lists up to this length are cached by their tuple, longer ones by their values
+#: packed as unsigned ints: hashing and comparing the bytes is cheaper than the tuple's
+#: per-element hash and compare from about 16 references on (measured, docs/performance.md)
+SHORT_KEY = 16
+
+#: scattered buffer indices up to this many are read one by one, more with NumPy's gather (measured)
+SHORT_GET = 8
+
+
+def _key_struct(n: int, cache: dict[int, struct.Struct] = {}) -> struct.Struct:  # noqa: B006 (a cache)
+    """The ``struct`` that packs ``n`` value references (unsigned 32-bit, as FMI's)."""
+    packer = cache.get(n)
+    if packer is None:
+        packer = cache[n] = struct.Struct(f"={n}I")
+    return packer
+
+
+def _refs_key(vrs: Sequence[int]):
+    """Cache key of a value-reference list: its tuple (short lists) or its packed bytes; its tuple
+    also when it does not pack (a negative or huge reference, a non-integer), so that the lookup
+    reports it."""
+    if len(vrs) <= SHORT_KEY:
+        return tuple(vrs)
+    try:
+        return _key_struct(len(vrs)).pack(*vrs)
+    except struct.error:
+        return tuple(vrs)
+
+
+def _span(index: np.ndarray) -> slice | None:
+    """``index`` as a slice when its indices are consecutive and increasing, else None."""
+    items = index.tolist()
+    if items and items == list(range(items[0], items[0] + len(items))):
+        return slice(items[0], items[-1] + 1)
+    return None
+
+
+def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
+    """The fastest reader of the buffer indices ``index`` (measured per size, docs/performance.md),
+    a function of the buffer and its memoryview: a slice of the memoryview for consecutive
+    indices, an ``itemgetter`` on it for up to :data:`SHORT_GET` scattered ones, else NumPy's
+    gather."""
+    span = _span(index)
+    if span is not None:
+        return lambda r, view: view[span].tolist()
+    items = index.tolist()
+    if len(items) == 1:
+        (item,) = items
+        return lambda r, view: [view[item]]
+    if len(items) <= SHORT_GET:
+        pick = operator.itemgetter(*items)
+        return lambda r, view: list(pick(view))
+    return lambda r, view: r[index].tolist()
 
 
 class StateError(ValueError):
@@ -258,10 +318,13 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
         self._registered: set[str] = set()
-        self._index_cache: dict[tuple[int, ...], _RealRefs] = {}
+        self._index_cache: dict[tuple[int, ...] | bytes, _RealRefs] = {}
+        self._other_cache: dict[tuple, tuple[str, ...]] = {}  # (type, references) -> iv names
         self._index_to_vr: list[int] = []  # per buffer index
         self._settable: dict[str, list[bool]] = {mode: [] for mode in MODES}  # per value reference
         self._tables: tuple | None = None  # the two above as arrays, made on first lookup
+        self._view: memoryview | None = None  # r as doubles, made with the tables
+        self._bytes: memoryview | None = None  # r as bytes, made with the tables
         self._param_index: list[int] = []  # buffer indices of the Real parameters
         self._param_names: list[str] = []  # names of the other parameters
         self._convert: dict[str, type] = {}  # iv name -> type
@@ -379,7 +442,9 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._vr_to_index.append(index)  # (lists: np.append per variable made registration quadratic)
         for mode, ok in _settable_modes(causality, variability, initial).items():
             self._settable[mode].append(ok)
-        self._tables = None
+        self._tables = self._view = self._bytes = None
+        self._index_cache.clear()  # (its references stay valid, but the fast paths use the views)
+        self._other_cache.clear()
         if index >= 0:
             self._index_to_vr.append(var.value_reference)
         if causality == Fmi2Causality.parameter:
@@ -403,12 +468,12 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         """Checked Real value references; KeyError or TypeError for any other.
 
         Masters repeat the same few reference lists every step: the last
-        :data:`INDEX_CACHE_SIZE` distinct lists are cached.
+        :data:`INDEX_CACHE_SIZE` distinct lists are cached (key: :func:`_refs_key`).
         """
-        key = tuple(vrs)
+        key = _refs_key(vrs)
         refs = self._index_cache.get(key)
         if refs is None:
-            refs = self._lookup_real_refs(key)
+            refs = self._lookup_real_refs(tuple(vrs))
             if len(self._index_cache) >= INDEX_CACHE_SIZE:
                 self._index_cache.clear()
             self._index_cache[key] = refs
@@ -418,6 +483,10 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if self._tables is None:
             self._tables = (np.array(self._vr_to_index, dtype=np.intp),
                             {m: np.array(ok, dtype=bool) for m, ok in self._settable.items()})
+            # views of the buffer for the fast paths (r is final once registration ends; a
+            # registration resets them with the cache)
+            self._view = memoryview(self.r)
+            self._bytes = self._view.cast("B")
         vr_to_index, settable = self._tables
         vr = np.asarray(vrs, dtype=np.int64)
         if vr.size and (vr.min() < 0 or vr.max() >= vr_to_index.size):
@@ -426,8 +495,11 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if (index < 0).any():
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
+        span = _span(index)
         return _RealRefs(index, vr, {m: bool(settable[m][vr].all()) for m in MODES},
-                         struct.Struct(f"={vr.size}d"))
+                         struct.Struct(f"={vr.size}d"),
+                         None if span is None else slice(8 * span.start, 8 * span.stop),
+                         _list_getter(index))
 
     def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
         """Describe the references of ``vrs`` that are unknown or not of ``var_type``."""
@@ -445,7 +517,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         An unknown or non-Real reference gives NaN, logged (never raises).
         """
         try:
-            return self.r[self._real_refs(vrs).index].tolist()
+            return self._real_refs(vrs).get(self.r, self._view)
         except (KeyError, TypeError):
             pass
         out = [float(self.r[self._vr_to_index[int(vr)]])
@@ -459,7 +531,29 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
         Refused: a NaN or infinite value, an unknown or non-Real reference, a
         variable that may not be set in the current mode (:func:`_settable_modes`).
+
+        Fast path (every call of a master that sets valid values): the cached references, the
+        values packed at C speed and one finiteness test of their sum -- NaN or an infinity
+        makes the sum non-finite; a sum that overflows from finite values takes the exact path,
+        which refuses nothing then.
         """
+        refs = self._index_cache.get(_refs_key(vrs))
+        if refs is not None and refs.settable[self._mode]:
+            try:
+                packed = refs.pack.pack(*values)
+                finite = math.isfinite(sum(values))
+            except (struct.error, TypeError, ValueError, OverflowError):
+                finite = False
+            if finite:
+                if refs.span is not None:
+                    self._bytes[refs.span] = packed
+                else:
+                    self.r[refs.index] = np.frombuffer(packed)
+                return None
+        return self._set_real_checked(vrs, values)
+
+    def _set_real_checked(self, vrs: Sequence[int], values: Sequence[float]) -> None:
+        """:meth:`set_real` value by value: store, or refuse with the reasons."""
         try:
             refs = self._real_refs(vrs)
         except (KeyError, TypeError):
@@ -507,17 +601,28 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._set_others("fmi2SetString", String, vrs, values)
 
     def _get_other(self, function: str, var_type, vrs, default) -> list:
-        """Values of Integer/Boolean/String variables; ``default`` (logged) for bad references."""
+        """Values of Integer/Boolean/String variables; ``default`` (logged) for bad references.
+
+        The names of the last :data:`INDEX_CACHE_SIZE` good reference lists are cached."""
+        key = (var_type, tuple(vrs))
+        names = self._other_cache.get(key)
+        iv = self.iv
+        if names is not None:
+            return [iv[name] for name in names]
         out, ok = [], True
         for vr in vrs:
             var = self.vars.get(int(vr))
             if isinstance(var, var_type):
-                out.append(self.iv[var.name])
+                out.append(iv[var.name])
             else:
                 out.append(default)
                 ok = False
         if not ok:
             self._refuse(function, self._bad_refs(vrs, var_type), f"{default!r} returned for them")
+        else:
+            if len(self._other_cache) >= INDEX_CACHE_SIZE:
+                self._other_cache.clear()
+            self._other_cache[key] = tuple(self.vars[int(vr)].name for vr in vrs)
         return out
 
     def _set_others(self, function: str, var_type, vrs, values) -> None:
