@@ -32,6 +32,7 @@ import re
 import time as _time
 import zipfile
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -598,13 +599,28 @@ def _c_function(fmu: FMU2Slave, name: str, argtypes: list) -> Callable[..., int]
     return function
 
 
+def _held_gil_function(fmu: FMU2Slave, name: str) -> Callable[..., int]:
+    """One FMI function of the FMU's library, called with the GIL held and without argument
+    conversion: its ctypes arguments are passed as they are (``c_void_p``, pointers, ``c_size_t``).
+
+    The transfer functions of the project's FMUs (pythonfmu) take the GIL at once, so releasing
+    it for the call (``ctypes.CDLL``) and converting the arguments each time (``argtypes``) only
+    cost time (about 0.6 us per call, measured; docs/performance.md).  Any other FMU's function
+    is called the same way: it then runs with the GIL held, which only matters to other Python
+    threads of the master's process (there are none while it steps)."""
+    library = ctypes.PyDLL(fmu.dll._name, handle=fmu.dll._handle)
+    function = library[name]
+    function.restype = ctypes.c_int
+    return function
+
+
 class _Block:
     """A fixed list of value references of one type and the buffer their values live in.
 
     Parameters
     ----------
     slave : _Slave
-        Owning instance (for error reports).
+        Owning instance (for error reports), already instantiated.
     function : str
         ``"fmi2GetReal"``, ``"fmi2SetInteger"``, ...
     value_type : type
@@ -623,14 +639,15 @@ class _Block:
         self.values = np.zeros(len(vrs), dtype=np.ctypeslib.as_ctypes_type(value_type)) \
             if values is None else values
         self.count = len(vrs)
-        self.function = _c_function(slave.fmu, function, [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t,
-                                                          pointer_type])
         self.vr_pointer = self.vrs.ctypes.data_as(_c_uint_p)
         self.value_pointer = self.values.ctypes.data_as(pointer_type)
+        # the call with its arguments bound once (the buffers above stay where they are)
+        self._call = partial(_held_gil_function(slave.fmu, function), slave.component, self.vr_pointer,
+                             ctypes.c_size_t(self.count), self.value_pointer)
 
     def call(self) -> None:
         """Call the function on all value references; raise `_CallFailed` on error."""
-        status = self.function(self.slave.component, self.vr_pointer, self.count, self.value_pointer)
+        status = self._call()
         if status > fmi2Warning:
             raise self.slave.fail(_status_reason(self.name, status), status)
 
