@@ -94,6 +94,22 @@ def preview_used(horizon: int) -> int:
     return min(int(horizon) + 2, PREVIEW)
 
 
+def nb_plan_rows(horizon: int, min_age: int = 0) -> range:
+    """The rows of a neighbour's plan ``nb<j>_plan_e<s>`` a controller of prediction horizon
+    ``horizon`` reads when every plan it reads is at least ``min_age`` samples old (0 or 1).
+
+    A plan published at ``t_p`` (``plan_t0 = t_p + delay_steps * step_size``) and read at ``t``
+    is ``a = (t - t_p) / step_size`` samples old (0 or 1); the predicted state x_k (at
+    ``t + (delay_steps + k) * step_size``) uses its row ``a + k``, k = 1..N (the NMPC's and the
+    linear MPCs' formation term and avoidance; the other kinds read no plan).  So rows
+    ``1 + min_age`` .. N + 1: under Jacobi stepping every plan is one sample old (rows 2..N + 1),
+    under Gauss-Seidel 0 or 1 (rows 1..N + 1).  Row 0 is never read; the rows before these keep
+    whatever the host left there (docs/design.md, "Lean transfers")."""
+    if min_age not in (0, 1):
+        raise ValueError(f"min_age must be 0 or 1, got {min_age!r}")
+    return range(1 + min_age, preview_used(horizon))
+
+
 def check_common_arguments(step_size: float, horizon: int, delay_steps: int) -> None:
     """Raise ValueError unless the arguments every controller takes are valid:
     ``step_size > 0`` [s], ``1 <= horizon <= PREVIEW - 1``, ``delay_steps`` 0 or 1."""

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from controllers.interface import (MAX_NEIGHBOURS, PREVIEW, REF_SIGNALS, STATE_SIGNALS, moving_port,
-                                   nb_plan_port, preview_used, ref_port)
+                                   nb_plan_port, nb_plan_rows, plan_port, preview_used, ref_port)
 from fmus.hold_fmu import HoldTorque
 from orchestrator.cosim import system as system_module
 from orchestrator.cosim.master import Master
@@ -43,10 +43,34 @@ def test_the_paper_system_connects_only_the_preview_samples_and_neighbours_in_us
     inputs = set(_inputs_of(system, ctrl))
     assert {ref_port(sig, k) for sig in REF_SIGNALS for k in range(used)} <= inputs
     assert not any(ref_port(sig, k) in inputs for sig in REF_SIGNALS for k in range(used, PREVIEW))
-    assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(used)} <= inputs
+    # Jacobi: every neighbour's plan is one sample old when read, rows 2..N+1
+    assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(2, used)} <= inputs
     assert not any(nb_plan_port(j, sig, k) in inputs for j in range(MAX_NEIGHBOURS) for sig in STATE_SIGNALS
-                   for k in range(used, PREVIEW))
+                   for k in (0, 1, *range(used, PREVIEW)))
     assert not any(v.startswith("nb3_") for v in inputs)  # two neighbours: slot 3 unused
+    # nothing reads a controller's plan rows 0 and 1, so the master does not read them either
+    outputs = {c.src_var for c in system.connections if c.src == ctrl}
+    assert not any(plan_port(sig, k) in outputs for sig in STATE_SIGNALS for k in (0, 1))
+    assert {plan_port(sig, k) for sig in STATE_SIGNALS for k in range(2, used)} <= outputs
+
+
+@pytest.mark.parametrize("horizon", [1, 4, 10, PREVIEW - 2, PREVIEW - 1])
+def test_nb_plan_rows_are_those_the_formation_term_reads(horizon):
+    """x_k of a plan a samples old uses its row a + k (k = 1..N, clamped to the preview): a in
+    {0, 1} under Gauss-Seidel, 1 under Jacobi."""
+    for min_age, ages in ((0, (0, 1)), (1, (1,))):
+        read = {min(a + k, PREVIEW - 1) for a in ages for k in range(1, horizon + 1)}
+        assert set(nb_plan_rows(horizon, min_age)) == read
+    with pytest.raises(ValueError):
+        nb_plan_rows(horizon, 2)
+
+
+def test_gauss_seidel_connects_plan_row_1_too():
+    s = _scenario(BUILTIN_DIR / "paper.toml", ("simulation", "stepping", "gauss-seidel"))
+    used = preview_used(s.controller.horizon)
+    inputs = set(_inputs_of(build_system(s, FAKE), controller_name(s.robots[0].name)))
+    assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(1, used)} <= inputs
+    assert not any(nb_plan_port(j, sig, 0) in inputs for j in range(MAX_NEIGHBOURS) for sig in STATE_SIGNALS)
 
 
 def _scenario(path: Path, *changes) -> Scenario:
@@ -77,7 +101,7 @@ def test_with_avoidance_the_neighbours_are_connected_without_the_formation_term(
     for rs in s.robots:
         ctrl = controller_name(rs.name)
         inputs = set(_inputs_of(system, ctrl))
-        assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(used)} <= inputs
+        assert {nb_plan_port(j, sig, k) for j in (0, 1) for sig in STATE_SIGNALS for k in range(2, used)} <= inputs
         spec = next(c for c in system.components if c.name == ctrl)
         assert spec.parameters["n_neighbours"] == len(s.robots) - 1
 
@@ -144,6 +168,7 @@ def test_lean_connections_give_the_run_of_full_connections_bit_for_bit(built_fmu
     s = replace(s, simulation=replace(s.simulation, stepping=stepping))
     lean = build_system(s, built_fmus)
     monkeypatch.setattr(system_module, "preview_used", lambda horizon: PREVIEW)
+    monkeypatch.setattr(system_module, "nb_plan_rows", lambda horizon, min_age=0: range(PREVIEW))
     full = build_system(s, built_fmus)
     assert len(full.connections) > len(lean.connections)
     runs = []

@@ -30,7 +30,7 @@ from pathlib import Path
 from controllers import estimation, registry
 from controllers.interface import (AVOIDANCE_SLACK, DIAGNOSTICS, PLAN_T0, REF_SIGNALS, STATE_SIGNALS, TORQUES,
                                    moving_port, nb_plan_port, nb_plan_t0_port, nb_ref_port, nb_state_port,
-                                   obstacle_parameter, plan_port, planner_ref_port, preview_used, ref_port,
+                                   nb_plan_rows, obstacle_parameter, plan_port, planner_ref_port, preview_used, ref_port,
                                    std_port)
 from wmr import obstacles
 from wmr.params import parameter_names
@@ -210,10 +210,13 @@ def _estimator_connections(s: Scenario, name: str) -> list[Connection]:
 
 
 def _connections(s: Scenario) -> list[Connection]:
-    """Every input a controller reads, and nothing else: the used neighbour slots, and of each
-    preview array the samples :func:`controllers.interface.preview_used` names."""
+    """Every input a controller reads, and nothing else: the used neighbour slots, of each own
+    reference preview the samples :func:`controllers.interface.preview_used` names, and of each
+    neighbour's plan the rows :func:`controllers.interface.nb_plan_rows` names (under Jacobi
+    stepping every plan is one sample old when read, under Gauss-Seidel 0 or 1)."""
     names = [r.name for r in s.robots]
     samples = range(preview_used(s.controller.horizon))
+    plan_rows = nb_plan_rows(s.controller.horizon, min_age=1 if s.simulation.stepping == "jacobi" else 0)
     conns: list[Connection] = []
     for i, name in enumerate(names):
         ctrl = controller_name(name)
@@ -233,7 +236,7 @@ def _connections(s: Scenario) -> list[Connection]:
                       for sig in STATE_SIGNALS]
             conns.append(Connection(other, PLAN_T0, ctrl, nb_plan_t0_port(m)))
             conns += [Connection(other, plan_port(sig, k), ctrl, nb_plan_port(m, sig, k))
-                      for sig in STATE_SIGNALS for k in samples]
+                      for sig in STATE_SIGNALS for k in plan_rows]
     for j, (k, _) in enumerate(s.moving_obstacles()):
         conns += [Connection(obstacle_instance(k), sig, PLANNER, obstacles.planner_port(j, sig))
                   for sig, _, _ in obstacles.STATE_SIGNALS]
