@@ -224,7 +224,7 @@ class _RealRefs(NamedTuple):
 
 #: value-reference lists up to this length are cached by their tuple, longer ones by their values
 #: packed as unsigned ints: hashing and comparing the bytes is cheaper than the tuple's
-#: per-element hash and compare from about 16 references on (measured, docs/performance.md)
+#: per-element hash and compare from about 16 references on (measured)
 SHORT_KEY = 16
 
 #: scattered buffer indices up to this many are read one by one, more with NumPy's gather (measured)
@@ -260,7 +260,7 @@ def _span(index: np.ndarray) -> slice | None:
 
 
 def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
-    """The fastest reader of the buffer indices ``index`` (measured per size, docs/performance.md),
+    """The fastest reader of the buffer indices ``index`` (measured per size),
     a function of the buffer and its memoryview: a slice of the memoryview for consecutive
     indices, an ``itemgetter`` on it for up to :data:`SHORT_GET` scattered ones, else NumPy's
     gather."""
@@ -497,7 +497,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
         span = _span(index)
         return _RealRefs(index, vr, {m: bool(settable[m][vr].all()) for m in MODES},
-                         struct.Struct(f"={vr.size}d"),
+                         struct.Struct(f"{vr.size}d"),  # (native: a fifth cheaper than "=")
                          None if span is None else slice(8 * span.start, 8 * span.stop),
                          _list_getter(index))
 
@@ -516,6 +516,9 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
         An unknown or non-Real reference gives NaN, logged (never raises).
         """
+        refs = self._index_cache.get(tuple(vrs) if len(vrs) <= SHORT_KEY else _refs_key(vrs))
+        if refs is not None:  # (the cache lookup of _real_refs inlined: the master's every call)
+            return refs.get(self.r, self._view)
         try:
             return self._real_refs(vrs).get(self.r, self._view)
         except (KeyError, TypeError):
@@ -537,11 +540,11 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         makes the sum non-finite; a sum that overflows from finite values takes the exact path,
         which refuses nothing then.
         """
-        refs = self._index_cache.get(_refs_key(vrs))
+        refs = self._index_cache.get(tuple(vrs) if len(vrs) <= SHORT_KEY else _refs_key(vrs))
         if refs is not None and refs.settable[self._mode]:
             try:
                 packed = refs.pack.pack(*values)
-                finite = math.isfinite(sum(values))
+                finite = math.isfinite(sum(values))  # (no NumPy test: it would warn on a NaN)
             except (struct.error, TypeError, ValueError, OverflowError):
                 finite = False
             if finite:

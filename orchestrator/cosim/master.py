@@ -605,9 +605,10 @@ def _held_gil_function(fmu: FMU2Slave, name: str) -> Callable[..., int]:
 
     The transfer functions of the project's FMUs (pythonfmu) take the GIL at once, so releasing
     it for the call (``ctypes.CDLL``) and converting the arguments each time (``argtypes``) only
-    cost time (about 0.6 us per call, measured; docs/performance.md).  Any other FMU's function
-    is called the same way: it then runs with the GIL held, which only matters to other Python
-    threads of the master's process (there are none while it steps)."""
+    cost time (about 0.6 us per call, measured).  Any other FMU's transfer function is called
+    the same way: it then runs with the GIL held, so other Python threads of the process wait for
+    it (as they wait for a pythonfmu FMU's Python code in any case).  ``fmi2DoStep`` keeps the
+    plain call."""
     library = ctypes.PyDLL(fmu.dll._name, handle=fmu.dll._handle)
     function = library[name]
     function.restype = ctypes.c_int
