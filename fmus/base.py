@@ -268,6 +268,8 @@ def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
     if span is not None:
         return lambda r, view: view[span].tolist()
     items = index.tolist()
+    if not items:
+        return lambda r, view: []
     if len(items) == 1:
         (item,) = items
         return lambda r, view: [view[item]]

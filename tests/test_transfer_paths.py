@@ -67,6 +67,15 @@ def test_set_and_get_real_equal_a_plain_buffer_on_random_inputs(slave, n, layout
     assert not slave._pending
 
 
+def test_empty_lists_are_accepted_on_every_path(slave):
+    """fmpy's setReal([], []) (no start values to set): nothing stored, nothing refused."""
+    before = slave.r.tobytes()
+    for _ in range(2):  # the value-by-value path, then the cached one
+        slave.set_real([], [])
+        assert slave.get_real([]) == [] and slave.get_integer([]) == [] and slave.get_boolean([]) == []
+    assert slave.r.tobytes() == before and not slave._pending
+
+
 @pytest.mark.parametrize("n", (1, 2, 5, 17, 231))
 @pytest.mark.parametrize("layout", ("consecutive", "shuffled"))
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "both"])
