@@ -89,8 +89,9 @@ def preview_used(horizon: int) -> int:
     neighbours' plans ``nb<j>_plan_e<s>``) a controller of prediction horizon ``horizon`` reads:
     rows 0..N + 1.  Own reference: rows 0..N + delay_steps.  A neighbour's plan: rows 1..N + 1,
     since every controller publishes each sample with ``plan_t0 = t + delay_steps * step_size``,
-    so a plan is 0 or 1 samples old when read.  The controller FMUs read later rows as this last
-    one, and a system connects only these (docs/design.md, "Lean transfers")."""
+    so a plan is 0 or 1 samples old when read (:func:`nb_plan_rows`: 2..N + 1 when always 1).  The
+    controller FMUs read later rows as this last one, and a system connects only the rows read
+    (docs/design.md, "Lean transfers")."""
     return min(int(horizon) + 2, PREVIEW)
 
 

@@ -1,7 +1,7 @@
 """The block diagram: drawn from the master's connection list (or an SSD's), every instance a block."""
 import pytest
 
-from controllers.interface import REF_SIGNALS, STATE_SIGNALS, preview_used
+from controllers.interface import REF_SIGNALS, STATE_SIGNALS, nb_plan_rows, preview_used
 from orchestrator import cli
 from orchestrator.cosim.diagram import GROUPS, diagram_of, scenario_diagram
 from orchestrator.cosim.ssp import read_ssp
@@ -16,13 +16,15 @@ def test_the_paper_system_has_seven_blocks_and_every_connection_group():
                      "robot3_controller"}
     n, s = 3, len(STATE_SIGNALS)
     used = preview_used(paper.controller.horizon)  # only the preview samples the controllers read
+    plan_rows = len(nb_plan_rows(paper.controller.horizon, min_age=1))  # Jacobi: plans one sample old
+    assert paper.simulation.stepping == "jacobi" and plan_rows == used - 2
     assert d.groups() == {  # every scalar connection counted once, in its group
         "references + preview": n * len(REF_SIGNALS) * used,
         "neighbour references": n * (n - 1) * s,
         "measured state": n * s,
         "neighbour states": n * (n - 1) * s,
         "torques": 2 * n,
-        "plans": n * (n - 1) * (1 + s * used),  # plan_t0 and the predicted errors
+        "plans": n * (n - 1) * (1 + s * plan_rows),  # plan_t0 and the predicted errors
     }
     rows = {b.name: b.row for b in d.blocks}
     columns = {b.name: b.column for b in d.blocks}
