@@ -117,21 +117,26 @@ def neighbour_positions(ref_rows: np.ndarray, ref_now: np.ndarray, nb_ref: np.nd
     (>= 3)) turned with the own reference's heading since now: exact for a formation that
     translates, and for a virtual structure that turns as far as the own reference's heading
     follows the virtual centre's.  Position = that reference + ``e_j,k`` (``nb_errors`` (M, N, >= 2)).
-    Written into ``out`` (M, N, 2) when given."""
+
+    Computed as complex numbers x + iy (the rotation one complex product: the same floating-point
+    operations as the rotation matrix's); written into ``out`` when given, a complex (M, N) array
+    (then returned as its float view (M, N, 2))."""
     ref_rows = np.asarray(ref_rows, float)
     ref_now = np.asarray(ref_now, float)
-    offset = np.asarray(nb_ref, float)[:, 0:2] - ref_now[0:2]  # (M, 2)
     turn = ref_rows[:, 2] - ref_now[2]
-    c, s = np.cos(turn), np.sin(turn)
+    rot = np.cos(turn) + 1j * np.sin(turn)
+    offset = as_complex(np.asarray(nb_ref, float)[:, 0:2] - ref_now[0:2])  # (M,)
     if out is None:
-        out = np.empty((len(offset), len(turn), 2))
-    outer = np.multiply.outer
-    x, y = out[..., 0], out[..., 1]
-    np.subtract(outer(offset[:, 0], c), outer(offset[:, 1], s), out=x)
-    np.add(outer(offset[:, 0], s), outer(offset[:, 1], c), out=y)
-    out += ref_rows[None, :, 0:2]
-    out += np.asarray(nb_errors, float)[..., 0:2]
-    return out
+        out = np.empty((len(offset), len(turn)), complex)
+    np.multiply.outer(offset, rot, out=out)
+    out += as_complex(ref_rows[:, 0:2])[None]
+    out += as_complex(np.asarray(nb_errors, float)[..., 0:2])
+    return out.view(float).reshape(out.shape + (2,))
+
+
+def as_complex(points: np.ndarray) -> np.ndarray:
+    """Points (..., 2) [m] as complex numbers x + iy (...,): a view of a C-contiguous float array."""
+    return np.ascontiguousarray(points, float).view(complex)[..., 0]
 
 
 def reach_within(p: RobotParams, horizon_time: float) -> float:
@@ -162,16 +167,14 @@ def gaps(points: np.ndarray, discs: Discs) -> tuple[np.ndarray, np.ndarray, np.n
     return diff, dist, dist - discs.reach[:, None]
 
 
-def select(points: np.ndarray, discs: Discs, within: float, per_sample: int = SLOTS_PER_SAMPLE,
-           measured: tuple | None = None) -> Rows:
+def select(points: np.ndarray, discs: Discs, within: float, per_sample: int = SLOTS_PER_SAMPLE) -> Rows:
     """The rows at the predicted positions ``points`` (N, 2) [m]: per sample the discs whose gap
     is below ``within`` [m], in disc order; where more than ``per_sample`` are, the
     ``per_sample`` with the smallest gap, nearest first (ties in disc order).  Vectorised over
-    the samples (one sort only when a sample has more than ``per_sample`` candidates).
-    ``measured``: :func:`gaps` of ``points``, when already computed."""
+    the samples (one sort only when a sample has more than ``per_sample`` candidates)."""
     if len(discs) == 0:
         return _no_rows()
-    diff, dist, gap = gaps(points, discs) if measured is None else measured
+    diff, dist, gap = gaps(points, discs)
     near = gap < within
     stage, disc = np.nonzero(near.T)  # sample-major, disc order within a sample
     if not len(stage):
@@ -205,11 +208,13 @@ def satisfied(rows: Rows, moved: np.ndarray) -> bool:
     return bool(np.all(n[:, 0] * m[:, 0] + n[:, 1] * m[:, 1] >= -rows.gap))
 
 
-def clear(gap: np.ndarray, moved: np.ndarray) -> bool:
-    """Whether the positions moved by ``moved`` (N, 2) [m] keep every row :func:`select` can form
-    from ``gap`` (D, N) (:func:`gaps`): true when each sample moves by no more than its least
-    gap, since ``|normal' m| <= |m|``.  A sufficient test, with no rows formed."""
-    return bool(np.all(gap.min(axis=0) >= np.hypot(moved[:, 0], moved[:, 1])))
+def clear(points: np.ndarray, moved: np.ndarray, discs: Discs) -> bool:
+    """Whether the predicted positions ``points`` (N, 2) [m] moved by ``moved`` (N, 2) [m] keep
+    every row :func:`select` can form for ``discs``: true when each sample moves by no more than
+    its least gap, since ``|normal' m| <= |m|``.  A sufficient test, with no rows formed (on
+    complex numbers: a few operations)."""
+    gap = np.abs(as_complex(points) - as_complex(discs.centres)) - discs.reach[:, None]
+    return bool(np.all(gap.min(axis=0) >= np.abs(as_complex(moved))))
 
 
 def _no_rows() -> Rows:

@@ -627,22 +627,27 @@ class NonlinearMPC:
         The discs are kept between samples while the obstacle inputs (fixed obstacles) and the
         number of neighbours stay the same; each sample rewrites the neighbours' centres in place
         (the result is valid until the next call)."""
-        obstacles = np.asarray(inp.obstacles, float)
         m = len(inp.nb_state)
-        key = (obstacles.tobytes(), m)
-        if self._discs is None or self._discs[0] != key:
-            margin = self.tuning.avoidance_margin
-            n = self.horizon
-            parts = [avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)]
-            if m:
-                parts.append(avoidance.neighbour_discs(np.zeros((m, n, 2)), np.zeros((m, 2)), self.p, margin))
-            self._discs = (key, avoidance.Discs.join(*parts))
-        discs = self._discs[1]
+        cached = self._discs
+        # the FMU passes the same read-only array while the obstacles are fixed: no comparison
+        if cached is None or inp.obstacles is not cached[0] or m != cached[1]:
+            obstacles = np.asarray(inp.obstacles, float)
+            key = obstacles.tobytes()
+            if cached is None or key != cached[2] or m != cached[1]:
+                margin = self.tuning.avoidance_margin
+                n = self.horizon
+                parts = [avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)]
+                if m:
+                    parts.append(avoidance.neighbour_discs(np.zeros((m, n, 2)), np.zeros((m, 2)), self.p, margin))
+                discs = avoidance.Discs.join(*parts)
+                # the neighbours' centres as complex numbers, written in place each sample
+                cached = (None, m, key, discs, avoidance.as_complex(discs.centres)[len(obstacles):])
+            self._discs = cached = (inp.obstacles,) + cached[1:]
+        _, _, _, discs, neighbours = cached
         if m:
             if ej is None:
                 ej = self.neighbour_errors(inp)
-            avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej,
-                                          out=discs.centres[len(obstacles):])
+            avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej, out=neighbours)
         return discs
 
     def avoidance_rows(self, gc: np.ndarray, xb: np.ndarray, discs: avoidance.Discs):
@@ -676,11 +681,10 @@ class NonlinearMPC:
         if discs is None or len(discs) == 0 or dz is None:
             return dz, iters, status
         points, g_pos = self._positions(gc, xb)
-        measured = avoidance.gaps(points, discs)
         moved = g_pos @ dz
-        if avoidance.clear(measured[2], moved):
+        if avoidance.clear(points, moved, discs):
             return dz, iters, status
-        rows = avoidance.select(points, discs, self.avoid_within, measured=measured)
+        rows = avoidance.select(points, discs, self.avoid_within)
         if not len(rows) or avoidance.satisfied(rows, moved):
             return dz, iters, status
         nu = self.qp.nu

@@ -263,15 +263,14 @@ def test_clear_is_sufficient_for_every_row():
         discs = avoidance.Discs(rng.uniform(-1, 1, (d, n, 2)), np.zeros((d, 2)), rng.uniform(0.05, 0.4, d))
         points = rng.uniform(-1, 1, (n, 2))
         moved = rng.normal(0, 0.05, (n, 2))
-        measured = avoidance.gaps(points, discs)
-        rows = avoidance.select(points, discs, 10.0, per_sample=d, measured=measured)
-        if avoidance.clear(measured[2], moved):
+        rows = avoidance.select(points, discs, 10.0, per_sample=d)
+        if avoidance.clear(points, moved, discs):
             said_clear += 1
             assert avoidance.satisfied(rows, moved)
     assert said_clear > 200
     discs = avoidance.Discs(np.array([[[1.0, 0.0]]]), np.zeros((1, 2)), np.array([0.5]))
-    measured = avoidance.gaps(np.array([[0.0, 0.0]]), discs)
-    assert not avoidance.clear(measured[2], np.array([[0.6, 0.0]]))
+    assert not avoidance.clear(np.array([[0.0, 0.0]]), np.array([[0.6, 0.0]]), discs)
+    assert avoidance.clear(np.array([[0.0, 0.0]]), np.array([[0.4, 0.0]]), discs)  # gap 0.5 m
 
 
 def test_the_nmpc_solves_the_softened_qp_only_when_a_row_would_be_violated():
