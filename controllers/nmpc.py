@@ -379,6 +379,26 @@ def _guard_correction(tau, w1, bw, w_aim, tmax):
     return best
 
 
+class _Avoidance:
+    """One sample's avoidance for :meth:`NonlinearMPC._solve_avoiding`: the discs, formed only
+    when needed (:meth:`NonlinearMPC.discs`), and the generated library's test."""
+
+    __slots__ = ("ctrl", "inp", "rr", "ej", "_discs")
+
+    def __init__(self, ctrl: "NonlinearMPC", inp: ControllerInputs, rr: np.ndarray, ej: np.ndarray | None):
+        self.ctrl, self.inp, self.rr, self.ej, self._discs = ctrl, inp, rr, ej, None
+
+    def discs(self) -> avoidance.Discs:
+        if self._discs is None:
+            self._discs = self.ctrl.discs(self.inp, self.rr, self.ej)
+        return self._discs
+
+    def clear_generated(self, dz: np.ndarray) -> bool:
+        """The library's ``clear`` for ``dz`` (False where it does not apply: the NumPy path, more
+        obstacles than its slots, neighbours without the formation term's errors in its buffer)."""
+        return self.ctrl._clear_generated(self.inp, dz, self.ej is not None)
+
+
 class NonlinearMPC:
     """Multiple-shooting nonlinear MPC (SQP / real-time iteration, condensed QPs on DAQP).
 
@@ -435,6 +455,8 @@ class NonlinearMPC:
         self.avoid_within = avoidance.reach_within(params, float(self._step_times[-1]))
         #: ((obstacle inputs as bytes, neighbours), their discs) of the last sample (:meth:`discs`)
         self._discs = None
+        #: (obstacle inputs, neighbours, their bytes, fits) of the generated test's slots (:meth:`_clear_generated`)
+        self._clear_slots = None
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
 
@@ -667,18 +689,67 @@ class NonlinearMPC:
         g = np.asarray(gc).reshape(n, NX, nu + 1)
         return xb[:, 0:2] + g[:, 0:2, nu], g[:, 0:2, :nu]
 
-    def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, discs):
-        """:meth:`_solve_qp` with the clearance rows of ``discs`` added, softened
+    def _clear_generated(self, inp: ControllerInputs, dz: np.ndarray, errors_written: bool) -> bool:
+        """:func:`controllers.avoidance.clear` by the generated library (the QP's data and the
+        neighbours' errors already in its buffers; ``errors_written``: the formation term wrote
+        them).  False where it cannot say: the NumPy path, more obstacles than
+        :data:`controllers.nmpc_codegen.OBSTACLE_SLOTS`, neighbours whose errors are not written."""
+        gen = self._gen
+        m = len(inp.nb_state)
+        if gen is None or (m and not errors_written):
+            return False
+        c = gen.clear
+        cached = self._clear_slots
+        if cached is None or inp.obstacles is not cached[0] or m != cached[1]:
+            obstacles = np.asarray(inp.obstacles, float)
+            key = obstacles.tobytes()
+            if cached is None or key != cached[2] or m != cached[1]:
+                k = len(obstacles)
+                if k > nmpc_codegen.OBSTACLE_SLOTS:
+                    self._clear_slots = (inp.obstacles, m, key, False)
+                    return False
+                fixed = avoidance.obstacle_discs(obstacles, self._step_times, self.p, self.tuning.avoidance_margin)
+                reach = c.arg["reach"]
+                reach[:] = nmpc_codegen.UNUSED_REACH
+                if m:
+                    reach[:m] = avoidance.neighbour_discs(np.zeros((m, 1, 2)), np.zeros((m, 2)), self.p,
+                                                          self.tuning.avoidance_margin).reach
+                reach[nmpc_codegen.SLOTS:nmpc_codegen.SLOTS + k] = fixed.reach
+                c.arg["obs"][:] = 0.0
+                c.arg["obs"][:k] = fixed.centres
+                cached = (None, m, key, True)
+            self._clear_slots = cached = (inp.obstacles,) + cached[1:]
+        if not cached[3]:
+            return False
+        c.arg["now"][:] = np.asarray(inp.ref, float)[0, 0:3]
+        if m:
+            c.arg["nbref"][:m] = np.asarray(inp.nb_ref, float)[:, 0:2]
+        gen.update.arg["dz"][:] = dz
+        c()
+        return float(c.res["margin"][0]) >= 0.0
+
+    def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, avoid):
+        """:meth:`_solve_qp` with the clearance rows of the discs of ``avoid`` (an
+        :class:`controllers.avoidance.Discs`, or this sample's :class:`_Avoidance`) added, softened
         (:func:`controllers.avoidance.soften`); without discs (or rows) the plain QP.  Sets
         :attr:`_slack` [m], the largest slack, and :attr:`_avoid_rows` (the rows imposed).
 
         The QP without the rows is solved first: when its solution satisfies every row it is
         the softened QP's solution too (with zero slacks: the softened QP's feasible set holds
         it and adds only cost), so the rows are formed only when no sample's step is within its
-        least gap (:func:`controllers.avoidance.clear`) and the softened QP is solved only when
+        least gap (:func:`controllers.avoidance.clear`; on the generated path the library's
+        ``clear``, before any disc is formed in Python) and the softened QP is solved only when
         a row would be violated."""
         dz, iters, status = self._solve_qp(h, f, a, hi, lo)
-        if discs is None or len(discs) == 0 or dz is None:
+        if avoid is None or dz is None:
+            return dz, iters, status
+        if isinstance(avoid, avoidance.Discs):
+            discs = avoid
+        else:
+            if avoid.clear_generated(dz):
+                return dz, iters, status
+            discs = avoid.discs()
+        if len(discs) == 0:
             return dz, iters, status
         points, g_pos = self._positions(gc, xb)
         moved = g_pos @ dz
@@ -785,13 +856,13 @@ class NonlinearMPC:
         rr = ref[self.rows]
         buffer = None if self._gen is None else self._gen.qp.arg["ej"]
         ej = self.neighbour_errors(inp, buffer) if self.formation_cost else np.zeros((0, n, NX))
-        discs = self.discs(inp, rr, ej if self.formation_cost else None) if self.tuning.avoidance else None
+        avoid = _Avoidance(self, inp, rr, ej if self.formation_cost else None) if self.tuning.avoidance else None
         pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
         self._guess(x0)
         self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
         sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
         self._slack, self._avoid_rows = 0.0, 0
-        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf, discs)
+        it, total_iter, status, step, bw, e_plan = sqp(x0, rr, ej, pf, avoid)
         if e_plan is None:
             return self._fallback(inp, f"QP: {status}", x0=x0, iterations=it, qp_iterations=total_iter)
         xbar, ubar = self.xbar, self.ubar
@@ -809,10 +880,10 @@ class NonlinearMPC:
                                  status=Status.SATURATED if saturated else Status.OK,
                                  iterations=it, saturated=saturated, slack=self._slack, extra=extra)
 
-    def _sqp_numpy(self, x0, rr, ej, pf, discs=None):
+    def _sqp_numpy(self, x0, rr, ej, pf, avoid=None):
         """The SQP iterations on the NumPy path (on copies of ``xbar``, ``ubar``, stored on
         success), for the reference rows ``rr`` (N + 1, 7) of x_0..x_N, keeping clear of
-        ``discs`` (:meth:`discs`; None: no avoidance).
+        the discs of ``avoid`` (:meth:`_solve_avoiding`; None: no avoidance).
 
         Returns ``(iterations, qp_iterations, qp_status, step, bw, e_plan)``: ``bw`` (2, 2)
         the first wheel speeds' sensitivity to the first torques, ``e_plan`` (N + 1, 5) the
@@ -874,7 +945,7 @@ class NonlinearMPC:
                 hi = np.concatenate([lim_u - uf, lim_w - wf])
             else:
                 rows, lo, hi = qp.no_rows, -lim_u - uf, lim_u - uf
-            dz, iters, status = self._solve_avoiding(h, lin, rows, hi, lo, gc, xbar, discs)
+            dz, iters, status = self._solve_avoiding(h, lin, rows, hi, lo, gc, xbar, avoid)
             total_iter += iters
             it += 1
             if dz is None or not _all_finite(dz):
@@ -888,7 +959,7 @@ class NonlinearMPC:
         self.xbar, self.ubar = xbar, ubar
         return it, total_iter, status, step, s[0][3:5, 3:5], tracking_error(np.vstack([x0, xbar]), rr)
 
-    def _sqp_generated(self, x0, rr, ej, pf, discs=None):
+    def _sqp_generated(self, x0, rr, ej, pf, avoid=None):
         """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
         data and the step come from C, the QP is solved by DAQP as there."""
         gen, nu = self._gen, self.qp.nu
@@ -924,10 +995,10 @@ class NonlinearMPC:
             qp()
             if self.qp.wheel:
                 dz, iters, status = self._solve_avoiding(r["h"], r["f"], r["a"], r["hi"], r["lo"], r["gc"], r["xb"],
-                                                         discs)
+                                                         avoid)
             else:
                 dz, iters, status = self._solve_avoiding(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu],
-                                                         r["gc"], r["xb"], discs)
+                                                         r["gc"], r["xb"], avoid)
             total_iter += iters
             it += 1
             if dz is None or not _all_finite(dz):

@@ -25,6 +25,10 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     and the wheel-speed guard).
 ``stage``
     The RK4 map and its Jacobians A, B at one point (the terminal weight's DARE).
+``clear``
+    The avoidance's sufficient test (:func:`controllers.avoidance.clear`) for the QP's solution
+    without rows: the neighbours' predicted discs (:data:`SLOTS`) and up to
+    :data:`OBSTACLE_SLOTS` obstacles' (their centres an input), as one margin.
 
 The NumPy path (:mod:`controllers.discretisation` and :mod:`controllers.nmpc`)
 computes the same numbers; ``tests/test_nmpc_codegen.py`` checks the two against
@@ -127,6 +131,62 @@ def update_outputs(n: int) -> dict[str, tuple[int, ...]]:
     """Outputs of ``update``: the new iterate, the predicted tracking errors of x_0..x_N
     (headings wrapped) and the step's largest component."""
     return {"xbar": (n, NX), "ubar": (n, NU), "eplan": (n + 1, NX), "step": (1,)}
+
+
+#: fixed and moving obstacles the generated avoidance test (``clear``) takes; with more the
+#: NumPy test runs (:meth:`controllers.nmpc.NonlinearMPC._solve_avoiding`)
+OBSTACLE_SLOTS = 8
+#: ``reach`` of an unused disc slot [m]: its gap is never the least
+UNUSED_REACH = -1e30
+
+
+def clear_inputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Inputs of ``clear``: ``qp``'s ``gc``, ``xb``, ``xr`` and ``ej``, the QP's solution ``dz``,
+    the reference now (x, y, phi: ``now``), the neighbours' references (x, y per slot:
+    ``nbref``), the obstacles' centres at x_1..x_N (``obs``) and every slot's reach (the
+    :data:`SLOTS` neighbours, then the :data:`OBSTACLE_SLOTS` obstacles; :data:`UNUSED_REACH`
+    for a slot not in use)."""
+    return {"gc": (n * NX, NU * n + 1), "xb": (n, NX), "xr": (n, NX), "ej": (SLOTS, n, NX), "dz": (NU * n,),
+            "now": (3,), "nbref": (SLOTS, 2), "obs": (OBSTACLE_SLOTS, n, 2), "reach": (SLOTS + OBSTACLE_SLOTS,)}
+
+
+def clear_outputs(n: int) -> dict[str, tuple[int, ...]]:
+    """Output of ``clear``: the least over the samples of (least gap to a disc - the step's
+    length at C), >= 0 when :func:`controllers.avoidance.clear` holds."""
+    return {"margin": (1,)}
+
+
+def _clear_function(ca, spec: Spec, name: str):
+    """``clear``: :func:`controllers.avoidance.clear` for the neighbours' and obstacles' discs,
+    the neighbours' centres as :func:`controllers.avoidance.neighbour_positions` (same order of
+    operations; the distance as sqrt of the squares, so a borderline decision may differ by
+    rounding: either branch then gives the same solution)."""
+    n, nu = spec.horizon, NU * spec.horizon
+    s = codegen.symbols(ca, clear_inputs(n))
+    gc = s["gc"].T
+    c = ca.reshape(gc[:, nu], NX, n)
+    moved = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]), NX, n)
+    now, reach = s["now"], s["reach"]
+    margin = None
+    for k in range(n):
+        px, py = s["xb"][0, k] + c[0, k], s["xb"][1, k] + c[1, k]
+        turn = s["xr"][2, k] - now[2]
+        cs, sn = ca.cos(turn), ca.sin(turn)
+        gaps = []
+        for j in range(SLOTS):
+            ox, oy = s["nbref"][0, j] - now[0], s["nbref"][1, j] - now[1]
+            cx = ((ox * cs - oy * sn) + s["xr"][0, k]) + s["ej"][0, j * n + k]
+            cy = ((ox * sn + oy * cs) + s["xr"][1, k]) + s["ej"][1, j * n + k]
+            gaps.append(ca.sqrt((px - cx) ** 2 + (py - cy) ** 2) - reach[j])
+        for o in range(OBSTACLE_SLOTS):
+            cx, cy = s["obs"][0, o * n + k], s["obs"][1, o * n + k]
+            gaps.append(ca.sqrt((px - cx) ** 2 + (py - cy) ** 2) - reach[SLOTS + o])
+        least = gaps[0]
+        for g in gaps[1:]:
+            least = ca.fmin(least, g)
+        mk = least - ca.sqrt(moved[0, k] ** 2 + moved[1, k] ** 2)
+        margin = mk if margin is None else ca.fmin(margin, mk)
+    return codegen.dense_function(ca, name, s, {"margin": margin}, clear_inputs(n), clear_outputs(n))
 
 
 _SMALL = {"predict": codegen.STEP_IO,
@@ -250,11 +310,11 @@ def _small_functions(ca, spec: Spec, prefix: str) -> list:
 
 
 def functions(spec: Spec) -> list:
-    """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage`` of ``spec``."""
+    """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage``, ``_clear`` of ``spec``."""
     ca = codegen.casadi_module()
     prefix = _prefix(spec)
     return [_qp_function(ca, spec, f"{prefix}_qp"), _update_function(ca, spec, f"{prefix}_update")] \
-        + _small_functions(ca, spec, prefix)
+        + _small_functions(ca, spec, prefix) + [_clear_function(ca, spec, f"{prefix}_clear")]
 
 
 def c_source(spec: Spec) -> str:
@@ -264,7 +324,7 @@ def c_source(spec: Spec) -> str:
 
 # --------------------------------------------------------------------------- loading
 class GeneratedNMPC:
-    """The four functions of one generated library (module docstring), bound through ctypes.
+    """The five functions of one generated library (module docstring), bound through ctypes.
 
     The buffers are shared where one function's output is the next one's input:
     ``update`` reads ``qp``'s ``gc`` and ``xb`` outputs and its ``ubar`` and ``xr``
@@ -286,6 +346,7 @@ class GeneratedNMPC:
             self.update = Call(lib, f"{prefix}_update", update_inputs(n), update_outputs(n))
             self.predict = Call(lib, f"{prefix}_predict", *_SMALL["predict"])
             self.stage = Call(lib, f"{prefix}_stage", *_SMALL["stage"])
+            self.clear = Call(lib, f"{prefix}_clear", clear_inputs(n), clear_outputs(n))
         except AttributeError as exc:
             raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
         self._lib = lib
@@ -295,6 +356,12 @@ class GeneratedNMPC:
             self.update.bind(name, self.qp.arg[name])
         self.stage.bind("par", self.qp.arg["par"])
         self.predict.bind("par", self.qp.arg["par"])
+        for name in ("gc", "xb"):
+            self.clear.bind(name, self.qp.res[name])
+        for name in ("xr", "ej"):
+            self.clear.bind(name, self.qp.arg[name])
+        self.clear.bind("dz", self.update.arg["dz"])
+        self.clear.arg["reach"][:] = UNUSED_REACH
 
 
 def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | None, str]:

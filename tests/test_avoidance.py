@@ -322,3 +322,30 @@ def test_fl_barrier_conditions_are_the_exponential_barrier_of_the_distance():
         assert nx * a[0] + ny * a[1] - lower == pytest.approx(hdd + 2 * rate * hd + rate ** 2 * h(0.0), abs=2e-5)
     far = avoidance.barrier_rows([0.0, 0.0], [0.0, 0.0], [(3.0, 0.0, 0.0, 0.0, 0.5)], rate, within=1.0)
     assert far == []  # gap 2.5 m: not within 1 m
+
+
+@pytest.mark.skipif(nmpc_codegen.find_compiler() is None, reason="no C compiler here")
+def test_the_generated_clear_test_gives_the_margin_of_the_numpy_one():
+    """After each sample of a closed loop with an obstacle and two neighbours, the library's
+    ``clear`` margin equals min_k (least gap - step length) from the NumPy discs to 1e-12."""
+    ctrl = NonlinearMPC(P, TS, NMPCTuning(), delay_steps=1, codegen="auto")
+    assert ctrl.backend == "generated C", ctrl.backend_note
+    x, applied = np.array([0.2, 0.0, 0.0, 2.0, 2.0]), np.zeros(2)
+    margins = []
+    for k in range(40):
+        inp = with_obstacles(inputs(k * TS, x, line, **neighbours(k * TS, k)), OBSTACLE, k * TS)
+        out = ctrl.compute(inp)
+        gen = ctrl._gen
+        rr = np.asarray(inp.ref, float)[ctrl.rows]
+        discs = ctrl.discs(inp, rr, ctrl.neighbour_errors(inp))
+        points, g_pos = ctrl._positions(gen.qp.res["gc"], gen.qp.res["xb"])
+        dz = gen.update.arg["dz"].copy()
+        moved = g_pos @ dz
+        gap = np.abs(avoidance.as_complex(points) - avoidance.as_complex(discs.centres)) - discs.reach[:, None]
+        expected = float(np.min(gap.min(axis=0) - np.abs(avoidance.as_complex(moved))))
+        assert ctrl._clear_generated(inp, dz, True) == (expected >= 0.0)
+        assert float(gen.clear.res["margin"][0]) == pytest.approx(expected, abs=1e-12)
+        margins.append(expected)
+        x = robot.step(x, applied, TS, P)
+        applied = out.tau
+    assert min(margins) < 0.0 < max(margins)  # both branches met
