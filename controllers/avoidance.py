@@ -104,7 +104,12 @@ def neighbour_discs(positions: np.ndarray, velocity: np.ndarray, p: RobotParams,
     reach = 2 body_radius + margin."""
     m = len(positions)
     return Discs(np.asarray(positions, float).reshape(m, -1, 2), np.asarray(velocity, float).reshape(m, 2),
-                 np.full(m, 2.0 * p.body_radius + margin))
+                 np.full(m, neighbour_reach(p, margin)))
+
+
+def neighbour_reach(p: RobotParams, margin: float) -> float:
+    """Least distance [m] of C from a neighbour's C: two bodies and the margin, 2 body_radius + margin."""
+    return 2.0 * p.body_radius + margin
 
 
 def neighbour_positions(ref_rows: np.ndarray, ref_now: np.ndarray, nb_ref: np.ndarray,

@@ -319,16 +319,19 @@ class FeedbackLinearization:
         :func:`controllers.avoidance.barrier_rows` takes them.  The obstacles' part is kept
         while the obstacle inputs do not change (fixed obstacles)."""
         g, p, dt = self.gains, self.p, self.delay * self.ts
-        obstacles = np.asarray(inp.obstacles, float)
-        key = obstacles.tobytes()
-        if self._obstacle_discs is None or self._obstacle_discs[0] != key:
-            now = avoidance.obstacle_discs(obstacles, np.array([dt]), p, g.avoidance_margin).now()
-            self._obstacle_discs = (key, now)
-        out = list(self._obstacle_discs[1])
-        if len(inp.nb_state):
-            nb = np.asarray(inp.nb_state, float)
-            vel = np.array([self._model.c_velocity(*row[2:5]) for row in nb.tolist()]).reshape(-1, 2)
-            out += avoidance.neighbour_discs(nb[:, None, 0:2] + dt * vel[:, None], vel, p, g.avoidance_margin).now()
+        cached = self._obstacle_discs
+        if cached is None or inp.obstacles is not cached[0]:  # (the FMU passes one array while they are fixed)
+            obstacles = np.asarray(inp.obstacles, float)
+            key = obstacles.tobytes()
+            if cached is None or key != cached[1]:
+                cached = (None, key, avoidance.obstacle_discs(obstacles, np.array([dt]), p, g.avoidance_margin).now())
+            self._obstacle_discs = cached = (inp.obstacles,) + cached[1:]
+        out = list(cached[2])
+        if len(inp.nb_state):  # each at its C-velocity for dt (floats: a few neighbours every sample)
+            reach = avoidance.neighbour_reach(p, g.avoidance_margin)
+            for x, y, phi, wr, wl in np.asarray(inp.nb_state, float).tolist():
+                vx, vy = self._model.c_velocity(phi, wr, wl)
+                out.append((x + dt * vx, y + dt * vy, vx, vy, reach))
         return out
 
     def avoid(self, x: np.ndarray, tau: tuple[float, float], inp: ControllerInputs):
