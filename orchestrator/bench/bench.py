@@ -85,10 +85,13 @@ SCALING_RADIUS = 1.0
 #: issue 18: 58.4 of 182.0 us per FMU and step, ``formation bench --skip controllers,ipopt,scaling``
 #: on the commit before issue 18's lean transfers (load average 1.8)
 TRANSFER_SHARE_BEFORE = 0.321
+#: the transfers' own time per FMU and step [us] in that run (the share's numerator); the share
+#: also falls or rises with the FMUs' step times, this one does not
+TRANSFER_US_BEFORE = 58.4
 #: targets of issue 18 (reported beside the measurements, never asserted)
 TARGETS = {"nmpc_median_ms": 0.15, "nmpc_speedup_vs_ipopt": 10.0, "nmpc_cost_rel_diff": 0.01,
            "master_us_per_fmu_step": 10.0, "master_speedup_vs_libcosim": 5.0,
-           "master_transfer_share": TRANSFER_SHARE_BEFORE / 2,
+           "master_transfer_share": TRANSFER_SHARE_BEFORE / 2, "master_transfer_us_per_fmu_step": TRANSFER_US_BEFORE / 2,
            "paper_nmpc_real_time_factor": 40.0, "eight_robots_nmpc_real_time_factor": 10.0}
 
 
@@ -331,6 +334,8 @@ def table_lines(r: dict) -> list[str]:
         if "transfer_share" in m:
             row("transfers' share of the master's stepping time", m["transfer_share"], ".3f",
                 f"<= {t.get('master_transfer_share', float('nan')):.3f}")
+            row(f"transfers per FMU and step [us] ({TRANSFER_US_BEFORE} before issue 18)", m["transfer_us_per_fmu_step"], ".1f",
+                f"(half: {t.get('master_transfer_us_per_fmu_step', float('nan')):.1f})")
     for n, sc in r.get("scaling", {}).items():
         rows.append(f"| {n} robots, nmpc: real-time factor, whole run / stepping | {sc['real_time_factor']:.1f} / "
                     f"{sc['loop_real_time_factor']:.1f} | {'>= ' + str(t['eight_robots_nmpc_real_time_factor']) if n == '8' else ''} |")
