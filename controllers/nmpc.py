@@ -393,6 +393,10 @@ class _Avoidance:
             self._discs = self.ctrl.discs(self.inp, self.rr, self.ej)
         return self._discs
 
+    def nothing_near(self) -> bool:
+        """No obstacle and no neighbour: nothing to keep clear of."""
+        return len(self.inp.nb_state) == 0 and len(self.inp.obstacles) == 0
+
     def clear_generated(self, dz: np.ndarray) -> bool:
         """The library's ``clear`` for ``dz`` (False where it does not apply: the NumPy path, more
         obstacles than its slots, neighbours without the formation term's errors in its buffer)."""
@@ -746,7 +750,7 @@ class NonlinearMPC:
         if isinstance(avoid, avoidance.Discs):
             discs = avoid
         else:
-            if avoid.clear_generated(dz):
+            if avoid.nothing_near() or avoid.clear_generated(dz):
                 return dz, iters, status
             discs = avoid.discs()
         if len(discs) == 0:
