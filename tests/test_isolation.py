@@ -26,7 +26,7 @@ pytestmark = pytest.mark.integration
 
 H = 0.05
 STEPS = 20
-BIAS = 0.05  # N.m: what the other build's wmr.robot.step adds to both wheel torques
+BIAS = 0.05  # N.m: what the other build's model adds to both wheel torques
 X0 = {"wR0": 1.0, "wL0": -0.5}
 
 
@@ -43,14 +43,20 @@ def _run(script: str, cwd: Path, with_project: bool) -> dict:
 
 @pytest.fixture(scope="module")
 def other_robot(tmp_path_factory) -> Path:
-    """Robot.fmu built from a copy of the sources whose ``wmr.robot.step`` adds :data:`BIAS`."""
+    """Robot.fmu built from a copy of the sources whose model adds :data:`BIAS` to the torques:
+    ``eq34`` (what its generated step is generated from) and the float path's ``ScalarModel.step``
+    (what it runs without a compiler), so the other build differs on either path."""
     src, out = tmp_path_factory.mktemp("other_src"), tmp_path_factory.mktemp("other_fmu")
     for rel in source_files():
         (src / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO_ROOT / rel, src / rel)
     shutil.copy2(REPO_ROOT / "pyproject.toml", src / "pyproject.toml")
     with open(src / "wmr" / "robot.py", "a", encoding="utf-8") as f:
-        f.write(f"\n\n_exact_step = step\n\n\ndef step(x, u, h, p):\n    return _exact_step(x, u + {BIAS!r}, h, p)\n")
+        f.write(f"\n\n_exact_eq34 = eq34\n\n\ndef eq34(x, u, k, m):\n"
+                f"    return _exact_eq34(x, (u[0] + {BIAS!r}, u[1] + {BIAS!r}), k, m)\n\n\n"
+                f"_exact_scalar_step = ScalarModel.step\n"
+                f"ScalarModel.step = lambda self, x, tr, tl, dt, n: _exact_scalar_step(self, x, tr + {BIAS!r}, "
+                f"tl + {BIAS!r}, dt, n)\n")
     env = {**os.environ, "PYTHONPATH": str(src)}
     done = subprocess.run([sys.executable, "-c", f"from fmus.build import build_fmus; build_fmus({str(out)!r}, ['Robot'])"],
                           cwd=src, env=env, capture_output=True, text=True, timeout=300)
