@@ -91,6 +91,28 @@ class Discs:
         return np.column_stack([self.centres[:, 0], self.velocity, self.reach]).tolist()
 
 
+class KeptForObstacles:
+    """A value built from the obstacle inputs (K, 5) and a count (of neighbours), kept while both
+    stay the same: the controller FMU passes one read-only array while the obstacles are fixed
+    (compared by identity), other callers new arrays (compared by their bytes).  ``build(states,
+    count)`` makes the value."""
+
+    __slots__ = ("_build", "_source", "_count", "_key", "value")
+
+    def __init__(self, build):
+        self._build = build
+        self._source = self._count = self._key = self.value = None
+
+    def get(self, obstacles, count: int = 0):
+        if obstacles is not self._source or count != self._count:
+            states = np.asarray(obstacles, float)
+            key = (states.tobytes(), count)
+            if key != self._key:
+                self.value, self._key = self._build(states, count), key
+            self._source, self._count = obstacles, count
+        return self.value
+
+
 def obstacle_discs(states: np.ndarray, dt: np.ndarray, p: RobotParams, margin: float) -> Discs:
     """The obstacles of ``states`` (K, 5) (x, y, vx, vy, r at the measurement) at ``dt`` (N,) [s]
     after it, at constant velocity; reach = radius + body_radius + margin."""

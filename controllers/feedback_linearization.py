@@ -165,8 +165,10 @@ class FeedbackLinearization:
         self._g_inv = (g22 / det, -g12 / det, -g21 / det, g11 / det)
         self._w_lim = WHEEL_SPEED_GUARD * params.max_wheel_speed  #: of the last sample (tightened)
         self._tau_max = float(params.max_torque)
-        #: (obstacle inputs as bytes, their discs) of the last sample (:meth:`discs`)
-        self._obstacle_discs = None
+        #: the obstacles' discs when the command applies, kept while the obstacle inputs stay (:meth:`discs`)
+        self._obstacle_discs = avoidance.KeptForObstacles(
+            lambda states, _: avoidance.obstacle_discs(states, np.array([self.delay * self.ts]), self.p,
+                                                       self.gains.avoidance_margin).now())
 
     # -- hidden state (FMU get/set state) ----------------------------------------
     def get_state(self) -> dict:
@@ -319,14 +321,7 @@ class FeedbackLinearization:
         :func:`controllers.avoidance.barrier_rows` takes them.  The obstacles' part is kept
         while the obstacle inputs do not change (fixed obstacles)."""
         g, p, dt = self.gains, self.p, self.delay * self.ts
-        cached = self._obstacle_discs
-        if cached is None or inp.obstacles is not cached[0]:  # (the FMU passes one array while they are fixed)
-            obstacles = np.asarray(inp.obstacles, float)
-            key = obstacles.tobytes()
-            if cached is None or key != cached[1]:
-                cached = (None, key, avoidance.obstacle_discs(obstacles, np.array([dt]), p, g.avoidance_margin).now())
-            self._obstacle_discs = cached = (inp.obstacles,) + cached[1:]
-        out = list(cached[2])
+        out = list(self._obstacle_discs.get(inp.obstacles))
         if len(inp.nb_state):  # each at its C-velocity for dt (floats: a few neighbours every sample)
             reach = avoidance.neighbour_reach(p, g.avoidance_margin)
             for x, y, phi, wr, wl in np.asarray(inp.nb_state, float).tolist():

@@ -457,10 +457,11 @@ class NonlinearMPC:
         self.max_iter = CONVERGE_MAX_ITER if tuning.sqp_converge else int(tuning.sqp_iterations)
         #: avoidance: rows are kept for discs whose gap is below this [m] (controllers.avoidance)
         self.avoid_within = avoidance.reach_within(params, float(self._step_times[-1]))
-        #: ((obstacle inputs as bytes, neighbours), their discs) of the last sample (:meth:`discs`)
-        self._discs = None
-        #: (obstacle inputs, neighbours, their bytes, fits) of the generated test's slots (:meth:`_clear_generated`)
-        self._clear_slots = None
+        #: the discs and their neighbours' centres, kept while the obstacle inputs and the number of
+        #: neighbours stay (:meth:`discs`)
+        self._discs = avoidance.KeptForObstacles(self._make_discs)
+        #: whether the generated test's slots hold the obstacles, written when they change (:meth:`_clear_generated`)
+        self._clear_slots = avoidance.KeptForObstacles(self._write_clear_slots)
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
 
@@ -654,27 +655,22 @@ class NonlinearMPC:
         number of neighbours stay the same; each sample rewrites the neighbours' centres in place
         (the result is valid until the next call)."""
         m = len(inp.nb_state)
-        cached = self._discs
-        # the FMU passes the same read-only array while the obstacles are fixed: no comparison
-        if cached is None or inp.obstacles is not cached[0] or m != cached[1]:
-            obstacles = np.asarray(inp.obstacles, float)
-            key = obstacles.tobytes()
-            if cached is None or key != cached[2] or m != cached[1]:
-                margin = self.tuning.avoidance_margin
-                n = self.horizon
-                parts = [avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)]
-                if m:
-                    parts.append(avoidance.neighbour_discs(np.zeros((m, n, 2)), np.zeros((m, 2)), self.p, margin))
-                discs = avoidance.Discs.join(*parts)
-                # the neighbours' centres as complex numbers, written in place each sample
-                cached = (None, m, key, discs, avoidance.as_complex(discs.centres)[len(obstacles):])
-            self._discs = cached = (inp.obstacles,) + cached[1:]
-        _, _, _, discs, neighbours = cached
+        discs, neighbours = self._discs.get(inp.obstacles, m)
         if m:
             if ej is None:
                 ej = self.neighbour_errors(inp)
             avoidance.neighbour_positions(rr[1:], np.asarray(inp.ref, float)[0], inp.nb_ref, ej, out=neighbours)
         return discs
+
+    def _make_discs(self, obstacles: np.ndarray, m: int):
+        """The discs of :meth:`discs` for the obstacles (K, 5) and ``m`` neighbours, and the
+        neighbours' centres in them as complex numbers (written in place each sample)."""
+        margin = self.tuning.avoidance_margin
+        parts = [avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)]
+        if m:
+            parts.append(avoidance.neighbour_discs(np.zeros((m, self.horizon, 2)), np.zeros((m, 2)), self.p, margin))
+        discs = avoidance.Discs.join(*parts)
+        return discs, avoidance.as_complex(discs.centres)[len(obstacles):]
 
     def avoidance_rows(self, gc: np.ndarray, xb: np.ndarray, discs: avoidance.Discs):
         """The linearised clearance rows of one SQP iteration: ``(rows, a, lower)`` with
@@ -703,27 +699,7 @@ class NonlinearMPC:
         if gen is None or (m and not errors_written):
             return False
         c = gen.clear
-        cached = self._clear_slots
-        if cached is None or inp.obstacles is not cached[0] or m != cached[1]:
-            obstacles = np.asarray(inp.obstacles, float)
-            key = obstacles.tobytes()
-            if cached is None or key != cached[2] or m != cached[1]:
-                k = len(obstacles)
-                if k > nmpc_codegen.OBSTACLE_SLOTS:
-                    self._clear_slots = (inp.obstacles, m, key, False)
-                    return False
-                fixed = avoidance.obstacle_discs(obstacles, self._step_times, self.p, self.tuning.avoidance_margin)
-                reach = c.arg["reach"]
-                reach[:] = nmpc_codegen.UNUSED_REACH
-                if m:
-                    reach[:m] = avoidance.neighbour_discs(np.zeros((m, 1, 2)), np.zeros((m, 2)), self.p,
-                                                          self.tuning.avoidance_margin).reach
-                reach[nmpc_codegen.SLOTS:nmpc_codegen.SLOTS + k] = fixed.reach
-                c.arg["obs"][:] = 0.0
-                c.arg["obs"][:k] = fixed.centres
-                cached = (None, m, key, True)
-            self._clear_slots = cached = (inp.obstacles,) + cached[1:]
-        if not cached[3]:
+        if not self._clear_slots.get(inp.obstacles, m):
             return False
         c.arg["now"][:] = np.asarray(inp.ref, float)[0, 0:3]
         if m:
@@ -731,6 +707,22 @@ class NonlinearMPC:
         gen.update.arg["dz"][:] = dz
         c()
         return float(c.res["margin"][0]) >= 0.0
+
+    def _write_clear_slots(self, obstacles: np.ndarray, m: int) -> bool:
+        """Write the reach of ``m`` neighbours and the obstacles' (K, 5) discs into the generated
+        test's slots; False (nothing written) when there are more obstacles than its slots."""
+        k = len(obstacles)
+        if k > nmpc_codegen.OBSTACLE_SLOTS:
+            return False
+        c, margin = self._gen.clear, self.tuning.avoidance_margin
+        fixed = avoidance.obstacle_discs(obstacles, self._step_times, self.p, margin)
+        reach = c.arg["reach"]
+        reach[:] = nmpc_codegen.UNUSED_REACH
+        reach[:m] = avoidance.neighbour_reach(self.p, margin)
+        reach[nmpc_codegen.SLOTS:nmpc_codegen.SLOTS + k] = fixed.reach
+        c.arg["obs"][:] = 0.0
+        c.arg["obs"][:k] = fixed.centres
+        return True
 
     def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, avoid):
         """:meth:`_solve_qp` with the clearance rows of the discs of ``avoid`` (an
