@@ -513,18 +513,21 @@ def test_a_stop_request_ends_the_run_at_its_next_step_with_its_files_saying_so(b
     every step), driven here by a timer thread."""
     out = tmp_path / "out"
     s = load_scenario("paper")
+    # long enough that the run is still stepping when the timer fires (FL runs 60 s of the paper
+    # scenario in about 1.5 s now, start-up included)
+    stop_time = 600.0
     stop = threading.Timer(1.5, signals.request_stop, args=("SIGTERM",))
     try:
         with signals.handled(signals.RECORD):
             stop.start()
-            outcome = run_scenario(s, built_fmus, out, stop_time=60.0, progress=False)
+            outcome = run_scenario(s, built_fmus, out, stop_time=stop_time, progress=False)
     finally:
         stop.cancel()
     assert outcome.interrupted == "SIGTERM" and not outcome.completed
     table = RunTable.from_csv(out / "trajectories.csv")
     m = metrics_of(out)
     assert outcome.error == m["error"] == f"interrupted by SIGTERM at t = {table.time[-1]:.10g} s"
-    assert 0 < table.time[-1] < 60.0 and m["completed"] is False
+    assert 0 < table.time[-1] < stop_time and m["completed"] is False
     assert m["trajectories"]["rows"] == len(table) and m["final_time"] == pytest.approx(table.time[-1])
     assert not (out / "trajectory.png").exists()  # an interrupted run ends at once, without its figure
     assert signals.stop_reason() is None  # handled() restores and clears on exit
