@@ -190,8 +190,7 @@ def _clear_function(ca, spec: Spec, name: str):
 
 
 _SMALL = {"predict": codegen.STEP_IO,
-          "stage": ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)},
-                    {"f": (NX,), "a": (NX, NX), "b": (NX, NU)})}
+          "stage": (codegen.STEP_IO[0], {"f": (NX,), "a": (NX, NX), "b": (NX, NU)})}
 
 
 def _wrap(ca, a):
