@@ -259,6 +259,17 @@ def _wrap_in_place(a: np.ndarray) -> None:
     np.subtract(a, np.pi, out=a)
 
 
+def _rotated(p: np.ndarray, turn: float, t: np.ndarray) -> np.ndarray:
+    """``T p T'`` with ``T = diag(rot(turn), 1, 1, 1)`` (``t`` a (5, 5) identity workspace; ``p``
+    itself for ``turn`` = 0)."""
+    if turn == 0.0:
+        return p
+    c, s = math.cos(turn), math.sin(turn)
+    t[0, 0] = t[1, 1] = c
+    t[1, 0], t[0, 1] = s, -s
+    return t @ p @ t.T
+
+
 def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
                guess: np.ndarray | None = None) -> np.ndarray:
     """Stabilising solution P of ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q``.
@@ -383,10 +394,12 @@ class _Avoidance:
     """One sample's avoidance for :meth:`NonlinearMPC._solve_avoiding`: the discs, formed only
     when needed (:meth:`NonlinearMPC.discs`), and the generated library's test."""
 
-    __slots__ = ("ctrl", "inp", "rr", "ej", "_discs")
+    __slots__ = ("ctrl", "inp", "rr", "ej", "_discs", "ready")
 
     def __init__(self, ctrl: "NonlinearMPC", inp: ControllerInputs, rr: np.ndarray, ej: np.ndarray | None):
         self.ctrl, self.inp, self.rr, self.ej, self._discs = ctrl, inp, rr, ej, None
+        #: the generated test's inputs are written for this sample (:meth:`NonlinearMPC._write_clear_inputs`)
+        self.ready = False
 
     def discs(self) -> avoidance.Discs:
         if self._discs is None:
@@ -397,10 +410,15 @@ class _Avoidance:
         """No obstacle and no neighbour: nothing to keep clear of."""
         return len(self.inp.nb_state) == 0 and len(self.inp.obstacles) == 0
 
+    def prepare_generated(self) -> None:
+        """Write the library's test inputs for this sample, where the test applies (before ``qp``,
+        which runs the test for its free minimiser too)."""
+        self.ready = not self.nothing_near() and self.ctrl._write_clear_inputs(self.inp, self.ej is not None)
+
     def clear_generated(self, dz: np.ndarray) -> bool:
         """The library's ``clear`` for ``dz`` (False where it does not apply: the NumPy path, more
         obstacles than its slots, neighbours without the formation term's errors in its buffer)."""
-        return self.ctrl._clear_generated(self.inp, dz, self.ej is not None)
+        return self.ready and self.ctrl._clear_generated(dz)
 
 
 class NonlinearMPC:
@@ -486,6 +504,8 @@ class NonlinearMPC:
         self._gt_q = np.diag(2.0 * self.qd)
         self._n_nb = 0
         self._written = False  # the P_f (or None) whose terminal block is in the buffer
+        a["turn"][:] = (1.0, 0.0)
+        self._turn_written = 0.0  # the turn whose cosine and sine are in the buffer
         return gen
 
     # -- state -------------------------------------------------------------------------
@@ -494,7 +514,7 @@ class NonlinearMPC:
         self.u_prev = np.zeros(NU)
         self.xbar: np.ndarray | None = None  # (N, 5) x_1..x_N
         self.ubar: np.ndarray | None = None  # (N, 2) u_0..u_{N-1}
-        self.terminal_weight: np.ndarray | None = None  #: current P_f (5, 5)
+        self._tw: np.ndarray | None = None  # terminal_weight when computed
         self.terminal_linearisation = None  #: (A, B) of the last DARE
         self._term_key: np.ndarray | None = None
         self._term_base: np.ndarray | None = None
@@ -577,8 +597,22 @@ class NonlinearMPC:
                 ej[j] = plans[j, np.clip(np.arange(first, first + n), 0, PREVIEW - 1)]
         return ej
 
-    def _terminal(self, row: np.ndarray) -> tuple[np.ndarray, bool]:
-        """P_f for the reference row ``row`` (7,); returns (P_f, changed).
+    @property
+    def terminal_weight(self) -> np.ndarray | None:
+        """The current P_f (5, 5): the last DARE solution rotated with the reference heading
+        since, ``T P T'`` with ``T = diag(rot(turn), 1, 1, 1)`` (computed when read: the generated
+        path rotates it in C)."""
+        if self._tw is None and self._term_base is not None:
+            self._tw = _rotated(self._term_base, self._term_turn, self._rotation)
+        return self._tw
+
+    @terminal_weight.setter
+    def terminal_weight(self, value: np.ndarray | None) -> None:
+        self._tw = value
+
+    def _terminal(self, row: np.ndarray) -> bool:
+        """Update P_f (:attr:`terminal_weight`) for the reference row ``row`` (7,); returns
+        whether it changed.
 
         A DARE is solved only when the linearisation point moved by more than
         :data:`TERMINAL_RELINEARISE`; in between, the last solution is rotated with the
@@ -602,14 +636,10 @@ class NonlinearMPC:
             if (abs(turn) <= tol[0] and max(abs(key[1] - old[1]), abs(key[2] - old[2])) <= w_tol
                     and max(abs(key[3] - old[3]), abs(key[4] - old[4])) <= tol[2]):
                 if turn == self._term_turn:
-                    return self.terminal_weight, False
-                c, s = math.cos(turn), math.sin(turn)
-                t = self._rotation  # T = diag(rot(turn), 1, 1, 1): P_f = T P T'
-                t[0, 0] = t[1, 1] = c
-                t[1, 0], t[0, 1] = s, -s
-                self.terminal_weight = t @ self._term_base @ t.T
+                    return False
                 self._term_turn = turn
-                return self.terminal_weight, True
+                self._tw = None  # (rotated when read)
+                return True
         key = np.array(key)
         a, b = self._linearise(np.array(point[:NX]), np.array(point[NX:]))
         try:
@@ -622,7 +652,7 @@ class NonlinearMPC:
         self._term_turn = 0.0
         self.terminal_weight = pf
         self.terminal_linearisation = (a, b)
-        return pf, True
+        return True
 
     def _state_weights(self, n_nb: int, pf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Hessian blocks of the cost in the predicted states: the stage diagonal (5,)
@@ -645,6 +675,15 @@ class NonlinearMPC:
         x, _, flag, info = daqp.solve(h, f, a, hi, lo, self.qp.sense.copy())
         status = _DAQP_STATUS.get(int(flag), f"exit flag {int(flag)}")
         return (x if flag == 1 else None), int(info["iterations"]), status
+
+    @staticmethod
+    def _free_minimiser(res: dict):
+        """The generated ``qp``'s minimiser without bounds and rows, as the plain QP's ``(solution,
+        iterations, status)``, when no bound or row is active at it (then it is the QP's solution:
+        H is positive definite); else None (DAQP solves the QP).  Its iterations are counted as 1,
+        as DAQP counts the one iteration that finds such a QP's solution (both paths report alike)."""
+        free = res["free"]
+        return (free, 1, _DAQP_STATUS[1]) if res["margin"][0] >= 0.0 and _all_finite(free) else None
 
     # -- avoidance (controllers.avoidance) ----------------------------------------------------
     def discs(self, inp: ControllerInputs, rr: np.ndarray, ej: np.ndarray | None = None) -> avoidance.Discs:
@@ -689,24 +728,34 @@ class NonlinearMPC:
         g = np.asarray(gc).reshape(n, NX, nu + 1)
         return xb[:, 0:2] + g[:, 0:2, nu], g[:, 0:2, :nu]
 
-    def _clear_generated(self, inp: ControllerInputs, dz: np.ndarray, errors_written: bool) -> bool:
-        """:func:`controllers.avoidance.clear` by the generated library (the QP's data and the
-        neighbours' errors already in its buffers; ``errors_written``: the formation term wrote
-        them).  False where it cannot say: the NumPy path, more obstacles than
-        :data:`controllers.nmpc_codegen.OBSTACLE_SLOTS`, neighbours whose errors are not written."""
+    def _write_clear_inputs(self, inp: ControllerInputs, errors_written: bool) -> bool:
+        """Write the inputs of the generated library's :func:`controllers.avoidance.clear` (the
+        reference now, the neighbours' references; the obstacles' slots when they changed) for this
+        sample; the QP's data and the neighbours' errors are in its buffers (``errors_written``: the
+        formation term wrote them).  False where the test cannot say: the NumPy path, more
+        obstacles than :data:`controllers.nmpc_codegen.OBSTACLE_SLOTS`, neighbours whose errors are
+        not written."""
         gen = self._gen
         m = len(inp.nb_state)
         if gen is None or (m and not errors_written):
             return False
-        c = gen.clear
         if not self._clear_slots.get(inp.obstacles, m):
             return False
+        c = gen.clear
         c.arg["now"][:] = np.asarray(inp.ref, float)[0, 0:3]
         if m:
             c.arg["nbref"][:m] = np.asarray(inp.nb_ref, float)[:, 0:2]
+        return True
+
+    def _clear_generated(self, dz: np.ndarray) -> bool:
+        """The generated test for the step ``dz`` (its inputs written by :meth:`_write_clear_inputs`):
+        for the QP's free minimiser ``qp`` ran it already."""
+        gen = self._gen
+        if dz is gen.qp.res["free"]:
+            return float(gen.qp.res["fclear"][0]) >= 0.0
         gen.update.arg["dz"][:] = dz
-        c()
-        return float(c.res["margin"][0]) >= 0.0
+        gen.clear()
+        return float(gen.clear.res["margin"][0]) >= 0.0
 
     def _write_clear_slots(self, obstacles: np.ndarray, m: int) -> bool:
         """Write the reach of ``m`` neighbours and the obstacles' (K, 5) discs into the generated
@@ -724,7 +773,7 @@ class NonlinearMPC:
         c.arg["obs"][:k] = fixed.centres
         return True
 
-    def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, avoid):
+    def _solve_avoiding(self, h, f, a, hi, lo, gc, xb, avoid, plain=None):
         """:meth:`_solve_qp` with the clearance rows of the discs of ``avoid`` (an
         :class:`controllers.avoidance.Discs`, or this sample's :class:`_Avoidance`) added, softened
         (:func:`controllers.avoidance.soften`); without discs (or rows) the plain QP.  Sets
@@ -735,8 +784,10 @@ class NonlinearMPC:
         it and adds only cost), so the rows are formed only when no sample's step is within its
         least gap (:func:`controllers.avoidance.clear`; on the generated path the library's
         ``clear``, before any disc is formed in Python) and the softened QP is solved only when
-        a row would be violated."""
-        dz, iters, status = self._solve_qp(h, f, a, hi, lo)
+        a row would be violated.  ``plain``: the plain QP's ``(solution, iterations, status)`` when
+        already known (the generated library's minimiser without bounds and rows, when none of
+        them is active), else DAQP solves it."""
+        dz, iters, status = self._solve_qp(h, f, a, hi, lo) if plain is None else plain
         if avoid is None or dz is None:
             return dz, iters, status
         if isinstance(avoid, avoidance.Discs):
@@ -853,7 +904,10 @@ class NonlinearMPC:
         buffer = None if self._gen is None else self._gen.qp.arg["ej"]
         ej = self.neighbour_errors(inp, buffer) if self.formation_cost else np.zeros((0, n, NX))
         avoid = _Avoidance(self, inp, rr, ej if self.formation_cost else None) if self.tuning.avoidance else None
-        pf, pf_new = self._terminal(rr[-1]) if self.tuning.terminal_cost else (None, False)
+        pf, pf_new = None, False
+        if self.tuning.terminal_cost:  # the generated path takes P_f before its rotation, and the turn
+            pf_new = self._terminal(rr[-1])
+            pf = self.terminal_weight if self._gen is None else self._term_base
         self._guess(x0)
         self._backup = (self.xbar, self.ubar)  # the SQP works on copies: restored on failure
         sqp = self._sqp_numpy if self._gen is None else self._sqp_generated
@@ -969,13 +1023,17 @@ class NonlinearMPC:
             self._n_nb = n_nb
         if n_nb and ej.base is not a["ej"]:
             a["ej"][:n_nb] = ej
-        if self._written is not pf:  # the terminal block (the other weights are fixed)
+        if self._written is not pf:  # the terminal block (the other weights are fixed), before its rotation
             if pf is None:
                 a["gt"][:] = self._gt_q
             else:
                 np.multiply(pf, 2.0, out=a["gt"])
             a["term"][0] = 0.0 if pf is None else 1.0
             self._written = pf
+        turn = 0.0 if pf is None else self._term_turn
+        if turn != self._turn_written:
+            a["turn"][:] = (math.cos(turn), math.sin(turn))
+            self._turn_written = turn
         a["x0"][:] = x0
         a["xr"][:] = rr[1:, :NX]
         up.arg["r0"][:] = rr[0, :NX]
@@ -984,32 +1042,38 @@ class NonlinearMPC:
         a["ubar"][:] = self.ubar
         a["fresh"][0] = 1.0 if self._fresh_shift else 0.0
         self._fresh_shift = False
+        if avoid is not None:
+            avoid.prepare_generated()
         r, o = qp.res, up.res
         total_iter, it, step = 0, 0, math.inf
         status = ""
         while it < self.max_iter:
             qp()
+            plain = self._free_minimiser(r)
             if self.qp.wheel:
                 dz, iters, status = self._solve_avoiding(r["h"], r["f"], r["a"], r["hi"], r["lo"], r["gc"], r["xb"],
-                                                         avoid)
+                                                         avoid, plain)
             else:
                 dz, iters, status = self._solve_avoiding(r["h"], r["f"], self.qp.no_rows, r["hi"][:nu], r["lo"][:nu],
-                                                         r["gc"], r["xb"], avoid)
+                                                         r["gc"], r["xb"], avoid, plain)
             total_iter += iters
             it += 1
             if dz is None or not _all_finite(dz):
                 return it, total_iter, status, step, None, None
-            up.arg["dz"][:] = dz
-            up()
-            a["xbar"][:] = o["xbar"]
-            a["ubar"][:] = o["ubar"]
+            if dz is r["free"]:  # the free minimiser: qp computed its step
+                xbar, ubar, eplan, step = r["fxbar"], r["fubar"], r["feplan"], float(r["fstep"][0])
+            else:
+                up.arg["dz"][:] = dz
+                up()
+                xbar, ubar, eplan, step = o["xbar"], o["ubar"], o["eplan"], float(o["step"][0])
+            a["xbar"][:] = xbar
+            a["ubar"][:] = ubar
             a["fresh"][0] = 0.0
-            step = float(o["step"][0])
             if self.tuning.sqp_converge and step < CONVERGE_TOL:
                 break
-        self.xbar = o["xbar"].copy()
-        self.ubar = o["ubar"].copy()
-        return it, total_iter, status, step, r["s0"][3:5, 3:5], o["eplan"]  # (views: read before the next sample)
+        self.xbar = xbar.copy()
+        self.ubar = ubar.copy()
+        return it, total_iter, status, step, r["s0"][3:5, 3:5], eplan  # (views: read before the next sample)
 
     # -- helpers -----------------------------------------------------------------------------
     def _guess(self, x0: np.ndarray) -> None:

@@ -101,23 +101,32 @@ def qp_inputs(n: int) -> dict[str, tuple[int, ...]]:
     ``x0`` the initial state, ``xbar`` (x_1..x_N), ``ubar`` (u_0..u_{N-1}) the iterate,
     ``xr`` the reference of x_1..x_N, ``ej`` the neighbours' predicted errors per slot and
     ``mask`` 1 for a slot in use, ``gq`` = 2 q, ``gp`` = 2 p, ``r2`` = 2 r, ``gt`` the terminal
-    block (2 P_f or 2 Q), ``term`` 1 with the terminal cost, ``uprev`` the torque being
+    block (2 P_f or 2 Q) before its rotation by ``turn`` = (cos, sin) of the angle the reference
+    heading turned since (``T gt T'``, ``T = diag(rot(turn), 1, 1, 1)``, as
+    :attr:`controllers.nmpc.NonlinearMPC.terminal_weight`), ``term`` 1 with the terminal cost, ``uprev`` the torque being
     applied, ``lim`` (max torque, max wheel speed), ``fresh`` 1 on a freshly shifted guess,
-    ``par`` the :data:`wmr.robot.MODEL_PARAMETERS` and Ts."""
+    ``par`` the :data:`wmr.robot.MODEL_PARAMETERS` and Ts, and the inputs of ``update`` and
+    ``clear`` that are not ``qp``'s outputs (``r0``; ``now``, ``nbref``, ``obs``, ``reach``), for
+    the free minimiser's outputs (:func:`qp_outputs`)."""
     return {"x0": (NX,), "xbar": (n, NX), "ubar": (n, NU), "xr": (n, NX), "ej": (SLOTS, n, NX),
-            "mask": (SLOTS,), "gq": (NX,), "gt": (NX, NX),
+            "mask": (SLOTS,), "gq": (NX,), "gt": (NX, NX), "turn": (2,),
             "term": (1,), "gp": (NX,), "r2": (NU,), "uprev": (NU,), "lim": (2,), "fresh": (1,),
-            "par": (len(robot.MODEL_PARAMETERS) + 1,)}
+            "par": (len(robot.MODEL_PARAMETERS) + 1,), "r0": (NX,),
+            "now": (3,), "nbref": (SLOTS, 2), "obs": (OBSTACLE_SLOTS, n, 2), "reach": (SLOTS + OBSTACLE_SLOTS,)}
 
 
 def qp_outputs(n: int) -> dict[str, tuple[int, ...]]:
     """Outputs of ``qp``: the condensed QP ``min 1/2 dz'h dz + f'dz``, ``lo <= (dz, a dz) <= hi``
     (torque bounds, then the wheel-speed rows ``a``), ``gc`` = [G | c] (``dx = G dz + c``,
     rows (k, state)), ``xb`` the iterate's states after the fresh shift, ``s0`` the first
-    stage's sensitivities d x_1 / d(phi, wR, wL, tauR, tauL)."""
+    stage's sensitivities d x_1 / d(phi, wR, wL, tauR, tauL), ``free`` the minimiser without the
+    bounds and rows and ``margin`` its least margin to them (:func:`_unconstrained`), and for
+    that minimiser the outputs of ``update`` (``fxbar``, ``fubar``, ``feplan``, ``fstep``) and
+    of ``clear`` (``fclear``): when it is the solution, one call does the whole iteration."""
     nu = NU * n
     return {"h": (nu, nu), "f": (nu,), "a": (2 * n, nu), "lo": (2 * nu,), "hi": (2 * nu,),
-            "gc": (n * NX, nu + 1), "xb": (n, NX), "s0": (NX, NX)}
+            "gc": (n * NX, nu + 1), "xb": (n, NX), "s0": (NX, NX), "free": (nu,), "margin": (1,),
+            **{f"f{k}": v for k, v in update_outputs(n).items()}, "fclear": (1,)}
 
 
 def update_inputs(n: int) -> dict[str, tuple[int, ...]]:
@@ -157,19 +166,27 @@ def clear_outputs(n: int) -> dict[str, tuple[int, ...]]:
 
 
 def _clear_function(ca, spec: Spec, name: str):
-    """``clear``: :func:`controllers.avoidance.clear` for the neighbours' and obstacles' discs,
-    the neighbours' centres as :func:`controllers.avoidance.neighbour_positions` (same order of
-    operations; the distance as sqrt of the squares, so a borderline decision may differ by
-    rounding: either branch then gives the same solution)."""
-    n, nu = spec.horizon, NU * spec.horizon
-    s = codegen.symbols(ca, clear_inputs(n))
-    gc = s["gc"].T
+    """``clear``: :func:`_clear_margin` of its inputs."""
+    s = codegen.symbols(ca, clear_inputs(spec.horizon))
+    margin = _clear_margin(ca, spec.horizon, s["gc"].T, s["xb"], s["dz"], s)
+    return codegen.dense_function(ca, name, s, {"margin": margin}, clear_inputs(spec.horizon), clear_outputs(spec.horizon))
+
+
+def _clear_margin(ca, n: int, gc, xb, dz, s: dict):
+    """:func:`controllers.avoidance.clear`'s margin for the step ``dz`` from the iterate's states
+    ``xb`` (5, N) with ``gc`` = [G | c] (5N, 2N + 1), for the neighbours' and obstacles' discs
+    of the inputs ``s`` (``xr``, ``ej``, ``now``, ``nbref``, ``obs``, ``reach`` of
+    :func:`clear_inputs`): the neighbours' centres as
+    :func:`controllers.avoidance.neighbour_positions` (same order of operations; the distance as
+    sqrt of the squares, so a borderline decision may differ by rounding: either branch then
+    gives the same solution)."""
+    nu = NU * n
     c = ca.reshape(gc[:, nu], NX, n)
-    moved = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]), NX, n)
+    moved = ca.reshape(ca.mtimes(gc[:, :nu], dz), NX, n)
     now, reach = s["now"], s["reach"]
     margin = None
     for k in range(n):
-        px, py = s["xb"][0, k] + c[0, k], s["xb"][1, k] + c[1, k]
+        px, py = xb[0, k] + c[0, k], xb[1, k] + c[1, k]
         turn = s["xr"][2, k] - now[2]
         cs, sn = ca.cos(turn), ca.sin(turn)
         gaps = []
@@ -186,7 +203,7 @@ def _clear_function(ca, spec: Spec, name: str):
             least = ca.fmin(least, g)
         mk = least - ca.sqrt(moved[0, k] ** 2 + moved[1, k] ** 2)
         margin = mk if margin is None else ca.fmin(margin, mk)
-    return codegen.dense_function(ca, name, s, {"margin": margin}, clear_inputs(n), clear_outputs(n))
+    return margin
 
 
 _SMALL = {"predict": codegen.STEP_IO,
@@ -228,9 +245,12 @@ def _qp_function(ca, spec: Spec, name: str):
     for j in range(SLOTS):
         last = last + s["mask"][j] * s["ej"][:, j * n + n - 1]
     e_star = s["term"] * ca.if_else(den > 0, 0.5 * s["gp"] * last / den, 0)
+    rot = ca.SX.eye(NX)  # T: the terminal block rotated with the reference heading
+    rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = s["turn"][0], -s["turn"][1], s["turn"][1], s["turn"][0]
+    gt = ca.mtimes(ca.mtimes(rot, s["gt"].T), rot.T)
     gx = []
     for k in range(n):
-        g = s["gq"] * e[:, k] if k < n - 1 else ca.mtimes(s["gt"].T, e[:, k] - e_star)
+        g = s["gq"] * e[:, k] if k < n - 1 else ca.mtimes(gt, e[:, k] - e_star)
         form = 0
         for j in range(SLOTS):
             d = e[:, k] - s["ej"][:, j * n + k]
@@ -240,7 +260,7 @@ def _qp_function(ca, spec: Spec, name: str):
     gu = ca.horzcat(du[:, :-1] - du[:, 1:], du[:, -1])
     # Hessian blocks: stage 2 (Q + M P) (diagonal), terminal gt + 2 M P (M neighbours in use)
     n_nb = ca.sum1(s["mask"])
-    w = [ca.diag(s["gq"] + s["gp"] * n_nb)] * (n - 1) + [s["gt"].T + ca.diag(s["gp"] * n_nb)]
+    w = [ca.diag(s["gq"] + s["gp"] * n_nb)] * (n - 1) + [gt + ca.diag(s["gp"] * n_nb)]
     # forward: c_k and Z_{k,j} = d x_k / d du_j (state k = 1..N, list index k - 1)
     z = [[None] * n for _ in range(n)]
     c = [None] * n
@@ -280,23 +300,54 @@ def _qp_function(ca, spec: Spec, name: str):
     wf = ca.vertcat(*[xb[3:5, k] + c[k][3:5] for k in range(n)])
     uf = ca.vec(s["ubar"])
     lim_u, lim_w = s["lim"][0], s["lim"][1]
-    outs = {"h": h.T, "f": ca.vertcat(*fl) + ca.vec(gu), "a": rows.T,
-            "lo": ca.vertcat(-lim_u - uf, -lim_w - wf), "hi": ca.vertcat(lim_u - uf, lim_w - wf),
-            "gc": gc.T, "xb": xb, "s0": ca.horzcat(ak[0][:, 2:5], bk[0]).T}
+    grad = ca.vertcat(*fl) + ca.vec(gu)
+    lo = ca.vertcat(-lim_u - uf, -lim_w - wf)
+    hi = ca.vertcat(lim_u - uf, lim_w - wf)
+    free, margin = _unconstrained(ca, h, grad, rows, lo, hi)
+    outs = {"h": h.T, "f": grad, "a": rows.T, "lo": lo, "hi": hi,
+            "gc": gc.T, "xb": xb, "s0": ca.horzcat(ak[0][:, 2:5], bk[0]).T, "free": free, "margin": margin}
+    # the step and the avoidance test for the free minimiser, as update and clear compute them
+    outs.update({f"f{k}": v for k, v in _step(ca, n, gc, xb, free, s).items()})
+    outs["fclear"] = _clear_margin(ca, n, gc, xb, free, s)
     return codegen.dense_function(ca, name, s, outs, qp_inputs(n), qp_outputs(n))
 
 
+def _unconstrained(ca, h, f, rows, lo, hi):
+    """The minimiser ``-H^-1 f`` of the QP without its bounds and rows (CasADi's Cholesky
+    factorisation of H, which is positive definite: every r > 0) and its least margin to them:
+    the least of ``z - lo``, ``hi - z`` over the torque bounds and of ``a z - lo``, ``hi - a z``
+    over the rows.  With a margin >= 0 it is the QP's solution (no constraint active; a NaN
+    margin, from an H that is not numerically positive definite, is not >= 0)."""
+    nu = h.size1()
+    r = ca.chol(h)  # upper triangular, H = R'R
+    z = -ca.solve(r, ca.solve(r.T, f))
+    az = ca.mtimes(rows, z)
+    gaps = ca.vertcat(z - lo[:nu], hi[:nu] - z, az - lo[nu:], hi[nu:] - az)
+    least = gaps[0]
+    for i in range(1, gaps.numel()):
+        least = ca.fmin(least, gaps[i])
+    return z, least
+
+
 def _update_function(ca, spec: Spec, name: str):
-    n, nu = spec.horizon, NU * spec.horizon
+    """``update``: :func:`_step` of its inputs."""
+    n = spec.horizon
     s = codegen.symbols(ca, update_inputs(n))
-    gc = s["gc"].T  # (5N, 2N + 1) from the row-major input
-    dx = ca.reshape(ca.mtimes(gc[:, :nu], s["dz"]) + gc[:, nu], NX, n)
-    xbar = s["xb"] + dx
+    outs = _step(ca, n, s["gc"].T, s["xb"], s["dz"], s)  # gc: (5N, 2N + 1) from the row-major input
+    return codegen.dense_function(ca, name, s, outs, update_inputs(n), update_outputs(n))
+
+
+def _step(ca, n: int, gc, xb, dz, s: dict) -> dict:
+    """The SQP step ``dz`` from the iterate's states ``xb`` (5, N) with ``gc`` = [G | c]
+    (5N, 2N + 1) and the inputs ``s`` (``ubar``, ``xr``, ``x0``, ``r0``): the outputs of
+    :func:`update_outputs`."""
+    nu = NU * n
+    dx = ca.reshape(ca.mtimes(gc[:, :nu], dz) + gc[:, nu], NX, n)
+    xbar = xb + dx
     e = ca.horzcat(s["x0"], xbar) - ca.horzcat(s["r0"], s["xr"])  # x_0 and its reference first
     e = ca.vertcat(e[0:2, :], _wrap(ca, e[2, :]), e[3:5, :])
-    step = ca.fmax(ca.mmax(ca.fabs(dx)), ca.mmax(ca.fabs(s["dz"])))
-    outs = {"xbar": xbar, "ubar": s["ubar"] + ca.reshape(s["dz"], NU, n), "eplan": e, "step": step}
-    return codegen.dense_function(ca, name, s, outs, update_inputs(n), update_outputs(n))
+    step = ca.fmax(ca.mmax(ca.fabs(dx)), ca.mmax(ca.fabs(dz)))
+    return {"xbar": xbar, "ubar": s["ubar"] + ca.reshape(dz, NU, n), "eplan": e, "step": step}
 
 
 def _small_functions(ca, spec: Spec, prefix: str) -> list:
@@ -351,16 +402,16 @@ class GeneratedNMPC:
         self._lib = lib
         for name in ("gc", "xb"):
             self.update.bind(name, self.qp.res[name])
-        for name in ("ubar", "xr", "x0"):
+        for name in ("ubar", "xr", "x0", "r0"):
             self.update.bind(name, self.qp.arg[name])
         self.stage.bind("par", self.qp.arg["par"])
         self.predict.bind("par", self.qp.arg["par"])
         for name in ("gc", "xb"):
             self.clear.bind(name, self.qp.res[name])
-        for name in ("xr", "ej"):
+        for name in ("xr", "ej", "now", "nbref", "obs", "reach"):
             self.clear.bind(name, self.qp.arg[name])
         self.clear.bind("dz", self.update.arg["dz"])
-        self.clear.arg["reach"][:] = UNUSED_REACH
+        self.qp.arg["reach"][:] = UNUSED_REACH
 
 
 def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | None, str]:

@@ -327,7 +327,8 @@ def test_fl_barrier_conditions_are_the_exponential_barrier_of_the_distance():
 @pytest.mark.skipif(nmpc_codegen.find_compiler() is None, reason="no C compiler here")
 def test_the_generated_clear_test_gives_the_margin_of_the_numpy_one():
     """After each sample of a closed loop with an obstacle and two neighbours, the library's
-    ``clear`` margin equals min_k (least gap - step length) from the NumPy discs to 1e-12."""
+    ``clear`` margin equals min_k (least gap - step length) from the NumPy discs to 1e-12, for the
+    QP's free minimiser both as ``qp`` computes it (``fclear``) and as ``clear`` does."""
     ctrl = NonlinearMPC(P, TS, NMPCTuning(), delay_steps=1, codegen="auto")
     assert ctrl.backend == "generated C", ctrl.backend_note
     x, applied = np.array([0.2, 0.0, 0.0, 2.0, 2.0]), np.zeros(2)
@@ -339,11 +340,14 @@ def test_the_generated_clear_test_gives_the_margin_of_the_numpy_one():
         rr = np.asarray(inp.ref, float)[ctrl.rows]
         discs = ctrl.discs(inp, rr, ctrl.neighbour_errors(inp))
         points, g_pos = ctrl._positions(gen.qp.res["gc"], gen.qp.res["xb"])
-        dz = gen.update.arg["dz"].copy()
-        moved = g_pos @ dz
+        free = gen.qp.res["free"]
+        moved = g_pos @ free
         gap = np.abs(avoidance.as_complex(points) - avoidance.as_complex(discs.centres)) - discs.reach[:, None]
         expected = float(np.min(gap.min(axis=0) - np.abs(avoidance.as_complex(moved))))
-        assert ctrl._clear_generated(inp, dz, True) == (expected >= 0.0)
+        assert ctrl._write_clear_inputs(inp, True)
+        assert ctrl._clear_generated(free) == (expected >= 0.0)  # qp's margin for its free minimiser
+        assert float(gen.qp.res["fclear"][0]) == pytest.approx(expected, abs=1e-12)
+        assert ctrl._clear_generated(free.copy()) == (expected >= 0.0)  # another step: clear runs
         assert float(gen.clear.res["margin"][0]) == pytest.approx(expected, abs=1e-12)
         margins.append(expected)
         x = robot.step(x, applied, TS, P)

@@ -330,6 +330,7 @@ def test_qp_failure_applies_the_shifted_previous_plan():
         return None, iterations, "infeasible"
 
     ctrl._solve_qp = failed
+    ctrl._free_minimiser = lambda res: None  # (the generated path's free minimiser is not taken either)
     out = ctrl.compute(inputs(TS, x, ref_fn))
     assert out.extra["reason"] == "QP: infeasible"
     assert out.status == Status.FALLBACK
