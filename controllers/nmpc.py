@@ -211,6 +211,9 @@ SATURATION_TOL = 1e-4
 DARE_NEWTON_STEPS = 8
 #: the warm-started DARE stops when P changes by less than this, relative to max |P|
 DARE_TOL = 1e-12
+#: the generated Newton step is used when the largest entry of Acl^(2^doublings) is at most this
+#: (the Lyapunov series' remainder relative to its sum is then below about its square)
+NEWTON_TAIL = 1e-9
 #: DAQP exit flags (https://darnstrom.github.io/daqp/parameters); only 1 is accepted
 _DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                 -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
@@ -271,7 +274,7 @@ def _rotated(p: np.ndarray, turn: float, t: np.ndarray) -> np.ndarray:
 
 
 def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
-               guess: np.ndarray | None = None) -> np.ndarray:
+               guess: np.ndarray | None = None, newton=None) -> np.ndarray:
     """Stabilising solution P of ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q``.
 
     From a ``guess`` whose gain stabilises ``A`` (the previous terminal weight: the
@@ -283,22 +286,19 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     SciPy's ``solve_discrete_are`` (the generalised Schur method; what python-control's
     ``dare`` calls without slycot, without its 1.3 s import) solves it from scratch.  Raises
     when neither gives a finite solution.
+
+    ``newton``: a faster Newton step, ``newton(p, a, b, q, r) -> (P, Acl)`` or None where it cannot
+    give one (the generated library's, :meth:`NonlinearMPC._newton_generated`); else
+    :func:`newton_step`.
     """
     if guess is not None and np.isfinite(guess).all():
         p = guess
-        n = len(a)
-        eye = np.eye(n * n)
         for i in range(DARE_NEWTON_STEPS):
-            bp = b.T @ p
-            k = np.linalg.solve(r + bp @ b, bp @ a)
-            acl = a - b @ k
+            stepped = None if newton is None else newton(p, a, b, q, r)
+            p_new, acl = newton_step(p, a, b, q, r) if stepped is None else stepped
             # the first gain must stabilise A; Newton's later gains then do (Hewer 1971)
             if i == 0 and not np.max(np.abs(np.linalg.eigvals(acl))) < 1.0:
                 break
-            # Lyapunov equation P = Acl' P Acl + Q + K'RK, row-major vec: (I - Acl' (x) Acl') vec P
-            kron = (acl.T[:, None, :, None] * acl.T[None, :, None, :]).reshape(n * n, n * n)
-            p_new = np.linalg.solve(eye - kron, (q + k.T @ r @ k).ravel()).reshape(n, n)
-            p_new = 0.5 * (p_new + p_new.T)
             done = np.max(np.abs(p_new - p)) <= DARE_TOL * np.max(np.abs(p_new))
             p = p_new
             if done:
@@ -308,6 +308,20 @@ def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     if not np.isfinite(p).all():
         raise ValueError("non-finite DARE solution")
     return p
+
+
+def newton_step(p: np.ndarray, a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray):
+    """One step of Newton's method on the DARE of :func:`solve_dare` from ``p``: the gain
+    ``K = (R + B'PB)^-1 B'PA``, ``Acl = A - BK`` and the solution of the Lyapunov equation
+    ``P = Acl' P Acl + Q + K'RK`` (vectorised, one linear system), symmetrised; returns (P, Acl)."""
+    n = len(a)
+    bp = b.T @ p
+    k = np.linalg.solve(r + bp @ b, bp @ a)
+    acl = a - b @ k
+    # Lyapunov equation P = Acl' P Acl + Q + K'RK, row-major vec: (I - Acl' (x) Acl') vec P
+    kron = (acl.T[:, None, :, None] * acl.T[None, :, None, :]).reshape(n * n, n * n)
+    p_new = np.linalg.solve(np.eye(n * n) - kron, (q + k.T @ r @ k).ravel()).reshape(n, n)
+    return 0.5 * (p_new + p_new.T), acl
 
 
 class _CondensedQP:
@@ -643,7 +657,8 @@ class NonlinearMPC:
         key = np.array(key)
         a, b = self._linearise(np.array(point[:NX]), np.array(point[NX:]))
         try:
-            pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight)
+            pf = solve_dare(a, b, np.diag(self.qd), np.diag(self.rd), self.terminal_weight,
+                            None if self._gen is None else self._newton_generated)
         except Exception:  # noqa: BLE001  (not stabilisable / detectable): keep the previous weight
             pf = self.terminal_weight if self.terminal_weight is not None else np.diag(self.qd)
         self.dare_count += 1
@@ -882,6 +897,17 @@ class NonlinearMPC:
         fn.arg["u"][:] = u
         fn()
         return fn.res["a"].copy(), fn.res["b"].copy()
+
+    def _newton_generated(self, p, a, b, q, r):
+        """:func:`newton_step` by the generated library (equal to about 1e-14), or None when its
+        Lyapunov series has not converged (``tail``: the closed loop's spectral radius too close to 1)."""
+        fn = self._gen.newton
+        arg = fn.arg
+        arg["p"][:], arg["a"][:], arg["b"][:], arg["q"][:], arg["r"][:] = p, a, b, q, r
+        fn()
+        if not float(fn.res["tail"][0]) <= NEWTON_TAIL:
+            return None
+        return fn.res["p"].copy(), fn.res["acl"].copy()
 
     def _set_wheel_limit(self, inp: ControllerInputs) -> None:
         """The wheel-speed limit of this sample, tightened by the estimate's uncertainty, into the

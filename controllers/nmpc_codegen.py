@@ -16,7 +16,10 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     wheel-speed rows and all bounds, with ``[G | c]`` (``dx = G du + c``).  The
     condensing is the O(N^2) backward recursion (``Y_k = W_k Z_k + A_k' Y_{k+1}``,
     ``H_ij = B_i' Y_{i+1,j}``): the same Hessian as the NumPy path's ``G' W G``
-    (:class:`controllers.nmpc._CondensedQP`) in fewer operations.
+    (:class:`controllers.nmpc._CondensedQP`) in fewer operations.  Also the QP's minimiser
+    without bounds and rows (Cholesky of the Hessian) with its least margin to them, and for
+    that minimiser the outputs of ``update`` and ``clear``: when no bound or row is active there,
+    it is the QP's solution and one call does the whole iteration (no QP solver call).
 ``update``
     The step: ``x += G dz + c``, ``u += dz``, the largest step and the predicted
     tracking errors of x_0..x_N (the published plan).
@@ -25,6 +28,8 @@ What is generated (CasADi SX, ``casadi.CodeGenerator``), one shared library per
     and the wheel-speed guard).
 ``stage``
     The RK4 map and its Jacobians A, B at one point (the terminal weight's DARE).
+``newton``
+    One Newton step on that DARE (the gain, and the Lyapunov equation by Smith's doubling).
 ``clear``
     The avoidance's sufficient test (:func:`controllers.avoidance.clear`) for the QP's solution
     without rows: the neighbours' predicted discs (:data:`SLOTS`) and up to
@@ -356,11 +361,42 @@ def _small_functions(ca, spec: Spec, prefix: str) -> list:
     s = codegen.symbols(ca, ins)
     f, a, b = _stage_function(ca, spec.substeps)(s["x"], s["u"], s["par"])
     stage = codegen.dense_function(ca, f"{prefix}_stage", s, {"f": f, "a": a.T, "b": b.T}, ins, outs)
-    return [predict, stage]
+    return [predict, stage, _newton_function(ca, f"{prefix}_newton")]
+
+
+#: doublings of the Lyapunov series in ``newton``: its terms up to Acl^(2^16 - 1) (enough for a
+#: spectral radius up to about 0.9995 at 1e-16; the paper's gains give at most 0.996)
+NEWTON_DOUBLINGS = 16
+#: ``newton``'s inputs and outputs (NumPy shapes)
+NEWTON_IO = ({"p": (NX, NX), "a": (NX, NX), "b": (NX, NU), "q": (NX, NX), "r": (NU, NU)},
+             {"p": (NX, NX), "acl": (NX, NX), "tail": (1,)})
+
+
+def _newton_function(ca, name: str):
+    """``newton``: one step of Newton's method on the DARE (Hewer's iteration, as
+    :func:`controllers.nmpc.solve_dare`): the gain ``K = (R + B'PB)^-1 B'PA`` of ``p``, ``Acl = A - BK``
+    and the solution of the Lyapunov equation ``P = Acl' P Acl + Q + K'RK`` as its series
+    ``sum_j (Acl')^j (Q + K'RK) Acl^j`` summed by :data:`NEWTON_DOUBLINGS` doublings (Smith's
+    method), symmetrised; ``tail`` the largest entry of ``Acl^(2^doublings)``, which bounds the
+    series' remainder (the caller solves the equation otherwise when it is not small)."""
+    ins, outs = NEWTON_IO
+    s = codegen.symbols(ca, ins)
+    p, a, b, q, r = (s[k].T for k in ("p", "a", "b", "q", "r"))  # (NumPy matrices arrive transposed)
+    bp = ca.mtimes(b.T, p)
+    k = ca.mtimes(ca.inv(r + ca.mtimes(bp, b)), ca.mtimes(bp, a))
+    acl = a - ca.mtimes(b, k)
+    x = q + ca.mtimes(ca.mtimes(k.T, r), k)
+    m = acl.T
+    for _ in range(NEWTON_DOUBLINGS):
+        x = x + ca.mtimes(ca.mtimes(m, x), m.T)
+        m = ca.mtimes(m, m)
+    p_new = 0.5 * (x + x.T)
+    return codegen.dense_function(ca, name, s, {"p": p_new.T, "acl": acl.T, "tail": ca.mmax(ca.fabs(m))}, ins, outs)
 
 
 def functions(spec: Spec) -> list:
-    """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage``, ``_clear`` of ``spec``."""
+    """The CasADi Functions ``<prefix>_qp``, ``_update``, ``_predict``, ``_stage``, ``_newton``,
+    ``_clear`` of ``spec``."""
     ca = codegen.casadi_module()
     prefix = _prefix(spec)
     return [_qp_function(ca, spec, f"{prefix}_qp"), _update_function(ca, spec, f"{prefix}_update")] \
@@ -374,7 +410,7 @@ def c_source(spec: Spec) -> str:
 
 # --------------------------------------------------------------------------- loading
 class GeneratedNMPC:
-    """The five functions of one generated library (module docstring), bound through ctypes.
+    """The functions of one generated library (module docstring), bound through ctypes.
 
     The buffers are shared where one function's output is the next one's input:
     ``update`` reads ``qp``'s ``gc`` and ``xb`` outputs and its ``ubar`` and ``xr``
@@ -396,6 +432,7 @@ class GeneratedNMPC:
             self.update = Call(lib, f"{prefix}_update", update_inputs(n), update_outputs(n))
             self.predict = Call(lib, f"{prefix}_predict", *_SMALL["predict"])
             self.stage = Call(lib, f"{prefix}_stage", *_SMALL["stage"])
+            self.newton = Call(lib, f"{prefix}_newton", *NEWTON_IO)
             self.clear = Call(lib, f"{prefix}_clear", clear_inputs(n), clear_outputs(n))
         except AttributeError as exc:
             raise CodegenUnavailable(f"{self.path.name}: {exc}") from None

@@ -3,6 +3,7 @@ fallbacks, and the NonlinearMPC FMU with and without its bundled library."""
 import zipfile
 
 import numpy as np
+import scipy.linalg
 import pytest
 
 from controllers import nmpc_codegen
@@ -283,3 +284,32 @@ def test_build_without_a_compiler_says_so_once_and_bundles_no_library(tmp_path, 
         assert not [n for n in zf.namelist() if "formation_nmpc_" in n]
     with zipfile.ZipFile(plain["Robot"]) as zf:
         assert not [n for n in zf.namelist() if "formation_plant_" in n]
+
+
+@needs_compiler
+def test_the_generated_newton_step_equals_the_numpy_one_and_declines_a_slow_series():
+    """At the paper robot's linearisations the generated DARE Newton step gives the NumPy step's P
+    and Acl to 1e-12; the DARE from a perturbed guess then converges to the same solution (its
+    residual 1e-10 relative).  For a closed loop whose spectral radius is 0.99999 the doubled
+    series has not converged, and the generated step declines (the NumPy step runs)."""
+    from controllers.nmpc import newton_step, solve_dare
+
+    gen, _ = pair()
+    q, r = np.diag(gen.qd), np.diag(gen.rd)
+    rng = np.random.default_rng(3)
+    for v in (0.05, 0.3, 0.6):
+        x = np.array([0.0, 0.0, rng.uniform(-3, 3), v / P.wheel_radius, v / P.wheel_radius])
+        a, b = gen._linearise(x, np.zeros(2))
+        exact = scipy.linalg.solve_discrete_are(a, b, q, r)
+        guess = exact * (1.0 + 0.05 * rng.standard_normal((5, 5)))
+        guess = 0.5 * (guess + guess.T)
+        p_num, acl_num = newton_step(guess, a, b, q, r)
+        p_gen, acl_gen = gen._newton_generated(guess, a, b, q, r)
+        np.testing.assert_allclose(p_gen, p_num, rtol=0, atol=1e-12 * np.abs(p_num).max())
+        np.testing.assert_allclose(acl_gen, acl_num, rtol=0, atol=1e-12)
+        p = solve_dare(a, b, q, r, guess, gen._newton_generated)
+        k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+        residual = a.T @ p @ a - a.T @ p @ b @ k + q - p
+        assert np.abs(residual).max() <= 1e-10 * np.abs(p).max()
+    slow = 0.99999 * np.eye(5)  # B = 0: Acl = A, the series converges like 0.99999^j
+    assert gen._newton_generated(np.eye(5), slow, np.zeros((5, 2)), q, r) is None
