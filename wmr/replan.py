@@ -138,7 +138,7 @@ class RateProfile:
 
     @property
     def is_nominal(self) -> bool:
-        return len(self.pieces) == 1 and self.pieces[0] == _NOMINAL_PIECE
+        return len(self.pieces) == 1 and (self.pieces[0] is _NOMINAL_PIECE or self.pieces[0] == _NOMINAL_PIECE)
 
     def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         t = np.asarray(t, float)
