@@ -14,8 +14,9 @@ the outputs are the static plan's, as before.
 
 The static plan's outputs are a function of the output time alone: they are evaluated for
 :data:`AHEAD` communication points of the master's grid ``t0 + k h`` at once (one vectorised
-evaluation, the same floats sample by sample), and a step whose output time is one of them
-writes its row; any other time (another grid, a restored instance) is evaluated alone.
+evaluation at the distinct sample times of their previews, the same floats sample by sample),
+and a step whose output time is one of them gathers its row; any other time (another grid, a
+restored instance) is evaluated alone.
 
 Hidden state (FMU get/set state): the online planner's (its rate profile and detours,
 :meth:`wmr.replan.ReactivePlanner.get_state`).  The static plan is a function of the
@@ -34,8 +35,10 @@ from wmr.planner import plan_cached
 from wmr.replan import Moving, ReactivePlanner
 
 _PLANNER = PlannerConfig()
-#: communication points whose static-plan outputs one evaluation computes (1.6 s at Ts = 0.05 s)
-AHEAD = 32
+#: communication points whose static-plan outputs one evaluation computes (12.8 s at Ts = 0.05 s):
+#: ~0.8 ms for 256 against ~0.3 ms for 32 (the paper run: 2.5 against 10 us per step in all;
+#: larger batches were no cheaper per step)
+AHEAD = 256
 
 _GAINS = (
     ("xi", "1", "Attractive scaling xi (eq. 49)"),
@@ -87,6 +90,7 @@ class Planner(FormationSlave):
                                                 f"Moving obstacle {k + 1}: {what} [{unit}] (radius 0: none)")
                                   for name, unit, what in obstacles.STATE_SIGNALS]
                                  for k in range(obstacles.MAX_MOVING)])
+        self._moving_radius = self._moving[:, 4].copy()
         self._ref = []  # per robot: (7, PREVIEW) buffer indices
         for i in range(MAX_ROBOTS):
             rows = []
@@ -99,8 +103,12 @@ class Planner(FormationSlave):
         self.online: ReactivePlanner | None = None
         self.n_robots = 0
         self._start_time = 0.0  # the master's grid t0 + k h (setup_experiment)
-        self._out = np.zeros(0, np.intp)  # buffer indices of the outputs, in the order of _rows
-        self._ahead: dict[float, np.ndarray] = {}  # output time -> static-plan output row
+        # buffer indices (a slice where they are one) of the centre pose and the arrival time, and
+        # of the references: robot, signal, sample (the order of _ref)
+        self._head_out: slice | np.ndarray = slice(0)
+        self._ref_out: slice | np.ndarray = slice(0)
+        self._batch: _Batch | None = None  # the static plan's outputs at the output times of _ahead
+        self._ahead: dict[float, int] = {}  # output time -> its row of _batch
 
     def setup_experiment(self, start_time: float, stop_time=None, tolerance=None) -> None:
         super().setup_experiment(start_time, stop_time, tolerance)
@@ -128,8 +136,8 @@ class Planner(FormationSlave):
         self.plan = plan_cached(cfg, centers, orad, offsets, p)
         self.online = ReactivePlanner(self.plan, cfg, centers, orad, (PREVIEW - 1) * self.r[self._preview_step])
         self.n_robots = n
-        self._out = np.concatenate([[self._arrival], self._vc, [self._vc_v, self._vc_omega],
-                                    *(self._ref[i].ravel() for i in range(n))]).astype(np.intp)
+        self._head_out = _block([*self._vc, self._vc_v, self._vc_omega, self._arrival])
+        self._ref_out = _block(np.concatenate([self._ref[i].ravel() for i in range(n)]))
         self._ahead = {}
         self._write(0.0)
 
@@ -142,11 +150,15 @@ class Planner(FormationSlave):
 
     def step(self, t: float, h: float) -> None:
         """Replan for the moving obstacles present (their state at ``t``), then output at ``t + h``."""
-        state = self.r[self._moving]  # (MAX_MOVING, 5): x, y, vx, vy, r
-        if (state[:, 4] < 0).any():
-            raise ValueError(f"moving obstacle radii must be >= 0, got {state[:, 4].tolist()}")
-        present = state[state[:, 4] > 0]
-        self.online.step(t, Moving.of(present[:, :2], present[:, 2:4], present[:, 4]))
+        if np.count_nonzero(self.r[self._moving_radius]):  # one there (or a bad radius): read them all
+            state = self.r[self._moving]  # (MAX_MOVING, 5): x, y, vx, vy, r
+            if (state[:, 4] < 0).any():
+                raise ValueError(f"moving obstacle radii must be >= 0, got {state[:, 4].tolist()}")
+            present = state[state[:, 4] > 0]
+            moving = Moving.of(present[:, :2], present[:, 2:4], present[:, 4])
+        else:
+            moving = _NO_MOVING
+        self.online.step(t, moving)
         self._write(t + h, (t, h))
 
     def _write(self, t: float, step: tuple[float, float] | None = None) -> None:
@@ -155,23 +167,31 @@ class Planner(FormationSlave):
 
         After the step ``(t_k, h)`` (``t = t_k + h``) from a point of the grid ``t0 + k h``, the
         static plan's outputs for the next :data:`AHEAD` steps are evaluated with these
-        (:meth:`_static_rows`)."""
+        (:meth:`_evaluate_static`)."""
         if self.online.changed:
             pose, refs = self.online.preview(self._preview_times([t]))
-            self.r[self._out] = self._rows(pose, refs, self.online.trajectory().arrival_time)[0]
+            # one output time: its samples are the preview's, in order
+            self._put(*_Batch.of(_flat(pose), refs.reshape(len(refs), PREVIEW, -1),
+                                 self.online.trajectory().arrival_time, np.arange(PREVIEW).reshape(1, PREVIEW),
+                                 self.n_robots).row(0))
             return
-        row = self._ahead.get(t)
-        if row is None:
-            row = self._static_rows(t, step)
-        self.r[self._out] = row
+        j = self._ahead.get(t)
+        if j is None:
+            j = self._evaluate_static(t, step)
+        self._put(*self._batch.row(j))
+
+    def _put(self, head: np.ndarray, refs: np.ndarray) -> None:
+        self.r[self._head_out] = head
+        self.r[self._ref_out] = refs
 
     def _preview_times(self, t):
         """Preview sample times: (..., PREVIEW) for output times ``t`` (...)."""
         return np.asarray(t, float)[..., None] + self.r[self._preview_step] * np.arange(PREVIEW)
 
-    def _static_rows(self, t: float, step: tuple[float, float] | None) -> np.ndarray:
-        """The static plan's output row at time ``t``; when ``t`` ends the step ``(t_k, h)`` from
-        ``t_k = t0 + k h``, those at the ends of the next steps of that grid too, kept in :attr:`_ahead`."""
+    def _evaluate_static(self, t: float, step: tuple[float, float] | None) -> int:
+        """Evaluate the static plan's outputs at time ``t`` and, when ``t`` ends the step ``(t_k, h)``
+        from ``t_k = t0 + k h``, at the ends of the next steps of that grid too (:attr:`_batch`, its
+        rows by output time in :attr:`_ahead`); the row of ``t``."""
         t0 = self._start_time
         times = np.array([t])
         if step is not None:
@@ -180,18 +200,53 @@ class Planner(FormationSlave):
             if t0 + k * h == tk and tk + h == t:
                 # the output times of the steps from t0 + k h, t0 + (k + 1) h, ..., as the master computes them
                 times = np.array([(t0 + j * h) + h for j in range(k, k + AHEAD)])
-        pose, refs = self.plan.preview(self._preview_times(times))
-        rows = self._rows(pose, refs, self.plan.arrival_time)
-        self._ahead = dict(zip(times.tolist(), rows))
-        return rows[0]
+        # the plan at each distinct sample time once (the steps' previews overlap: a sample time
+        # of one step's is mostly one of the next steps' too, the same float or nearly)
+        distinct, at = np.unique(self._preview_times(times), return_inverse=True)
+        pose, refs = self.plan.preview(distinct)
+        self._batch = _Batch.of(pose, refs, self.plan.arrival_time, at.reshape(len(times), PREVIEW), self.n_robots)
+        self._ahead = {time: j for j, time in enumerate(times.tolist())}
+        return 0
 
-    def _rows(self, pose: dict, refs: np.ndarray, arrival: float) -> np.ndarray:
-        """Output rows (B, len(_out)) from a preview at times (B, PREVIEW)."""
-        b = pose["x"].shape[0]
-        head = np.empty((b, 6))
-        head[:, 0] = arrival if np.isfinite(arrival) else -1.0
-        for c, name in enumerate(("x", "y", "phi", "v", "omega"), start=1):
-            head[:, c] = pose[name][:, 0]
-        # refs (N, B, PREVIEW, 7) -> per row: robot, signal, sample (the order of _ref)
-        ref = refs[: self.n_robots].transpose(1, 0, 3, 2).reshape(b, -1)
-        return np.concatenate([head, ref], axis=1)
+
+class _Batch:
+    """Output rows from a preview at U times."""
+
+    def __init__(self, head: np.ndarray, table: np.ndarray, index: np.ndarray):
+        self.head = head  #: (B, 6) centre pose and arrival time, in the order of Planner._head_out
+        self.table = table  #: (N * U * 7,) the references at the U times: robot, time, signal
+        self.index = index  #: (B, N * 7 * PREVIEW) a row's references in the table: robot, signal, sample
+
+    @classmethod
+    def of(cls, pose: dict, refs: np.ndarray, arrival: float, at: np.ndarray, n: int) -> _Batch:
+        """From the preview's ``pose`` (U,) arrays and references ``refs`` (>= n, U, 7) of ``n``
+        robots at U times: row b's preview sample k is that at time ``at[b, k]`` (B, PREVIEW)."""
+        head = np.empty((at.shape[0], 6))
+        now = at[:, 0]
+        for c, name in enumerate(("x", "y", "phi", "v", "omega")):
+            head[:, c] = pose[name][now]
+        head[:, 5] = arrival if np.isfinite(arrival) else -1.0
+        u, m = refs.shape[1], refs.shape[2]
+        # a row's references are then one gather, in the order of the outputs (robot, signal, sample)
+        signal = np.arange(n)[:, None] * (u * m) + np.arange(m)
+        index = signal[None, :, :, None] + m * at[:, None, None, :]
+        return cls(head, np.ascontiguousarray(refs[:n]).reshape(-1), index.reshape(at.shape[0], -1))
+
+    def row(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """(head (6,), references (N * 7 * PREVIEW,)) of row ``b``."""
+        return self.head[b], self.table.take(self.index[b])
+
+
+def _block(indices) -> slice | np.ndarray:
+    """Buffer ``indices`` as a slice where they are consecutive (a cheaper write), else as an array."""
+    i = np.asarray(indices, np.intp)
+    return slice(int(i[0]), int(i[0]) + len(i)) if np.array_equal(i, i[0] + np.arange(len(i))) else i
+
+
+def _flat(pose: dict) -> dict:
+    """A preview's pose arrays as one axis (views)."""
+    return {k: v.reshape(-1) for k, v in pose.items()}
+
+
+#: no moving obstacle (the inputs' radii all 0)
+_NO_MOVING = Moving.of(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))

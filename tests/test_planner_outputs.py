@@ -106,3 +106,18 @@ def test_a_changed_plan_is_output_instead_of_the_static_rows():
     np.testing.assert_array_equal(got[6:], np.concatenate([refs[i].T.ravel() for i in range(3)]))
     static = _expected(slave, t + h, 0.05)
     assert not np.array_equal(got[6:], static[6:])  # the test would see the static rows
+
+
+@pytest.mark.parametrize("radius", [-0.1, 0.3])
+def test_any_nonzero_moving_radius_is_read_and_a_negative_one_discards_the_step(radius):
+    """With every moving radius 0 the step skips reading the obstacles; any other radius (in any
+    slot) reads them all: a negative one discards the step, NaN or a positive one do not."""
+    slave, names = _planner(0.05)
+    assert slave.do_step(0.0, 0.05)
+    k = obstacles.MAX_MOVING - 1  # the last slot
+    # far from the path: present, but no reason to replan
+    slave.set_real([names[obstacles.planner_port(k, s)] for s in ("x", "y", "r")], [500.0, 500.0, radius])
+    assert slave.do_step(0.05, 0.05) == (not radius < 0)
+    if radius > 0:
+        assert not slave.online.changed  # far away: the static plan stays
+        np.testing.assert_array_equal(_outputs(slave, names, 3), _expected(slave, 0.1, 0.05))
