@@ -10,7 +10,8 @@ never clash in one process) and ``functions()`` (the CasADi Functions it holds).
 ``PlantSpec(substeps)``: one function, ``step``, ``substeps`` RK4 steps of eq. 34 over a time
 step that is an input, the torques held: what :func:`wmr.robot.step` computes (in the wheel
 speeds; its float path in the body velocities, so the two agree to rounding, 1e-15 on a
-0.05 s step; ``tests/test_codegen.py``).
+0.05 s step; ``tests/test_codegen.py``), and the body velocity at the new state, the same floats
+as :func:`wmr.robot.body_velocity` of it (so the Robot FMU's step is one call).
 
 Where a library comes from: ``formation build`` (:mod:`fmus.build`) compiles it into its FMU's
 resources and the FMU loads it from there; in-process :func:`cached_library` finds it in a cache
@@ -46,6 +47,8 @@ _SUFFIX = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
 #: shapes of a one-robot step function's inputs and output: state, torques, the
 #: :data:`wmr.robot.MODEL_PARAMETERS` followed by the time step [s]
 STEP_IO = ({"x": (NX,), "u": (NU,), "par": (len(robot.MODEL_PARAMETERS) + 1,)}, {"x": (NX,)})
+#: the plant's step (:class:`PlantSpec`): :data:`STEP_IO`, and the body velocity (v, omega) at the new state
+PLANT_IO = (STEP_IO[0], {**STEP_IO[1], "vel": (2,)})
 
 
 class CodegenUnavailable(RuntimeError):
@@ -134,6 +137,18 @@ def step_function(ca, name: str, substeps: int):
     ins, outs = STEP_IO
     s = symbols(ca, ins)
     return dense_function(ca, name, s, {"x": rk4(ca, s["x"], s["u"], s["par"], substeps)}, ins, outs)
+
+
+def plant_function(ca, name: str, substeps: int):
+    """The Function ``name`` of :data:`PLANT_IO`: :func:`step_function`'s new state and its body
+    velocity (:func:`wmr.robot.wheel_body_velocity`, the same operations as
+    :func:`wmr.robot.body_velocity` on the new state: the same floats)."""
+    ins, outs = PLANT_IO
+    s = symbols(ca, ins)
+    x = rk4(ca, s["x"], s["u"], s["par"], substeps)
+    k = robot.MODEL_PARAMETERS
+    v, omega = robot.wheel_body_velocity(x[3], x[4], s["par"][k.index("wheel_radius")], s["par"][k.index("half_track")])
+    return dense_function(ca, name, s, {"x": x, "vel": ca.vertcat(v, omega)}, ins, outs)
 
 
 # --------------------------------------------------------------------------- compiling
@@ -230,8 +245,8 @@ class Call:
     """One generated function bound through ctypes, with preallocated buffers.
 
     ``arg[name]`` / ``res[name]`` are NumPy views (row-major shapes) of the buffers the C
-    function reads and writes; an input can instead be bound to another function's buffer
-    (:meth:`bind`).
+    function reads and writes; an input can instead be bound to another function's buffer, an
+    output to a buffer of the caller's (:meth:`bind`, :meth:`bind_output`).
     """
 
     def __init__(self, lib, name: str, ins: dict, outs: dict):
@@ -251,20 +266,32 @@ class Call:
         self._argp = (ctypes.c_void_p * max(n_arg, len(ins)))(*[a.ctypes.data for a in self.arg.values()])
         self._resp = (ctypes.c_void_p * max(n_res, len(outs)))(*[a.ctypes.data for a in self.res.values()])
         self._names = list(ins)
+        self._out_names = list(outs)
         self._fn = fn
         self._call = (ctypes.addressof(self._argp), ctypes.addressof(self._resp), self._iw.ctypes.data,
                       self._w.ctypes.data, 0)
 
     def bind(self, name: str, buffer: np.ndarray) -> None:
         """Read input ``name`` from ``buffer`` (C-contiguous float64 of its shape) instead."""
-        if buffer.shape != self.arg[name].shape or not buffer.flags.c_contiguous or buffer.dtype != np.float64:
-            raise ValueError(f"{name}: expected a C-contiguous float64 buffer of shape {self.arg[name].shape}")
+        _check_buffer(name, buffer, self.arg[name].shape)
         self.arg[name] = buffer
         self._argp[self._names.index(name)] = buffer.ctypes.data
+
+    def bind_output(self, name: str, buffer: np.ndarray) -> None:
+        """Write output ``name`` into ``buffer`` (C-contiguous float64 of its shape, e.g. a slice
+        of an FMU's variable buffer; it must outlive the binding) instead."""
+        _check_buffer(name, buffer, self.res[name].shape)
+        self.res[name] = buffer
+        self._resp[self._out_names.index(name)] = buffer.ctypes.data
 
     def __call__(self) -> None:
         if self._fn(*self._call) != 0:
             raise FloatingPointError("generated function failed")
+
+
+def _check_buffer(name: str, buffer: np.ndarray, shape: tuple) -> None:
+    if buffer.shape != shape or not buffer.flags.c_contiguous or buffer.dtype != np.float64:
+        raise ValueError(f"{name}: expected a C-contiguous float64 buffer of shape {shape}")
 
 
 def open_library(path: Path):
@@ -279,7 +306,7 @@ def open_library(path: Path):
 @dataclass(frozen=True)
 class PlantSpec:
     """The plant's library (the Robot FMU's step): ``substeps`` RK4 steps of eq. 34 over a
-    time step that is an input."""
+    time step that is an input, and the body velocity at the new state (:data:`PLANT_IO`)."""
 
     substeps: int  #: RK4 steps per call
 
@@ -287,17 +314,18 @@ class PlantSpec:
         return f"formation_plant_{library_key(SOURCE_DIGEST, self)[:16]}"
 
     def functions(self) -> list:
-        return [step_function(casadi_module(), f"{self.prefix()}_step", self.substeps)]
+        return [plant_function(casadi_module(), f"{self.prefix()}_step", self.substeps)]
 
 
 class GeneratedPlant:
-    """The plant library's ``step`` (:class:`PlantSpec`) bound through ctypes: :meth:`step`."""
+    """The plant library's ``step`` (:class:`PlantSpec`) bound through ctypes: :meth:`step`, or
+    :attr:`call` (:class:`Call`) with its buffers bound by the caller."""
 
     def __init__(self, path: Path, spec: PlantSpec):
         self.path, self.spec = Path(path), spec
         lib = open_library(self.path)
         try:
-            self._step = Call(lib, f"{spec.prefix()}_step", *STEP_IO)
+            self.call = Call(lib, f"{spec.prefix()}_step", *PLANT_IO)
         except AttributeError as exc:
             raise CodegenUnavailable(f"{self.path.name}: {exc}") from None
         self._lib = lib
@@ -305,7 +333,7 @@ class GeneratedPlant:
     def step(self, x, u, parameters) -> np.ndarray:
         """The state after :attr:`PlantSpec.substeps` RK4 steps from ``x`` (5,) under ``u`` (2,)
         held; ``parameters`` the :data:`wmr.robot.MODEL_PARAMETERS` and the time step [s]."""
-        call = self._step
+        call = self.call
         call.arg["x"][:] = x
         call.arg["u"][:] = u
         call.arg["par"][:] = parameters

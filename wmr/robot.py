@@ -89,8 +89,13 @@ def model_parameters(p: RobotParams) -> tuple[float, ...]:
 def body_velocity(x: np.ndarray, p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """Linear speed v of A [m/s] and yaw rate omega [rad/s] from the wheel speeds."""
     x = np.asarray(x, dtype=float)
-    r, b = p.wheel_radius, p.half_track
-    wr, wl = x[..., 3], x[..., 4]
+    return wheel_body_velocity(x[..., 3], x[..., 4], p.wheel_radius, p.half_track)
+
+
+def wheel_body_velocity(wr, wl, r, b) -> tuple:
+    """:func:`body_velocity` from the wheel speeds ``wr``, ``wl`` [rad/s], the wheel radius ``r``
+    and the half track ``b`` [m]: ``+ - * /`` only, so floats, arrays or CasADi symbols
+    (the generated plant's, :mod:`wmr.codegen`)."""
     return r * (wr + wl) / 2.0, r * (wr - wl) / (2.0 * b)
 
 
