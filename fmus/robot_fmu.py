@@ -83,7 +83,14 @@ class Robot(FormationSlave):
         self._omega = self.add_real("omega", "output", "rad/s", "True yaw rate [rad/s]")
         self._meas = np.array([self.add_real(f"{n}_meas", "output", u, f"Measured {d}")
                                for n, u, d in _STATE])
+        #: the true-state, (v, omega) and measured outputs, each a block of the buffer (declared
+        #: in a row above): ``self.r[block]`` is a view, which the generated step writes into
+        self._true_out, self._vel_out, self._meas_out = (
+            _span(i) for i in (self._true, [self._v, self._omega], self._meas))
+        #: the torque inputs: commanded then disturbance (right, left)
+        self._torques = np.concatenate([self._tau, self._dist])
         self.params: RobotParams | None = None
+        #: the true state (this array throughout: the generated step reads it)
         self.x = np.zeros(robot.NX)
         self.rng: np.random.Generator | None = None
         self._meas_std = np.zeros(robot.NX)
@@ -95,6 +102,9 @@ class Robot(FormationSlave):
         #: why there is no generated step ("" with one)
         self.plant_note = "not loaded yet"
         self._plant_par = np.zeros(len(robot.MODEL_PARAMETERS) + 1)
+        self._plant_u = np.zeros(robot.NU)
+        self._bound_to = None  # the variable buffer the generated step writes its outputs into
+        self._substeps = (None, 0)  # (communication step, its RK4 sub-steps) of the last step
 
     def setup(self) -> None:
         """Robot parameters, initial state, noise generator and initial outputs."""
@@ -104,7 +114,7 @@ class Robot(FormationSlave):
             raise ValueError(f"noise standard deviations must be >= 0, got {std.tolist()}")
         self._meas_std = std[[0, 0, 1, 2, 2]]
         self.rng = np.random.default_rng(self.iv["noise_seed"])
-        self.x = self.r[self._x0].copy()
+        self.x[:] = self.r[self._x0]
         k = int(self.iv["n_disturbances"])
         if not 0 <= k <= MAX_DISTURBANCES:
             raise ValueError(f"n_disturbances must be 0..{MAX_DISTURBANCES}, got {k}")
@@ -116,9 +126,15 @@ class Robot(FormationSlave):
         self._model = robot.scalar_model(self.params)
         if self._plant is None and self.resources is not None:
             self._plant, self.plant_note = codegen.load_plant(PLANT_SPEC, Path(self.resources))
-        self._plant_par = np.array(robot.model_parameters(self.params) + (0.0,))
+        self._plant_par[:] = robot.model_parameters(self.params) + (0.0,)
         self._noisy = bool(self._meas_std.any())
-        self._write_outputs()
+        if self._plant is not None:
+            call = self._plant.call
+            call.bind("x", self.x)
+            call.bind("u", self._plant_u)
+            call.bind("par", self._plant_par)
+        self._write_state_outputs()
+        self._write_measurement()
 
     def get_hidden_state(self) -> dict:
         """True state and the noise generator's state (a new dict)."""
@@ -130,21 +146,32 @@ class Robot(FormationSlave):
             raise ValueError(f"x: expected {robot.NX} values, got shape {x.shape}")
         rng = np.random.default_rng()
         rng.bit_generator.state = copy.deepcopy(state["rng"])  # checks it; keeps nothing of it
-        self.x, self.rng = x, rng
+        self.x[:] = x
+        self.rng = rng
 
     def step(self, t: float, h: float) -> None:
         """Integrate eq. 34 over [t, t + h] with the input torques held (:func:`wmr.robot.step`'s
-        float path for one robot, on the torques as floats)."""
-        (tr, tl), (dr, dl) = self.r[self._tau].tolist(), self.r[self._dist].tolist()
-        sr, sl = self.scheduled_disturbance(t)
+        float path for one robot, on the torques as floats), or with the generated step, which
+        reads :attr:`x` and writes the true-state and (v, omega) outputs itself."""
+        tr, tl, dr, dl = self.r[self._torques].tolist()
+        sr, sl = self.scheduled_disturbance(t) if self._windows else (0.0, 0.0)
         ur, ul = tr + dr + sr, tl + dl + sl
-        n = robot.substeps_for(h)
+        if self._substeps[0] != h:
+            self._substeps = (h, robot.substeps_for(h))
+        n = self._substeps[1]
         if self._plant is not None and n == PLANT_SPEC.substeps:  # generated C (equal to 1e-12)
-            self._plant_par[-1] = h
-            self.x = self._plant.step(self.x, (ur, ul), self._plant_par)
+            u, par = self._plant_u, self._plant_par
+            u[0], u[1], par[-1] = ur, ul, h
+            if self._bound_to is not self.r:  # its outputs straight into theirs
+                self._plant.call.bind_output("x", self.r[self._true_out])
+                self._plant.call.bind_output("vel", self.r[self._vel_out])
+                self._bound_to = self.r
+            self._plant.call()  # the new state and (v, omega) into the outputs, from self.x
+            self.x[:] = self.r[self._true_out]
         else:
-            self.x = np.array(self._model.step(tuple(self.x.tolist()), ur, ul, h, n))
-        self._write_outputs()
+            self.x[:] = self._model.step(tuple(self.x.tolist()), ur, ul, h, n)
+            self._write_state_outputs()
+        self._write_measurement()
 
     def scheduled_disturbance(self, t: float) -> tuple[float, float]:
         """Sum of the scheduled disturbance torques active over the step starting at ``t`` [N.m]
@@ -157,11 +184,22 @@ class Robot(FormationSlave):
             sr, sl = sr + ar, sl + al
         return sr, sl
 
-    def _write_outputs(self) -> None:
-        """True state, body velocity and one fresh noisy measurement."""
-        self.r[self._true] = self.x
-        v, omega = robot.body_velocity(self.x, self.params)
-        self.r[self._v] = v
-        self.r[self._omega] = omega
-        noise = self.rng.normal(0.0, self._meas_std) if self._noisy else 0.0
-        self.r[self._meas] = self.x + noise
+    def _write_state_outputs(self) -> None:
+        """True state and body velocity."""
+        self.r[self._true_out] = self.x
+        self.r[self._vel_out] = robot.body_velocity(self.x, self.params)
+
+    def _write_measurement(self) -> None:
+        """One fresh noisy measurement of the true state."""
+        if self._noisy:
+            self.r[self._meas_out] = self.x + self.rng.normal(0.0, self._meas_std)
+        else:
+            self.r[self._meas_out] = self.x
+
+
+def _span(indices) -> slice:
+    """Consecutive buffer ``indices`` as a slice (ValueError if they are not)."""
+    i = np.asarray(indices, np.intp)
+    if not np.array_equal(i, i[0] + np.arange(len(i))):
+        raise ValueError(f"buffer indices {i.tolist()} are not consecutive")
+    return slice(int(i[0]), int(i[0]) + len(i))
