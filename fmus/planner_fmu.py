@@ -36,8 +36,8 @@ from wmr.replan import Moving, ReactivePlanner
 
 _PLANNER = PlannerConfig()
 #: communication points whose static-plan outputs one evaluation computes (12.8 s at Ts = 0.05 s):
-#: ~0.8 ms for 256 against ~0.3 ms for 32 (the paper run: 2.5 against 10 us per step in all;
-#: larger batches were no cheaper per step)
+#: on the paper's plan one batch of 256 took ~0.7 ms, of 32 ~0.3 ms (~3 against ~10 us per step);
+#: batches of 512 or 1056 were no cheaper per step over the whole paper run (larger tables)
 AHEAD = 256
 
 _GAINS = (
