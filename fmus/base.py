@@ -385,17 +385,20 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if unit not in UNITS:
             raise ValueError(f"{name}: unit {unit!r} is not one of {sorted(UNITS)}")
         names = [name] if n is None else [f"{name}[{k + 1}]" for k in range(n)]
-        values = np.broadcast_to(np.asarray(start, dtype=float), (len(names),))
-        if not np.isfinite(values).all():
-            raise ValueError(f"{name}: start values must be finite, got {start!r}")
+        if type(start) is float or type(start) is int:  # (the common case, without NumPy's calls)
+            if not math.isfinite(start):
+                raise ValueError(f"{name}: start values must be finite, got {start!r}")
+            values = [float(start)] * len(names)
+        else:
+            values = np.broadcast_to(np.asarray(start, dtype=float), (len(names),))
+            if not np.isfinite(values).all():
+                raise ValueError(f"{name}: start values must be finite, got {start!r}")
         causality = _as_enum(Fmi2Causality, causality)
         first = self.r.size
+        self._register(Real, names, causality, description, variability, initial, first=first)
         self.r = np.concatenate([self.r, values])
-        for k, scalar in enumerate(names):
-            self._register(Real, scalar, causality, description, variability, initial,
-                           index=first + k)
-            self._units.append(unit)
-            self._names.append(scalar)
+        self._units.extend([unit] * len(names))
+        self._names.extend(names)
         if causality == Fmi2Causality.output:
             self._output_index = np.append(self._output_index, np.arange(first, self.r.size))
         return slice(first, self.r.size)
@@ -417,43 +420,64 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
     def _add_other(self, var_type, convert, name, causality, description, start, variability,
                    initial) -> None:
-        self._register(var_type, name, _as_enum(Fmi2Causality, causality), description,
+        self._register(var_type, [name], _as_enum(Fmi2Causality, causality), description,
                        variability, initial, convert=convert)
         self.iv[name] = convert(start)
         self._convert[name] = convert
 
-    def _register(self, var_type, name, causality, description, variability, initial,
-                  index: int = -1, convert=None) -> None:
-        """Create and register one scalar; ``index`` >= 0 for Reals, else ``convert``."""
+    def _register(self, var_type, names, causality, description, variability, initial,
+                  first: int = -1, convert=None) -> None:
+        """Create and register the scalars ``names`` of one type and causality, all at once.
+
+        Reals (``first`` >= 0, their first buffer index; the indices follow in order) or
+        one other variable (``convert``).  The variables are pythonfmu's own classes with the
+        attributes its ``ScalarVariable.__init__`` and ``Fmi2Slave.register_variable(var,
+        nested=False)`` give them (same attribute order, so the same model description), made
+        directly: the per-variable constructor calls and checks were most of the start-up of
+        a controller instance (1254 variables)."""
         if not description:
-            raise ValueError(f"{name}: every variable needs a description")
-        if name in self._registered:
-            raise ValueError(f"{name}: already registered")
-        self._registered.add(name)
+            raise ValueError(f"{names[0]}: every variable needs a description")
+        registered = self._registered
+        if not registered.isdisjoint(names):
+            taken = next(n for n in names if n in registered)
+            raise ValueError(f"{taken}: already registered")
+        registered.update(names)
         variability, initial = _defaults(causality, _as_enum(Fmi2Variability, variability),
                                          _as_enum(Fmi2Initial, initial), var_type is Real)
-        if index >= 0:
-            getter = partial(self._get_scalar, index)
-            setter = partial(self._set_scalar, index)
+        n = len(names)
+        vr0 = len(self.vars)
+        if first >= 0:
+            get, put = self._get_scalar, self._set_scalar
+            accessors = [(partial(get, i), partial(put, i)) for i in range(first, first + n)]
         else:
-            getter = partial(self.iv.__getitem__, name)
-            setter = partial(self._set_other, name, convert)
-        var = var_type(name, causality=causality, description=description, variability=variability,
-                       initial=initial, getter=getter, setter=setter)
-        self.register_variable(var, nested=False)
-        self._vr_to_index.append(index)  # (lists: np.append per variable made registration quadratic)
+            (name,) = names
+            accessors = [(partial(self.iv.__getitem__, name), partial(self._set_other, name, convert))]
+        new, vars_ = object.__new__, self.vars
+        own_attrs = f"_{var_type.__name__}__attrs"  # the start of Real/Integer/Boolean/String
+        for vr, name, (getter, setter) in zip(range(vr0, vr0 + n), names, accessors):
+            var = new(var_type)
+            var.__dict__ = {
+                "getter": getter, "setter": setter, "local_name": name.rpartition(".")[2],
+                "_ScalarVariable__attrs": {"name": name, "valueReference": vr, "description": description,
+                                           "causality": causality, "variability": variability,
+                                           "initial": initial},
+                own_attrs: {"start": None}}
+            vars_[vr] = var
+        if first >= 0:  # (lists: np.append per variable made registration quadratic)
+            self._vr_to_index.extend(range(first, first + n))
+            self._index_to_vr.extend(range(vr0, vr0 + n))
+        else:
+            self._vr_to_index.append(-1)
         for mode, ok in _settable_modes(causality, variability, initial).items():
-            self._settable[mode].append(ok)
+            self._settable[mode].extend([ok] * n)
         self._tables = self._view = self._bytes = None
         self._index_cache.clear()  # (its references stay valid, but the fast paths use the views)
         self._other_cache.clear()
-        if index >= 0:
-            self._index_to_vr.append(var.value_reference)
         if causality == Fmi2Causality.parameter:
-            if index >= 0:
-                self._param_index.append(index)
+            if first >= 0:
+                self._param_index.extend(range(first, first + n))
             else:
-                self._param_names.append(name)
+                self._param_names.extend(names)
 
     def _get_scalar(self, index: int) -> float:
         return float(self.r[index])
