@@ -279,6 +279,17 @@ def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
     return lambda r, view: r[index].tolist()
 
 
+def _names_getter(names: list[str]) -> Callable[[dict], list]:
+    """A function of a dict that returns its values at ``names``, as a new list."""
+    if not names:
+        return lambda iv: []
+    if len(names) == 1:
+        (name,) = names
+        return lambda iv: [iv[name]]
+    pick = operator.itemgetter(*names)
+    return lambda iv: list(pick(iv))
+
+
 class StateError(ValueError):
     """An FMU state that cannot be restored into this instance."""
 
@@ -321,7 +332,9 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._output_index = np.zeros(0, dtype=np.intp)
         self._registered: set[str] = set()
         self._index_cache: dict[tuple[int, ...] | bytes, _RealRefs] = {}
-        self._other_cache: dict[tuple, tuple[str, ...]] = {}  # (type, references) -> iv names
+        # per type: references -> reader of their values in iv (_names_getter)
+        self._other_cache: dict[type, dict[tuple, Callable[[dict], list]]] = {
+            Integer: {}, Boolean: {}, String: {}}
         self._index_to_vr: list[int] = []  # per buffer index
         self._settable: dict[str, list[bool]] = {mode: [] for mode in MODES}  # per value reference
         self._tables: tuple | None = None  # the two above as arrays, made on first lookup
@@ -472,7 +485,8 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             self._settable[mode].extend([ok] * n)
         self._tables = self._view = self._bytes = None
         self._index_cache.clear()  # (its references stay valid, but the fast paths use the views)
-        self._other_cache.clear()
+        for cache in self._other_cache.values():
+            cache.clear()
         if causality == Fmi2Causality.parameter:
             if first >= 0:
                 self._param_index.extend(range(first, first + n))
@@ -612,12 +626,21 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
                 "exact-start variables before initialisation ends; tunable parameters)"]
 
     def get_integer(self, vrs: Sequence[int]) -> list[int]:
+        get = self._other_cache[Integer].get(tuple(vrs))
+        if get is not None:  # (the cache lookup of _get_other inlined: the master's every call)
+            return get(self.iv)
         return self._get_other("fmi2GetInteger", Integer, vrs, 0)
 
     def get_boolean(self, vrs: Sequence[int]) -> list[bool]:
+        get = self._other_cache[Boolean].get(tuple(vrs))
+        if get is not None:
+            return get(self.iv)
         return self._get_other("fmi2GetBoolean", Boolean, vrs, False)
 
     def get_string(self, vrs: Sequence[int]) -> list[str]:
+        get = self._other_cache[String].get(tuple(vrs))
+        if get is not None:
+            return get(self.iv)
         return self._get_other("fmi2GetString", String, vrs, "")
 
     def set_integer(self, vrs: Sequence[int], values: Sequence[int]) -> None:
@@ -632,12 +655,9 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
     def _get_other(self, function: str, var_type, vrs, default) -> list:
         """Values of Integer/Boolean/String variables; ``default`` (logged) for bad references.
 
-        The names of the last :data:`INDEX_CACHE_SIZE` good reference lists are cached."""
-        key = (var_type, tuple(vrs))
-        names = self._other_cache.get(key)
+        A reader of the values by name (:func:`_names_getter`) is cached for each of the last
+        :data:`INDEX_CACHE_SIZE` good reference lists of each type (the getters look it up)."""
         iv = self.iv
-        if names is not None:
-            return [iv[name] for name in names]
         out, ok = [], True
         for vr in vrs:
             var = self.vars.get(int(vr))
@@ -649,9 +669,10 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if not ok:
             self._refuse(function, self._bad_refs(vrs, var_type), f"{default!r} returned for them")
         else:
-            if len(self._other_cache) >= INDEX_CACHE_SIZE:
-                self._other_cache.clear()
-            self._other_cache[key] = tuple(self.vars[int(vr)].name for vr in vrs)
+            cache = self._other_cache[var_type]
+            if len(cache) >= INDEX_CACHE_SIZE:
+                cache.clear()
+            cache[tuple(vrs)] = _names_getter([self.vars[int(vr)].name for vr in vrs])
         return out
 
     def _set_others(self, function: str, var_type, vrs, values) -> None:

@@ -201,3 +201,50 @@ def test_registering_after_a_transfer_keeps_both_paths_on_the_current_buffer():
     assert s.get_real(first + more) == [5.0] * 20 + [4.0] * 30
     np.testing.assert_array_equal(s.r, [5.0] * 20 + [4.0] * 30)
     assert not s._pending
+
+
+def _other_vrs(s, var_type):
+    return [vr for vr, v in s.vars.items() if type(v).__name__ == var_type]
+
+
+@pytest.mark.parametrize("var_type", ("Integer", "Boolean"))
+@pytest.mark.parametrize("n", (0, 1, 2, 3, 7))
+def test_cached_integer_and_boolean_reads_equal_the_value_by_value_path(slave, var_type, n):
+    """The cached reader returns what the first (uncached) call returns, new values each time,
+    with repeated references, and a new list (which the caller may keep)."""
+    rng = np.random.default_rng(n)
+    pool = _other_vrs(slave, var_type)
+    vrs = [int(v) for v in rng.choice(pool, n)] if n else []  # with repeats
+    get = slave.get_integer if var_type == "Integer" else slave.get_boolean
+    for round_ in range(4):
+        for vr in pool:
+            name = slave.vars[vr].name
+            slave.iv[name] = bool(rng.integers(2)) if var_type == "Boolean" else int(rng.integers(-9, 99))
+        want = [slave.iv[slave.vars[v].name] for v in vrs]
+        first, second = get(_fresh(vrs)), get(_fresh(vrs))
+        assert first == second == want
+        assert [type(v) for v in second] == [type(v) for v in want]
+        assert type(second) is list and second is not first
+        second.append(0)  # the caller's list: the next call is unaffected
+    assert not slave._pending
+
+
+def test_cached_reads_refuse_bad_references_and_follow_a_new_registration(slave):
+    vr = {v.name: k for k, v in slave.vars.items()}
+    _, status, iterations, saturated = DIAGNOSTICS
+    ints = [vr[status], vr[iterations]]
+    assert slave.get_integer(ints) == slave.get_integer(_fresh(ints)) == [-1, 0]  # cached now
+    for bad, want in ((len(slave.vars) + 3, "unknown value reference(s)"), (vr[saturated], "not Integer"),
+                      (vr["tauR"], "not Integer")):
+        for _ in range(2):  # never cached: refused each time, with the same message
+            assert slave.get_integer(_fresh(ints + [bad])) == [-1, 0, 0]
+            assert "fmi2GetInteger" in slave._pending[-1] and want in slave._pending[-1]
+        assert slave._pending[-1] == slave._pending[-2]
+    assert slave.get_boolean(_fresh(ints)) == [False, False] and "not Boolean" in slave._pending[-1]
+    slave._pending.clear()
+    new = len(slave.vars)
+    assert slave.get_integer([new]) == [0] and "unknown value reference(s) [%d]" % new in slave._pending[-1]
+    slave._pending.clear()
+    slave.add_integer("late", "output", "Registered after the first reads", start=5, initial="exact")
+    assert slave.get_integer([new]) == slave.get_integer([new]) == [5]
+    assert slave.get_integer(_fresh(ints)) == [-1, 0] and not slave._pending
