@@ -121,6 +121,8 @@ from wmr.params import RobotParams
 #: name of the file, under the FMU's ``resources/``, that holds the source hash
 SOURCE_HASH_FILE = "source_hash.txt"
 
+_INF = math.inf
+
 #: number of distinct value-reference lists whose buffer indices are cached
 INDEX_CACHE_SIZE = 256
 
@@ -330,6 +332,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._units: list[str] = []  # per buffer index
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
+        self._output_view: np.ndarray | None = None  # made by the first do_step (_outputs)
         self._registered: set[str] = set()
         self._index_cache: dict[tuple[int, ...] | bytes, _RealRefs] = {}
         # per type: references -> reader of their values in iv (_names_getter)
@@ -410,6 +413,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         first = self.r.size
         self._register(Real, names, causality, description, variability, initial, first=first)
         self.r = np.concatenate([self.r, values])
+        self._output_view = None  # (a view of the old buffer)
         self._units.extend([unit] * len(names))
         self._names.extend(names)
         if causality == Fmi2Causality.output:
@@ -841,36 +845,62 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         instance, after a refused call since the last step, or with a step size
         that is not finite and positive; discards an exception from :meth:`step`
         (logged with its traceback) and non-finite Real outputs.
+
+        The common case (every check passes) is one chained test, then :meth:`refuse_step`;
+        anything else goes through the checks one by one (:meth:`_step_refusal`), with their
+        messages.
         """
-        if self._mode != STEP:
-            when = "after fmi2Terminate" if self._mode == TERMINATED else "before initialisation ended"
-            return self._discard(f"fmi2DoStep called {when} ({self._mode} mode)")
-        if self._failure is not None:
-            return self._discard(f"fmi2DoStep on an unusable instance: {self._failure}")
-        if self._pending:
-            refused = " | ".join(self._pending)
-            self._pending.clear()
-            return self._discard(f"step at t={current_time!r} s not taken: refused call(s) since the "
-                                 f"last step: {refused}")
-        if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
-            return self._discard(f"invalid step t={current_time!r} s, h={step_size!r} s "
-                                 "(need finite t and finite h > 0)")
-        if step_size > self.max_step_size:
-            return self._discard(f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
-                                 f"takes ({self.max_step_size:g} s)")
-        refused = self.refuse_step(current_time, step_size)
+        if (self._mode == STEP and self._failure is None and not self._pending
+                and -_INF < current_time < _INF and 0.0 < step_size < _INF
+                and step_size <= self.max_step_size):
+            refused = self.refuse_step(current_time, step_size)
+        else:
+            refused = self._step_refusal(current_time, step_size)
         if refused is not None:
             return self._discard(refused)
         try:
             self.step(current_time, step_size)
         except Exception:
             return self._discard(f"step at t={current_time!r} s failed:\n{traceback.format_exc()}")
-        outputs = self.r[self._output_index]
+        outputs = self._output_view
+        if outputs is None:
+            outputs = self._outputs()
+        # (a dot product with zeros would be cheaper, but warns on inf * 0)
         if np.count_nonzero(np.isfinite(outputs)) != outputs.size:  # (a third of .all()'s cost)
             bad = ~np.isfinite(outputs)
             names = [self._names[i] for i in self._output_index[bad]]
             return self._discard(f"step at t={current_time!r} s gave non-finite outputs {names}")
         return True
+
+    def _step_refusal(self, current_time: float, step_size: float) -> str | None:
+        """Why fmi2DoStep does not step now, checked in order (clears the refused calls it
+        reports), or None."""
+        if self._mode != STEP:
+            when = "after fmi2Terminate" if self._mode == TERMINATED else "before initialisation ended"
+            return f"fmi2DoStep called {when} ({self._mode} mode)"
+        if self._failure is not None:
+            return f"fmi2DoStep on an unusable instance: {self._failure}"
+        if self._pending:
+            refused = " | ".join(self._pending)
+            self._pending.clear()
+            return (f"step at t={current_time!r} s not taken: refused call(s) since the "
+                    f"last step: {refused}")
+        if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
+            return (f"invalid step t={current_time!r} s, h={step_size!r} s "
+                    "(need finite t and finite h > 0)")
+        if step_size > self.max_step_size:
+            return (f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
+                    f"takes ({self.max_step_size:g} s)")
+        return self.refuse_step(current_time, step_size)
+
+    def _outputs(self) -> np.ndarray:
+        """The Real outputs' values; when they are consecutive in :attr:`r`, a view of them, kept
+        in ``_output_view`` (until a registration reallocates the buffer)."""
+        span = _span(self._output_index)
+        if span is None:
+            return self.r[self._output_index]
+        self._output_view = self.r[span]
+        return self._output_view
 
     def _discard(self, msg: str) -> bool:
         self.log(f"{self.instance_name}: {msg}", Fmi2Status.error)

@@ -269,3 +269,52 @@ def test_version_is_the_source_hash_from_resources(tmp_path, robot):
 def test_base_stays_abstract():
     with pytest.raises(TypeError):
         FormationSlave(instance_name="b")
+
+
+class _Scattered(_Demo):
+    """_Demo with a second output block after an input: its outputs are not consecutive in r."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.v = self.add_real_array("v", 2, "input", "m", "Second input [m]")
+        self.z = self.add_real_array("z", 2, "output", "m", "Second output [m]")
+
+
+@pytest.mark.parametrize("cls", [_Demo, _Scattered])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_do_step_discards_a_non_finite_value_in_any_output(monkeypatch, cls, bad):
+    slave = cls(instance_name="d", resources=".")
+    slave.exit_initialization_mode()
+    assert slave.do_step(0.0, 0.05) is True  # the output check is made here
+    outputs = slave._output_index.tolist()
+    assert (cls is _Demo) == (outputs == list(range(outputs[0], outputs[-1] + 1)))
+    for k in outputs + ["two"]:
+        picked = [outputs[0], outputs[-1]] if k == "two" else [k]
+
+        def step(t, h, picked=picked):
+            slave.r[slave._output_index] = 1.7e308  # finite (their sum is not)
+            slave.r[picked] = bad
+
+        monkeypatch.setattr(slave, "step", step)
+        assert slave.do_step(0.0, 0.05) is False
+        names = [slave._names[i] for i in picked]
+        assert slave.log_queue[-1].msg.endswith(f"gave non-finite outputs {names}")
+        monkeypatch.setattr(slave, "step", lambda t, h: slave.r.__setitem__(slave._output_index, -1.7e308))
+        assert slave.do_step(0.0, 0.05) is True
+
+
+@pytest.mark.parametrize("t, h, want", [
+    (0.0, 0.0, "invalid step t=0.0 s, h=0.0 s (need finite t and finite h > 0)"),
+    (0.0, -0.05, "invalid step t=0.0 s, h=-0.05 s"),
+    (0.0, math.inf, "invalid step t=0.0 s, h=inf s"),
+    (0.0, math.nan, "invalid step t=0.0 s, h=nan s"),
+    (math.nan, 0.05, "invalid step t=nan s, h=0.05 s"),
+    (-math.inf, 0.05, "invalid step t=-inf s, h=0.05 s"),
+    (0.0, 61.0, "step size h=61.0 s at t=0.0 s is larger than this FMU takes (60 s)"),
+])
+def test_do_step_refuses_bad_steps_with_their_reasons(robot, t, h, want):
+    robot.exit_initialization_mode()
+    before = robot.r.tobytes()
+    assert robot.do_step(t, h) is False
+    assert want in robot.log_queue[-1].msg and robot.r.tobytes() == before
+    assert robot.do_step(0.0, 60.0) is True  # the largest step it takes
