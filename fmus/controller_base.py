@@ -42,6 +42,16 @@ def _block(slave, names, n, causality, units, desc):
     return np.array(rows)
 
 
+def _view(r, index):
+    """The elements ``index`` (an array of consecutive indices, in C order) of ``r``, as a view
+    of the same shape."""
+    flat = index.ravel()
+    first = int(flat[0])
+    if flat.tolist() != list(range(first, first + flat.size)):
+        raise ValueError("the outputs of a controller are registered one after the other")
+    return r[first:first + flat.size].reshape(index.shape)
+
+
 class ControllerSlave(FormationSlave):
     """Shared ports and parameters of every controller FMU, and its kind's tuning parameters."""
 
@@ -178,6 +188,13 @@ class ControllerSlave(FormationSlave):
         rows = np.minimum(np.arange(PREVIEW), preview_used(horizon) - 1)
         self._ref_read = np.ascontiguousarray(self._ref[:, rows])  # (C order gathers faster)
         self._nb_plan_read = np.ascontiguousarray(self._nb_plan[:, :, rows])
+        # the slots in use, cut once (n_neighbours is fixed after initialisation)
+        m = self.n_nb
+        self._nb_in = (self._nb_state[:m].copy(), self._nb_ref[:m].copy(), self._nb_t0[:m].copy(),
+                       np.ascontiguousarray(self._nb_plan_read[:m]))
+        # the outputs as views of the buffer (final once registration is over), written in place
+        self._tau_out = _view(self.r, self._tau)
+        self._plan_out = _view(self.r, self._plan)
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
     def refuse_step(self, t: float, h: float) -> str | None:
@@ -192,16 +209,17 @@ class ControllerSlave(FormationSlave):
 
     def inputs(self, t: float) -> ControllerInputs:
         """Current input ports as a :class:`ControllerInputs`."""
-        m = self.n_nb
+        r = self.r
+        nb_state, nb_ref, nb_t0, nb_plan = self._nb_in
         return ControllerInputs(
             t=t,
-            state=self.r[self._state],
-            ref=self.r[self._ref_read].T,
-            nb_state=self.r[self._nb_state[:m]],
-            nb_ref=self.r[self._nb_ref[:m]],
-            nb_plan_t0=self.r[self._nb_t0[:m]],
-            nb_plan=np.transpose(self.r[self._nb_plan_read[:m]], (0, 2, 1)),
-            state_std=self.r[self._state_std],
+            state=r[self._state],
+            ref=r[self._ref_read].T,
+            nb_state=r[nb_state],
+            nb_ref=r[nb_ref],
+            nb_plan_t0=r[nb_t0],
+            nb_plan=r[nb_plan].transpose(0, 2, 1),
+            state_std=r[self._state_std],
             obstacles=self.obstacles(),
         )
 
@@ -223,9 +241,9 @@ class ControllerSlave(FormationSlave):
         start = time.perf_counter()
         out = self.ctrl.compute(self.inputs(t))
         self.r[self._solve_time] = time.perf_counter() - start
-        self.r[self._tau] = out.tau
+        self._tau_out[...] = out.tau
         self.r[self._plan_t0] = out.plan_t0
-        self.r[self._plan] = out.plan.T
+        self._plan_out[...] = out.plan.T
         _, status, iterations, saturated = DIAGNOSTICS
         self.iv[status] = int(out.status)
         self.iv[iterations] = int(out.iterations)
