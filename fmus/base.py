@@ -329,6 +329,8 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self.r = np.zeros(0)
         self.iv: dict[str, int | bool | str] = {}
         self._vr_to_index: list[int] = []  # per value reference, -1 for non-Real
+        self._vr_names: list[str] = []  # per value reference
+        self._vr_types: list[type] = []  # per value reference: Real, Integer, Boolean or String
         self._units: list[str] = []  # per buffer index
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
@@ -444,14 +446,14 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
     def _register(self, var_type, names, causality, description, variability, initial,
                   first: int = -1, convert=None) -> None:
-        """Create and register the scalars ``names`` of one type and causality, all at once.
+        """Register the scalars ``names`` of one type and causality, all at once.
 
         Reals (``first`` >= 0, their first buffer index; the indices follow in order) or
-        one other variable (``convert``).  The variables are pythonfmu's own classes with the
-        attributes its ``ScalarVariable.__init__`` and ``Fmi2Slave.register_variable(var,
-        nested=False)`` give them (same attribute order, so the same model description), made
-        directly: the per-variable constructor calls and checks were most of the start-up of
-        a controller instance (1254 variables)."""
+        one other variable (``convert``).  What the FMI calls need (name and type per value
+        reference, buffer indices, settable modes) goes into tables now; the pythonfmu
+        variable objects of :attr:`vars` are made when it is first read (:meth:`_build_vars`;
+        the model description, error messages, never a transfer), which was most of the
+        start-up of a controller instance (1254 variables)."""
         if not description:
             raise ValueError(f"{names[0]}: every variable needs a description")
         registered = self._registered
@@ -462,24 +464,10 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         variability, initial = _defaults(causality, _as_enum(Fmi2Variability, variability),
                                          _as_enum(Fmi2Initial, initial), var_type is Real)
         n = len(names)
-        vr0 = len(self.vars)
-        if first >= 0:
-            get, put = self._get_scalar, self._set_scalar
-            accessors = [(partial(get, i), partial(put, i)) for i in range(first, first + n)]
-        else:
-            (name,) = names
-            accessors = [(partial(self.iv.__getitem__, name), partial(self._set_other, name, convert))]
-        new, vars_ = object.__new__, self.vars
-        own_attrs = f"_{var_type.__name__}__attrs"  # the start of Real/Integer/Boolean/String
-        for vr, name, (getter, setter) in zip(range(vr0, vr0 + n), names, accessors):
-            var = new(var_type)
-            var.__dict__ = {
-                "getter": getter, "setter": setter, "local_name": name.rpartition(".")[2],
-                "_ScalarVariable__attrs": {"name": name, "valueReference": vr, "description": description,
-                                           "causality": causality, "variability": variability,
-                                           "initial": initial},
-                own_attrs: {"start": None}}
-            vars_[vr] = var
+        vr0 = len(self._vr_names)
+        self._unbuilt.append((var_type, names, vr0, first, convert, causality, description, variability, initial))
+        self._vr_names.extend(names)
+        self._vr_types.extend([var_type] * n)
         if first >= 0:  # (lists: np.append per variable made registration quadratic)
             self._vr_to_index.extend(range(first, first + n))
             self._index_to_vr.extend(range(vr0, vr0 + n))
@@ -496,6 +484,49 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
                 self._param_index.extend(range(first, first + n))
             else:
                 self._param_names.extend(names)
+
+    @property
+    def vars(self) -> dict[int, ScalarVariable]:
+        """pythonfmu's table of the variables, value reference -> variable (made on first use)."""
+        if self._unbuilt:
+            self._build_vars()
+        return self._vars
+
+    @vars.setter
+    def vars(self, value) -> None:  # (Fmi2Slave.__init__ sets the empty table)
+        self._vars = value
+        self._unbuilt: list[tuple] = []  # registrations whose variable objects are not made yet
+
+    def _build_vars(self) -> None:
+        """Make the variables registered since the last call: pythonfmu's own classes with the
+        attributes its ``ScalarVariable.__init__`` and ``Fmi2Slave.register_variable(var,
+        nested=False)`` give them (same attribute order, so the same model description),
+        their getters and setters reading and writing the variable."""
+        new, vars_, get, put = object.__new__, self._vars, self._get_scalar, self._set_scalar
+        for var_type, names, vr0, first, convert, causality, description, variability, initial in self._unbuilt:
+            if first >= 0:
+                accessors = [(partial(get, i), partial(put, i)) for i in range(first, first + len(names))]
+            else:
+                (name,) = names
+                accessors = [(partial(self.iv.__getitem__, name), partial(self._set_other, name, convert))]
+            own_attrs = f"_{var_type.__name__}__attrs"  # the start of Real/Integer/Boolean/String
+            for vr, name, (getter, setter) in zip(range(vr0, vr0 + len(names)), names, accessors):
+                var = new(var_type)
+                var.__dict__ = {
+                    "getter": getter, "setter": setter, "local_name": name.rpartition(".")[2],
+                    "_ScalarVariable__attrs": {"name": name, "valueReference": vr, "description": description,
+                                               "causality": causality, "variability": variability,
+                                               "initial": initial},
+                    own_attrs: {"start": None}}
+                vars_[vr] = var
+        self._unbuilt.clear()
+
+    def _var_of(self, vr, var_type) -> str | None:
+        """The name of variable ``vr`` when it is one of ``var_type`` (else None)."""
+        vr = int(vr)
+        if 0 <= vr < len(self._vr_names) and issubclass(self._vr_types[vr], var_type):
+            return self._vr_names[vr]
+        return None
 
     def _get_scalar(self, index: int) -> float:
         return float(self.r[index])
@@ -547,9 +578,10 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
     def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
         """Describe the references of ``vrs`` that are unknown or not of ``var_type``."""
-        unknown = [int(vr) for vr in vrs if int(vr) not in self.vars]
-        wrong = [f"{self.vars[int(vr)].name} (valueReference {int(vr)})" for vr in vrs
-                 if int(vr) in self.vars and not isinstance(self.vars[int(vr)], var_type)]
+        n = len(self._vr_names)
+        unknown = [int(vr) for vr in vrs if not 0 <= int(vr) < n]
+        wrong = [f"{self._vr_names[int(vr)]} (valueReference {int(vr)})" for vr in vrs
+                 if 0 <= int(vr) < n and not issubclass(self._vr_types[int(vr)], var_type)]
         out = [f"unknown value reference(s) {unknown}"] if unknown else []
         if wrong:
             out.append(f"not {var_type.__name__} variable(s): {', '.join(wrong)}")
@@ -664,9 +696,9 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         iv = self.iv
         out, ok = [], True
         for vr in vrs:
-            var = self.vars.get(int(vr))
-            if isinstance(var, var_type):
-                out.append(iv[var.name])
+            name = self._var_of(vr, var_type)
+            if name is not None:
+                out.append(iv[name])
             else:
                 out.append(default)
                 ok = False
@@ -676,7 +708,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             cache = self._other_cache[var_type]
             if len(cache) >= INDEX_CACHE_SIZE:
                 cache.clear()
-            cache[tuple(vrs)] = _names_getter([self.vars[int(vr)].name for vr in vrs])
+            cache[tuple(vrs)] = _names_getter([self._vr_names[int(vr)] for vr in vrs])
         return out
 
     def _set_others(self, function: str, var_type, vrs, values) -> None:
@@ -688,7 +720,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if refused:
             return self._refuse(function, refused)
         for vr, value in zip(vrs, values):
-            name = self.vars[int(vr)].name
+            name = self._vr_names[int(vr)]
             self.iv[name] = self._convert[name](value)
         return None
 

@@ -77,3 +77,17 @@ def test_a_name_registered_twice_or_without_description_is_refused():
     assert len(slave.vars) == count
     sl = slave.add_real_array("y", 2, "input", "m", "y [m]", start=[1.0, 2.0])
     assert slave.r[sl].tolist() == [1.0, 2.0] and len(slave.vars) == count + 2
+
+
+def test_variables_registered_after_a_read_of_vars_join_it_in_order():
+    slave = HoldTorque(instance_name="c", resources=None)
+    first = dict(slave.vars)
+    assert all(slave.vars[vr] is var for vr, var in first.items())  # made once
+    slave.add_real_array("extra", 3, "input", "m", "Extra input [m]", start=[1.0, 2.0, 3.0])
+    slave.add_integer("extra_count", "parameter", "Extra count", start=4)
+    n = len(first)
+    assert list(slave.vars) == list(range(n + 4))
+    assert [slave.vars[n + k].name for k in range(4)] == ["extra[1]", "extra[2]", "extra[3]", "extra_count"]
+    assert [slave.vars[n + k].getter() for k in range(4)] == [1.0, 2.0, 3.0, 4]
+    assert all(slave.vars[vr] is var for vr, var in first.items())
+    assert slave.get_real([n, n + 2]) == [1.0, 3.0] and slave.get_integer([n + 3]) == [4]
