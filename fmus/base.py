@@ -557,7 +557,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
     def _lookup_real_refs(self, vrs: tuple[int, ...]) -> _RealRefs:
         if self._tables is None:
             self._tables = (np.array(self._vr_to_index, dtype=np.intp),
-                            {m: np.array(ok, dtype=bool) for m, ok in self._settable.items()})
+                            np.array([self._settable[m] for m in MODES], dtype=bool))  # (mode, vr)
             # views of the buffer for the fast paths (r is final once registration ends; a
             # registration resets them with the cache)
             self._view = memoryview(self.r)
@@ -571,7 +571,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
         span = _span(index)
-        return _RealRefs(index, vr, {m: bool(settable[m][vr].all()) for m in MODES},
+        return _RealRefs(index, vr, dict(zip(MODES, settable[:, vr].all(axis=1).tolist())),
                          struct.Struct(f"{vr.size}d"),  # (native: a fifth cheaper than "=")
                          None if span is None else slice(8 * span.start, 8 * span.stop),
                          _list_getter(index))
