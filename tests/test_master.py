@@ -353,3 +353,11 @@ def test_per_step_cost_of_five_trivial_fmus(fmus):
                              .run().step_wall_times) / len(components) * 1e6 for _ in range(3)]
         print(f"\n{stepping}: {min(medians):.2f} us per FMU per step (5 FMUs, 2000 steps, median step)")
         assert min(medians) < 100.0
+
+
+def test_parameters_are_set_in_one_call_per_type_in_their_order():
+    calls = master_module._parameter_calls([("Real", 4, 1.5), ("Integer", 2, 3), ("Real", 1, -2.0),
+                                            ("Enumeration", 7, 1), ("Boolean", 9, True), ("String", 3, "s")])
+    assert calls == {"Real": ([4, 1], [1.5, -2.0]), "Integer": ([2, 7], [3, 1]), "Boolean": ([9], [True]),
+                     "String": ([3], ["s"])}
+    assert master_module._parameter_calls([]) == {}

@@ -674,6 +674,19 @@ class _Block:
             raise self.slave.fail(_status_reason(self.name, status), status)
 
 
+def _parameter_calls(parameters: Sequence[tuple[str, int, object]]) -> dict[str, tuple[list, list]]:
+    """The parameters ``(type, value reference, value)`` as one ``fmi2Set<type>`` call per type
+    (Enumerations are set as Integers), in their order: type -> (value references, values).
+    One call for a component's parameters instead of one per parameter: each call costs a
+    pythonfmu FMU about 50 us (a new reference list), the paper scenario has about 200."""
+    calls: dict[str, tuple[list, list]] = {}
+    for value_type, vr, value in parameters:
+        vrs, values = calls.setdefault("Integer" if value_type == "Enumeration" else value_type, ([], []))
+        vrs.append(vr)
+        values.append(value)
+    return calls
+
+
 class _Slave:
     """One FMU instance with its prebuilt input and output transfers.
 
@@ -750,10 +763,14 @@ class _Slave:
         fmu = self.fmu
         self._fmpy_call("fmi2SetupExperiment", fmu.setupExperiment, startTime=start_time)
         self._fmpy_call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
-        setters = {"Real": fmu.setReal, "Integer": fmu.setInteger, "Enumeration": fmu.setInteger,
-                   "Boolean": fmu.setBoolean, "String": fmu.setString}
-        for value_type, vr, value in self.plan.parameters:
-            self._fmpy_call(f"fmi2Set{value_type}", setters[value_type], [vr], [value])
+        setters = {"Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean,
+                   "String": fmu.setString}
+        for value_type, (vrs, values) in _parameter_calls(self.plan.parameters).items():
+            if len(set(vrs)) == len(vrs):
+                self._fmpy_call(f"fmi2Set{value_type}", setters[value_type], vrs, values)
+            else:  # the same variable twice (aliases): one by one, so that the last value is kept
+                for vr, value in zip(vrs, values):
+                    self._fmpy_call(f"fmi2Set{value_type}", setters[value_type], [vr], [value])
         self._fmpy_call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
 
     def _fmpy_call(self, function: str, method, *args, **kwargs) -> None:
