@@ -335,6 +335,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
         self._output_view: np.ndarray | None = None  # made by the first do_step (_outputs)
+        self._output_gather = False  # the outputs are not consecutive (found by _outputs)
         self._registered: set[str] = set()
         self._index_cache: dict[tuple[int, ...] | bytes, _RealRefs] = {}
         # per type: references -> reader of their values in iv (_names_getter)
@@ -415,7 +416,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         first = self.r.size
         self._register(Real, names, causality, description, variability, initial, first=first)
         self.r = np.concatenate([self.r, values])
-        self._output_view = None  # (a view of the old buffer)
+        self._output_view, self._output_gather = None, False  # (a view of the old buffer)
         self._units.extend([unit] * len(names))
         self._names.extend(names)
         if causality == Fmi2Causality.output:
@@ -927,12 +928,15 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
     def _outputs(self) -> np.ndarray:
         """The Real outputs' values; when they are consecutive in :attr:`r`, a view of them, kept
-        in ``_output_view`` (until a registration reallocates the buffer)."""
-        span = _span(self._output_index)
-        if span is None:
-            return self.r[self._output_index]
-        self._output_view = self.r[span]
-        return self._output_view
+        in ``_output_view`` (until a registration reallocates the buffer), else a gather (and
+        ``_output_gather`` remembers that they are not)."""
+        if not self._output_gather:
+            span = _span(self._output_index)
+            if span is not None:
+                self._output_view = self.r[span]
+                return self._output_view
+            self._output_gather = True
+        return self.r[self._output_index]
 
     def _discard(self, msg: str) -> bool:
         self.log(f"{self.instance_name}: {msg}", Fmi2Status.error)
