@@ -121,6 +121,8 @@ from wmr.params import RobotParams
 #: name of the file, under the FMU's ``resources/``, that holds the source hash
 SOURCE_HASH_FILE = "source_hash.txt"
 
+_INF = math.inf
+
 #: number of distinct value-reference lists whose buffer indices are cached
 INDEX_CACHE_SIZE = 256
 
@@ -279,6 +281,17 @@ def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
     return lambda r, view: r[index].tolist()
 
 
+def _names_getter(names: list[str]) -> Callable[[dict], list]:
+    """A function of a dict that returns its values at ``names``, as a new list."""
+    if not names:
+        return lambda iv: []
+    if len(names) == 1:
+        (name,) = names
+        return lambda iv: [iv[name]]
+    pick = operator.itemgetter(*names)
+    return lambda iv: list(pick(iv))
+
+
 class StateError(ValueError):
     """An FMU state that cannot be restored into this instance."""
 
@@ -316,12 +329,18 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         self.r = np.zeros(0)
         self.iv: dict[str, int | bool | str] = {}
         self._vr_to_index: list[int] = []  # per value reference, -1 for non-Real
+        self._vr_names: list[str] = []  # per value reference
+        self._vr_types: list[type] = []  # per value reference: Real, Integer, Boolean or String
         self._units: list[str] = []  # per buffer index
         self._names: list[str] = []  # per buffer index
         self._output_index = np.zeros(0, dtype=np.intp)
+        self._output_view: np.ndarray | None = None  # made by the first do_step (_outputs)
+        self._output_gather = False  # the outputs are not consecutive (found by _outputs)
         self._registered: set[str] = set()
         self._index_cache: dict[tuple[int, ...] | bytes, _RealRefs] = {}
-        self._other_cache: dict[tuple, tuple[str, ...]] = {}  # (type, references) -> iv names
+        # per type: references -> reader of their values in iv (_names_getter)
+        self._other_cache: dict[type, dict[tuple, Callable[[dict], list]]] = {
+            Integer: {}, Boolean: {}, String: {}}
         self._index_to_vr: list[int] = []  # per buffer index
         self._settable: dict[str, list[bool]] = {mode: [] for mode in MODES}  # per value reference
         self._tables: tuple | None = None  # the two above as arrays, made on first lookup
@@ -385,17 +404,21 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if unit not in UNITS:
             raise ValueError(f"{name}: unit {unit!r} is not one of {sorted(UNITS)}")
         names = [name] if n is None else [f"{name}[{k + 1}]" for k in range(n)]
-        values = np.broadcast_to(np.asarray(start, dtype=float), (len(names),))
-        if not np.isfinite(values).all():
-            raise ValueError(f"{name}: start values must be finite, got {start!r}")
+        if type(start) is float or type(start) is int:  # (the common case, without NumPy's calls)
+            if not math.isfinite(start):
+                raise ValueError(f"{name}: start values must be finite, got {start!r}")
+            values = [float(start)] * len(names)
+        else:
+            values = np.broadcast_to(np.asarray(start, dtype=float), (len(names),))
+            if not np.isfinite(values).all():
+                raise ValueError(f"{name}: start values must be finite, got {start!r}")
         causality = _as_enum(Fmi2Causality, causality)
         first = self.r.size
+        self._register(Real, names, causality, description, variability, initial, first=first)
         self.r = np.concatenate([self.r, values])
-        for k, scalar in enumerate(names):
-            self._register(Real, scalar, causality, description, variability, initial,
-                           index=first + k)
-            self._units.append(unit)
-            self._names.append(scalar)
+        self._output_view, self._output_gather = None, False  # (a view of the old buffer)
+        self._units.extend([unit] * len(names))
+        self._names.extend(names)
         if causality == Fmi2Causality.output:
             self._output_index = np.append(self._output_index, np.arange(first, self.r.size))
         return slice(first, self.r.size)
@@ -417,43 +440,94 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
 
     def _add_other(self, var_type, convert, name, causality, description, start, variability,
                    initial) -> None:
-        self._register(var_type, name, _as_enum(Fmi2Causality, causality), description,
+        self._register(var_type, [name], _as_enum(Fmi2Causality, causality), description,
                        variability, initial, convert=convert)
         self.iv[name] = convert(start)
         self._convert[name] = convert
 
-    def _register(self, var_type, name, causality, description, variability, initial,
-                  index: int = -1, convert=None) -> None:
-        """Create and register one scalar; ``index`` >= 0 for Reals, else ``convert``."""
+    def _register(self, var_type, names, causality, description, variability, initial,
+                  first: int = -1, convert=None) -> None:
+        """Register the scalars ``names`` of one type and causality, all at once.
+
+        Reals (``first`` >= 0, their first buffer index; the indices follow in order) or
+        one other variable (``convert``).  What the FMI calls need (name and type per value
+        reference, buffer indices, settable modes) goes into tables now; the pythonfmu
+        variable objects of :attr:`vars` are made when it is first read (:meth:`_build_vars`;
+        the model description, error messages, never a transfer), which was most of the
+        start-up of a controller instance (1254 variables)."""
         if not description:
-            raise ValueError(f"{name}: every variable needs a description")
-        if name in self._registered:
-            raise ValueError(f"{name}: already registered")
-        self._registered.add(name)
+            raise ValueError(f"{names[0]}: every variable needs a description")
+        registered = self._registered
+        if not registered.isdisjoint(names):
+            taken = next(n for n in names if n in registered)
+            raise ValueError(f"{taken}: already registered")
+        registered.update(names)
         variability, initial = _defaults(causality, _as_enum(Fmi2Variability, variability),
                                          _as_enum(Fmi2Initial, initial), var_type is Real)
-        if index >= 0:
-            getter = partial(self._get_scalar, index)
-            setter = partial(self._set_scalar, index)
+        n = len(names)
+        vr0 = len(self._vr_names)
+        self._unbuilt.append((var_type, names, vr0, first, convert, causality, description, variability, initial))
+        self._vr_names.extend(names)
+        self._vr_types.extend([var_type] * n)
+        if first >= 0:  # (lists: np.append per variable made registration quadratic)
+            self._vr_to_index.extend(range(first, first + n))
+            self._index_to_vr.extend(range(vr0, vr0 + n))
         else:
-            getter = partial(self.iv.__getitem__, name)
-            setter = partial(self._set_other, name, convert)
-        var = var_type(name, causality=causality, description=description, variability=variability,
-                       initial=initial, getter=getter, setter=setter)
-        self.register_variable(var, nested=False)
-        self._vr_to_index.append(index)  # (lists: np.append per variable made registration quadratic)
+            self._vr_to_index.append(-1)
         for mode, ok in _settable_modes(causality, variability, initial).items():
-            self._settable[mode].append(ok)
+            self._settable[mode].extend([ok] * n)
         self._tables = self._view = self._bytes = None
         self._index_cache.clear()  # (its references stay valid, but the fast paths use the views)
-        self._other_cache.clear()
-        if index >= 0:
-            self._index_to_vr.append(var.value_reference)
+        for cache in self._other_cache.values():
+            cache.clear()
         if causality == Fmi2Causality.parameter:
-            if index >= 0:
-                self._param_index.append(index)
+            if first >= 0:
+                self._param_index.extend(range(first, first + n))
             else:
-                self._param_names.append(name)
+                self._param_names.extend(names)
+
+    @property
+    def vars(self) -> dict[int, ScalarVariable]:
+        """pythonfmu's table of the variables, value reference -> variable (made on first use)."""
+        if self._unbuilt:
+            self._build_vars()
+        return self._vars
+
+    @vars.setter
+    def vars(self, value) -> None:  # (Fmi2Slave.__init__ sets the empty table)
+        self._vars = value
+        self._unbuilt: list[tuple] = []  # registrations whose variable objects are not made yet
+
+    def _build_vars(self) -> None:
+        """Make the variables registered since the last call: pythonfmu's own classes with the
+        attributes its ``ScalarVariable.__init__`` and ``Fmi2Slave.register_variable(var,
+        nested=False)`` give them (same attribute order, so the same model description),
+        their getters and setters reading and writing the variable."""
+        new, vars_, get, put = object.__new__, self._vars, self._get_scalar, self._set_scalar
+        for var_type, names, vr0, first, convert, causality, description, variability, initial in self._unbuilt:
+            if first >= 0:
+                accessors = [(partial(get, i), partial(put, i)) for i in range(first, first + len(names))]
+            else:
+                (name,) = names
+                accessors = [(partial(self.iv.__getitem__, name), partial(self._set_other, name, convert))]
+            own_attrs = f"_{var_type.__name__}__attrs"  # the start of Real/Integer/Boolean/String
+            for vr, name, (getter, setter) in zip(range(vr0, vr0 + len(names)), names, accessors):
+                var = new(var_type)
+                var.__dict__ = {
+                    "getter": getter, "setter": setter, "local_name": name.rpartition(".")[2],
+                    "_ScalarVariable__attrs": {"name": name, "valueReference": vr, "description": description,
+                                               "causality": causality, "variability": variability,
+                                               "initial": initial},
+                    own_attrs: {"start": None}}
+                vars_[vr] = var
+        self._unbuilt.clear()
+
+    def _var_of(self, vr, var_type) -> str | None:
+        """The name of variable ``vr`` when it is one of ``var_type`` (else None)."""
+        vr = int(vr)
+        if 0 <= vr < len(self._vr_names) and issubclass(self._vr_types[vr], var_type):
+            return self._vr_names[vr]
+        return None
 
     def _get_scalar(self, index: int) -> float:
         return float(self.r[index])
@@ -484,7 +558,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
     def _lookup_real_refs(self, vrs: tuple[int, ...]) -> _RealRefs:
         if self._tables is None:
             self._tables = (np.array(self._vr_to_index, dtype=np.intp),
-                            {m: np.array(ok, dtype=bool) for m, ok in self._settable.items()})
+                            np.array([self._settable[m] for m in MODES], dtype=bool))  # (mode, vr)
             # views of the buffer for the fast paths (r is final once registration ends; a
             # registration resets them with the cache)
             self._view = memoryview(self.r)
@@ -498,16 +572,17 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
         span = _span(index)
-        return _RealRefs(index, vr, {m: bool(settable[m][vr].all()) for m in MODES},
+        return _RealRefs(index, vr, dict(zip(MODES, settable[:, vr].all(axis=1).tolist())),
                          struct.Struct(f"{vr.size}d"),  # (native: a fifth cheaper than "=")
                          None if span is None else slice(8 * span.start, 8 * span.stop),
                          _list_getter(index))
 
     def _bad_refs(self, vrs: Sequence[int], var_type) -> list[str]:
         """Describe the references of ``vrs`` that are unknown or not of ``var_type``."""
-        unknown = [int(vr) for vr in vrs if int(vr) not in self.vars]
-        wrong = [f"{self.vars[int(vr)].name} (valueReference {int(vr)})" for vr in vrs
-                 if int(vr) in self.vars and not isinstance(self.vars[int(vr)], var_type)]
+        n = len(self._vr_names)
+        unknown = [int(vr) for vr in vrs if not 0 <= int(vr) < n]
+        wrong = [f"{self._vr_names[int(vr)]} (valueReference {int(vr)})" for vr in vrs
+                 if 0 <= int(vr) < n and not issubclass(self._vr_types[int(vr)], var_type)]
         out = [f"unknown value reference(s) {unknown}"] if unknown else []
         if wrong:
             out.append(f"not {var_type.__name__} variable(s): {', '.join(wrong)}")
@@ -588,12 +663,21 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
                 "exact-start variables before initialisation ends; tunable parameters)"]
 
     def get_integer(self, vrs: Sequence[int]) -> list[int]:
+        get = self._other_cache[Integer].get(tuple(vrs))
+        if get is not None:  # (the cache lookup of _get_other inlined: the master's every call)
+            return get(self.iv)
         return self._get_other("fmi2GetInteger", Integer, vrs, 0)
 
     def get_boolean(self, vrs: Sequence[int]) -> list[bool]:
+        get = self._other_cache[Boolean].get(tuple(vrs))
+        if get is not None:
+            return get(self.iv)
         return self._get_other("fmi2GetBoolean", Boolean, vrs, False)
 
     def get_string(self, vrs: Sequence[int]) -> list[str]:
+        get = self._other_cache[String].get(tuple(vrs))
+        if get is not None:
+            return get(self.iv)
         return self._get_other("fmi2GetString", String, vrs, "")
 
     def set_integer(self, vrs: Sequence[int], values: Sequence[int]) -> None:
@@ -608,26 +692,24 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
     def _get_other(self, function: str, var_type, vrs, default) -> list:
         """Values of Integer/Boolean/String variables; ``default`` (logged) for bad references.
 
-        The names of the last :data:`INDEX_CACHE_SIZE` good reference lists are cached."""
-        key = (var_type, tuple(vrs))
-        names = self._other_cache.get(key)
+        A reader of the values by name (:func:`_names_getter`) is cached for each of the last
+        :data:`INDEX_CACHE_SIZE` good reference lists of each type (the getters look it up)."""
         iv = self.iv
-        if names is not None:
-            return [iv[name] for name in names]
         out, ok = [], True
         for vr in vrs:
-            var = self.vars.get(int(vr))
-            if isinstance(var, var_type):
-                out.append(iv[var.name])
+            name = self._var_of(vr, var_type)
+            if name is not None:
+                out.append(iv[name])
             else:
                 out.append(default)
                 ok = False
         if not ok:
             self._refuse(function, self._bad_refs(vrs, var_type), f"{default!r} returned for them")
         else:
-            if len(self._other_cache) >= INDEX_CACHE_SIZE:
-                self._other_cache.clear()
-            self._other_cache[key] = tuple(self.vars[int(vr)].name for vr in vrs)
+            cache = self._other_cache[var_type]
+            if len(cache) >= INDEX_CACHE_SIZE:
+                cache.clear()
+            cache[tuple(vrs)] = _names_getter([self._vr_names[int(vr)] for vr in vrs])
         return out
 
     def _set_others(self, function: str, var_type, vrs, values) -> None:
@@ -639,7 +721,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if refused:
             return self._refuse(function, refused)
         for vr, value in zip(vrs, values):
-            name = self.vars[int(vr)].name
+            name = self._vr_names[int(vr)]
             self.iv[name] = self._convert[name](value)
         return None
 
@@ -796,36 +878,65 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         instance, after a refused call since the last step, or with a step size
         that is not finite and positive; discards an exception from :meth:`step`
         (logged with its traceback) and non-finite Real outputs.
+
+        The common case (every check passes) is one chained test, then :meth:`refuse_step`;
+        anything else goes through the checks one by one (:meth:`_step_refusal`), with their
+        messages.
         """
-        if self._mode != STEP:
-            when = "after fmi2Terminate" if self._mode == TERMINATED else "before initialisation ended"
-            return self._discard(f"fmi2DoStep called {when} ({self._mode} mode)")
-        if self._failure is not None:
-            return self._discard(f"fmi2DoStep on an unusable instance: {self._failure}")
-        if self._pending:
-            refused = " | ".join(self._pending)
-            self._pending.clear()
-            return self._discard(f"step at t={current_time!r} s not taken: refused call(s) since the "
-                                 f"last step: {refused}")
-        if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
-            return self._discard(f"invalid step t={current_time!r} s, h={step_size!r} s "
-                                 "(need finite t and finite h > 0)")
-        if step_size > self.max_step_size:
-            return self._discard(f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
-                                 f"takes ({self.max_step_size:g} s)")
-        refused = self.refuse_step(current_time, step_size)
+        if (self._mode == STEP and self._failure is None and not self._pending
+                and -_INF < current_time < _INF and 0.0 < step_size < _INF
+                and step_size <= self.max_step_size):
+            refused = self.refuse_step(current_time, step_size)
+        else:
+            refused = self._step_refusal(current_time, step_size)
         if refused is not None:
             return self._discard(refused)
         try:
             self.step(current_time, step_size)
         except Exception:
             return self._discard(f"step at t={current_time!r} s failed:\n{traceback.format_exc()}")
-        outputs = self.r[self._output_index]
+        outputs = self._output_view
+        if outputs is None:
+            outputs = self._outputs()
+        # (a dot product with zeros would be cheaper, but warns on inf * 0)
         if np.count_nonzero(np.isfinite(outputs)) != outputs.size:  # (a third of .all()'s cost)
             bad = ~np.isfinite(outputs)
             names = [self._names[i] for i in self._output_index[bad]]
             return self._discard(f"step at t={current_time!r} s gave non-finite outputs {names}")
         return True
+
+    def _step_refusal(self, current_time: float, step_size: float) -> str | None:
+        """Why fmi2DoStep does not step now, checked in order (clears the refused calls it
+        reports), or None."""
+        if self._mode != STEP:
+            when = "after fmi2Terminate" if self._mode == TERMINATED else "before initialisation ended"
+            return f"fmi2DoStep called {when} ({self._mode} mode)"
+        if self._failure is not None:
+            return f"fmi2DoStep on an unusable instance: {self._failure}"
+        if self._pending:
+            refused = " | ".join(self._pending)
+            self._pending.clear()
+            return (f"step at t={current_time!r} s not taken: refused call(s) since the "
+                    f"last step: {refused}")
+        if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0):
+            return (f"invalid step t={current_time!r} s, h={step_size!r} s "
+                    "(need finite t and finite h > 0)")
+        if step_size > self.max_step_size:
+            return (f"step size h={step_size!r} s at t={current_time!r} s is larger than this FMU "
+                    f"takes ({self.max_step_size:g} s)")
+        return self.refuse_step(current_time, step_size)
+
+    def _outputs(self) -> np.ndarray:
+        """The Real outputs' values; when they are consecutive in :attr:`r`, a view of them, kept
+        in ``_output_view`` (until a registration reallocates the buffer), else a gather (and
+        ``_output_gather`` remembers that they are not)."""
+        if not self._output_gather:
+            span = _span(self._output_index)
+            if span is not None:
+                self._output_view = self.r[span]
+                return self._output_view
+            self._output_gather = True
+        return self.r[self._output_index]
 
     def _discard(self, msg: str) -> bool:
         self.log(f"{self.instance_name}: {msg}", Fmi2Status.error)
