@@ -425,7 +425,8 @@ def _plan_cached(cfg, centers, radii, offsets, p):
 
 
 def plan_cached(cfg: PlannerConfig, centers, radii, offsets, p: RobotParams) -> Plan:
-    """:func:`plan` with an in-process cache: the orchestrator (for the automatic stop
-    time) and every Planner FMU instance in the same process share one computation."""
+    """:func:`plan` with an in-process cache: the orchestrator's calls (the automatic stop time,
+    the run) share one computation, and so do the Planner FMU instances of one build in one process
+    (an FMU bundles its own copy of this module, with its own cache: it plans once more)."""
     key = lambda a, n: tuple(tuple(float(v) for v in row) for row in np.asarray(a, float).reshape(-1, n))
     return _plan_cached(cfg, key(centers, 2), tuple(float(r) for r in np.ravel(radii)), key(offsets, 2), p)
