@@ -13,8 +13,9 @@ Writes into the output directory:
   simulated second), so a failed or killed run keeps everything so far
   (:meth:`orchestrator.results.metrics.RunTable.from_csv` drops a line cut short by a kill);
 * ``metrics.json`` -- the metrics of :func:`orchestrator.results.metrics.compute_metrics`,
-  with ``completed`` and ``error`` saying whether the run finished, and
-  ``error_log``, the full log of the failing instance.  It is first written
+  with ``completed`` and ``error`` saying whether the run finished,
+  ``error_log``, the full log of the failing instance, and ``warnings``, what the FMUs logged
+  as warnings (:attr:`orchestrator.cosim.master.RunResult.warnings`).  It is first written
   when the run starts, with ``completed: false`` and an ``error`` saying the
   run is in progress or was killed, and replaced (atomically) at the end;
 * ``trajectory.png`` -- paths, obstacles and virtual centre (paper Fig. 5).
@@ -226,7 +227,7 @@ class RunFolder:
                  "holds what was simulated up to the last flush)")
         metrics = compute_metrics(RunTable(time=[], columns=(), data=[]), s, wall_time_s=math.nan, completed=False,
                                   error=error, stop_time=stop_time)
-        metrics.update(error_log=[], run=self.run, trajectories=None)
+        metrics.update(error_log=[], warnings=[], run=self.run, trajectories=None)
         path = self.out_dir / SCENARIO_FILE
         try:
             with replacing(path) as partial:
@@ -302,6 +303,7 @@ def _results(sim: _Simulated, s: Scenario, out_dir: Path | None, *, stop_time: f
     metrics = compute_metrics(sim.table, s, wall_time_s=sim.wall, completed=sim.error is None, error=sim.error,
                               stop_time=stop_time)
     metrics["error_log"] = list(sim.log)
+    metrics["warnings"] = [] if sim.result is None else list(sim.result.warnings)
     failure = None
     if out_dir is not None:
         metrics["run"] = run

@@ -170,3 +170,27 @@ def test_every_controller_is_served_by_the_same_plant_and_planner_files(built_fm
         assert files["planner"] == built_fmus["Planner"] and files["robot1"] == built_fmus["Robot"]
         assert files["robot1_controller"] == built_fmus[model]
     assert {n: digest(built_fmus[n]) for n in ("Robot", "Planner")} == before
+
+
+def test_an_fmu_warning_is_said_once_in_the_summary_and_metrics(built_fmus, tmp_path):
+    """An NMPC whose horizon has no generated library in its FMU runs its NumPy path; each of the
+    three instances logs that as a warning, and the run says it once, naming all three, in
+    ``metrics.json`` and the summary; a run at the bundled horizon has no warning."""
+    import tomllib
+    from orchestrator.scenario import BUILTIN_DIR, scenario_from_dict
+
+    doc = tomllib.loads((BUILTIN_DIR / "paper.toml").read_text())
+    doc["controller"].update(kind="nmpc", horizon=3, control_horizon=3)
+    outcome = run_scenario(scenario_from_dict(doc, "<paper, nmpc, horizon 3>"), built_fmus, tmp_path / "h3", stop_time=0.5, progress=False)
+    assert outcome.completed
+    m = json.loads((tmp_path / "h3" / "metrics.json").read_text())
+    assert len(m["warnings"]) == 1
+    names, text = m["warnings"][0].split(": ", 1)
+    assert names == "robot1_controller, robot2_controller, robot3_controller"
+    assert text.startswith("NMPC runs its NumPy path") and "robot1_controller" not in text
+    shown = [line for line in outcome.summary if line.startswith("warning:")]
+    assert len(shown) == 1 and m["warnings"][0] in shown[0]
+    plain = run_scenario(load_scenario("paper").with_overrides(controller_kind="nmpc"), built_fmus,
+                         tmp_path / "h10", stop_time=0.5, progress=False)
+    assert json.loads((tmp_path / "h10" / "metrics.json").read_text())["warnings"] == []
+    assert not any(line.startswith("warning:") for line in plain.summary)

@@ -161,7 +161,7 @@ def test_the_in_progress_metrics_have_every_key_of_a_finished_run(tmp_path):
     columns += ["planner.vc_x", "planner.vc_y"] + [f"planner.r{i}_ref_{v}[1]" for i in (1, 2, 3) for v in ("x", "y", "phi")]
     table = RunTable(time=np.arange(rows) * H, columns=tuple(columns), data=np.zeros((rows, len(columns))))
     full = compute_metrics(table, s, wall_time_s=1.0, stop_time=71.4)
-    assert set(stub) == set(full) | {"error_log", "run", "trajectories"}  # what the pipeline adds
+    assert set(stub) == set(full) | {"error_log", "warnings", "run", "trajectories"}  # what the pipeline adds
     assert set(stub["robots"]) == set(full["robots"])
 
 

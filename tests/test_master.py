@@ -361,3 +361,20 @@ def test_parameters_are_set_in_one_call_per_type_in_their_order():
     assert calls == {"Real": ([4, 1], [1.5, -2.0]), "Integer": ([2, 7], [3, 1]), "Boolean": ([9], [True]),
                      "String": ([3], ["s"])}
     assert master_module._parameter_calls([]) == {}
+
+
+def test_run_warnings_are_the_warning_messages_once_each_naming_their_instances():
+    """Only ``[WARNING]`` messages count; one line per distinct text, naming every instance that
+    logged it in order; an instance's own ``<name>: `` prefix is dropped; a traceback is cut."""
+    from types import SimpleNamespace
+
+    from orchestrator.cosim.master import _warnings
+
+    tb = "late: Traceback (most recent call last):\n  File \"x.py\", line 1, in f\nValueError: bad"
+    slaves = [SimpleNamespace(name="a", messages=["[WARNING] a: slow path", "[OK] a: fine", "[ERROR] a: worse",
+                                                  "[WARNING] a: slow path"]),
+              SimpleNamespace(name="b", messages=["[WARNING] b: slow path", "[WARNING] other: kept whole"]),
+              SimpleNamespace(name="c", messages=[f"[WARNING] {tb}"])]
+    assert _warnings(slaves) == ("a, b: slow path", "b: other: kept whole",
+                                 "c: late: ValueError: bad [traceback in the full log]")
+    assert _warnings([]) == ()

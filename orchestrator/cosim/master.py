@@ -147,6 +147,10 @@ class RunResult:
         Wall-clock time of each completed step, in s.
     recorder : Recorder or None
         The recorder the run wrote to.
+    warnings : tuple of str
+        What the instances logged at ``fmi2Warning``, one line per distinct message, naming every
+        instance that logged it (``"robot1_controller, robot2_controller: text"``; the message's own
+        leading ``"<instance>: "`` dropped, a traceback shortened to its last line).
     """
 
     steps: int
@@ -154,6 +158,22 @@ class RunResult:
     wall_time_s: float
     step_wall_times: np.ndarray | None = None
     recorder: Recorder | None = None
+    warnings: tuple[str, ...] = ()
+
+
+def _warnings(slaves) -> tuple[str, ...]:
+    """:attr:`RunResult.warnings` of the instances ``slaves``."""
+    tag = f"[{_status_label(fmi2Warning)}] "
+    named: dict[str, list[str]] = {}
+    for slave in slaves:
+        own = f"{slave.name}: "
+        for message in slave.messages:
+            if message.startswith(tag):
+                text = _condense(message[len(tag):].removeprefix(own))
+                names = named.setdefault(text, [])
+                if slave.name not in names:
+                    names.append(slave.name)
+    return tuple(f"{', '.join(names)}: {text}" for text, names in named.items())
 
 
 class MasterError(RuntimeError):
@@ -1054,7 +1074,7 @@ class _Run:
         return RunResult(steps=self.steps, completed=completed,
                          wall_time_s=_time.perf_counter() - self.started,
                          step_wall_times=self.step_wall_times[: self.steps].copy(),
-                         recorder=self.recorder)
+                         recorder=self.recorder, warnings=_warnings(self.slaves))
 
     def _start(self) -> None:
         """Extract each FMU file once, then load, instantiate and initialise every instance."""

@@ -849,7 +849,8 @@ def summary_lines(metrics: dict) -> list[str]:
         run reached its goal and whether it was safe (``OK: ...``, ``REACHED
         THE GOAL BUT NOT SAFE: robot2 hit obstacles[1] at t = 4.35 s; wheel-speed
         limit exceeded (36.69 rad/s > 12 rad/s)``, ``GOAL NOT REACHED ...``,
-        ``RUN FAILED at t = ...``, ``NO RESULT: ...``); then run status, goal,
+        ``RUN FAILED at t = ...``, ``NO RESULT: ...``); then run status, a line per warning an FMU
+        logged (``warnings``, which the run pipeline adds: e.g. that the NMPC runs its NumPy path), goal,
         obstacle clearance, robot separation and gap against 2 * body_radius,
         torque and wheel speed against their limits, formation error, solver
         failures, real-time factor and one line per robot.
@@ -861,6 +862,7 @@ def summary_lines(metrics: dict) -> list[str]:
     lines = [
         _verdict_line(m),
         f"controller:            {m.get('controller')} (formation term {formation}); run {status}",
+        *[f"warning:               {w}" for w in m.get("warnings") or []],
         f"simulated:             {_fmt(m.get('final_time'), 's', 2)} of {_fmt(m.get('stop_time'), 's', 2)}"
         f" at step {_fmt(m.get('step_size'), 's', 3)}; virtual centre's path {_fmt(m.get('path_length'), 'm', 2)}",
         _goal_line(m),
