@@ -253,12 +253,22 @@ def _refs_key(vrs: Sequence[int]):
         return tuple(vrs)
 
 
-def _span(index: np.ndarray) -> slice | None:
-    """``index`` as a slice when its indices are consecutive and increasing, else None."""
-    items = index.tolist()
+def span_of(indices) -> slice | None:
+    """Buffer ``indices`` (any shape, read in C order) as a slice when they are consecutive and
+    increasing (``r[span_of(i)]`` is then a view of them), else None."""
+    items = np.asarray(indices, np.intp).ravel().tolist()
     if items and items == list(range(items[0], items[0] + len(items))):
         return slice(items[0], items[-1] + 1)
     return None
+
+
+def buffer_slice(indices) -> slice:
+    """:func:`span_of` for variables registered one after the other: ValueError when their
+    ``indices`` are not consecutive."""
+    span = span_of(indices)
+    if span is None:
+        raise ValueError(f"buffer indices {np.ravel(indices).tolist()} are not consecutive")
+    return span
 
 
 def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
@@ -266,7 +276,7 @@ def _list_getter(index: np.ndarray) -> Callable[[np.ndarray, memoryview], list]:
     a function of the buffer and its memoryview: a slice of the memoryview for consecutive
     indices, an ``itemgetter`` on it for up to :data:`SHORT_GET` scattered ones, else NumPy's
     gather."""
-    span = _span(index)
+    span = span_of(index)
     if span is not None:
         return lambda r, view: view[span].tolist()
     items = index.tolist()
@@ -571,7 +581,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         if (index < 0).any():
             first = int(vr[index < 0][0])
             raise TypeError(f"Variable with valueReference={first} is not of type Real!")
-        span = _span(index)
+        span = span_of(index)
         return _RealRefs(index, vr, dict(zip(MODES, settable[:, vr].all(axis=1).tolist())),
                          struct.Struct(f"{vr.size}d"),  # (native: a fifth cheaper than "=")
                          None if span is None else slice(8 * span.start, 8 * span.stop),
@@ -931,7 +941,7 @@ class FormationSlave(Fmi2Slave, metaclass=GuardedMeta):
         in ``_output_view`` (until a registration reallocates the buffer), else a gather (and
         ``_output_gather`` remembers that they are not)."""
         if not self._output_gather:
-            span = _span(self._output_index)
+            span = span_of(self._output_index)
             if span is not None:
                 self._output_view = self.r[span]
                 return self._output_view

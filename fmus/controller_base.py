@@ -26,7 +26,7 @@ from controllers.interface import (AVOIDANCE_SLACK, DIAGNOSTICS, FIXED_OBSTACLE_
                                    ControllerInputs, moving_port, nb_plan_array, nb_plan_t0_port, nb_ref_port,
                                    nb_state_port, obstacle_array, plan_array, preview_used, ref_array, std_port)
 from controllers.settings import DESCRIPTION, UNIT
-from fmus.base import FormationSlave
+from fmus.base import FormationSlave, buffer_slice
 from fmus.sampling import STATE_DESCRIPTIONS, add_settings, refuse_other_step, settings_values
 from wmr.params import RobotParams
 
@@ -40,16 +40,6 @@ def _block(slave, names, n, causality, units, desc):
         sl = slave.add_real_array(name, n, causality, unit, f"{d} [{unit}]")
         rows.append(np.arange(sl.start, sl.stop))
     return np.array(rows)
-
-
-def _view(r, index):
-    """The elements ``index`` (an array of consecutive indices, in C order) of ``r``, as a view
-    of the same shape."""
-    flat = index.ravel()
-    first = int(flat[0])
-    if flat.tolist() != list(range(first, first + flat.size)):
-        raise ValueError("the outputs of a controller are registered one after the other")
-    return r[first:first + flat.size].reshape(index.shape)
 
 
 class ControllerSlave(FormationSlave):
@@ -193,8 +183,8 @@ class ControllerSlave(FormationSlave):
         self._nb_in = (self._nb_state[:m].copy(), self._nb_ref[:m].copy(), self._nb_t0[:m].copy(),
                        np.ascontiguousarray(self._nb_plan_read[:m]))
         # the outputs as views of the buffer (final once registration is over), written in place
-        self._tau_out = _view(self.r, self._tau)
-        self._plan_out = _view(self.r, self._plan)
+        self._tau_out = self.r[buffer_slice(self._tau)].reshape(self._tau.shape)
+        self._plan_out = self.r[buffer_slice(self._plan)].reshape(self._plan.shape)
         self.ctrl = self.make_controller(self.params, ts, horizon, bool(self.iv["formation_cost"]), delay)
 
     def refuse_step(self, t: float, h: float) -> str | None:

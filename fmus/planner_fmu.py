@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.interface import MAX_OBSTACLES, MAX_ROBOTS, PREVIEW, REF_SIGNALS, REF_UNITS, planner_ref_array
-from fmus.base import FormationSlave
+from fmus.base import FormationSlave, span_of
 from wmr import obstacles
 from wmr.config import PlannerConfig
 from wmr.planner import plan_cached
@@ -239,8 +239,8 @@ class _Batch:
 
 def _block(indices) -> slice | np.ndarray:
     """Buffer ``indices`` as a slice where they are consecutive (a cheaper write), else as an array."""
-    i = np.asarray(indices, np.intp)
-    return slice(int(i[0]), int(i[0]) + len(i)) if np.array_equal(i, i[0] + np.arange(len(i))) else i
+    span = span_of(indices)
+    return np.asarray(indices, np.intp) if span is None else span
 
 
 def _flat(pose: dict) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fmus.base import FormationSlave
+from fmus.base import FormationSlave, buffer_slice
 from wmr import codegen, robot
 from wmr.params import RobotParams, parameter_names
 
@@ -86,7 +86,7 @@ class Robot(FormationSlave):
         #: the true-state, (v, omega) and measured outputs, each a block of the buffer (declared
         #: in a row above): ``self.r[block]`` is a view, which the generated step writes into
         self._true_out, self._vel_out, self._meas_out = (
-            _span(i) for i in (self._true, [self._v, self._omega], self._meas))
+            buffer_slice(i) for i in (self._true, [self._v, self._omega], self._meas))
         #: the torque inputs: commanded then disturbance (right, left)
         self._torques = np.concatenate([self._tau, self._dist])
         self.params: RobotParams | None = None
@@ -195,11 +195,3 @@ class Robot(FormationSlave):
             self.r[self._meas_out] = self.x + self.rng.normal(0.0, self._meas_std)
         else:
             self.r[self._meas_out] = self.x
-
-
-def _span(indices) -> slice:
-    """Consecutive buffer ``indices`` as a slice (ValueError if they are not)."""
-    i = np.asarray(indices, np.intp)
-    if not np.array_equal(i, i[0] + np.arange(len(i))):
-        raise ValueError(f"buffer indices {i.tolist()} are not consecutive")
-    return slice(int(i[0]), int(i[0]) + len(i))

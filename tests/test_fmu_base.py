@@ -318,3 +318,16 @@ def test_do_step_refuses_bad_steps_with_their_reasons(robot, t, h, want):
     assert robot.do_step(t, h) is False
     assert want in robot.log_queue[-1].msg and robot.r.tobytes() == before
     assert robot.do_step(0.0, 60.0) is True  # the largest step it takes
+
+
+def test_span_of_and_buffer_slice_take_consecutive_indices_of_any_shape_only():
+    from fmus.base import buffer_slice, span_of
+
+    assert span_of(np.array([[3, 4, 5], [6, 7, 8]])) == slice(3, 9)  # (C order)
+    assert span_of([4]) == slice(4, 5)
+    for bad in ([], [3, 5], [5, 4], [[3, 4], [6, 7]]):
+        assert span_of(bad) is None
+    r = np.arange(10.0)
+    assert np.shares_memory(r[buffer_slice([2, 3, 4])], r)
+    with pytest.raises(ValueError, match=r"buffer indices \[2, 4\] are not consecutive"):
+        buffer_slice([2, 4])
