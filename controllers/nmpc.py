@@ -492,7 +492,7 @@ class NonlinearMPC:
         #: the discs and their neighbours' centres, kept while the obstacle inputs and the number of
         #: neighbours stay (:meth:`discs`)
         self._discs = avoidance.KeptForObstacles(self._make_discs)
-        #: whether the generated test's slots hold the obstacles, written when they change (:meth:`_clear_generated`)
+        #: whether the generated test's slots hold the obstacles, written when they change (:meth:`_write_clear_inputs`)
         self._clear_slots = avoidance.KeptForObstacles(self._write_clear_slots)
         self._gen = self._load_generated(codegen, substeps)
         self.reset()
@@ -1037,7 +1037,8 @@ class NonlinearMPC:
 
     def _sqp_generated(self, x0, rr, ej, pf, avoid=None):
         """:meth:`_sqp_numpy` on the generated library (same numbers to rounding): the QP
-        data and the step come from C, the QP is solved by DAQP as there."""
+        data and the step come from C; the QP is its free minimiser when no bound or row is active
+        there (:meth:`_free_minimiser`), else solved by DAQP as there."""
         gen, nu = self._gen, self.qp.nu
         qp, up = gen.qp, gen.update
         a = qp.arg

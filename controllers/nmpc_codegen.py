@@ -189,7 +189,7 @@ def _clear_margin(ca, n: int, gc, xb, dz, s: dict):
     c = ca.reshape(gc[:, nu], NX, n)
     moved = ca.reshape(ca.mtimes(gc[:, :nu], dz), NX, n)
     now, reach = s["now"], s["reach"]
-    margin = None
+    margins = []
     for k in range(n):
         px, py = xb[0, k] + c[0, k], xb[1, k] + c[1, k]
         turn = s["xr"][2, k] - now[2]
@@ -203,12 +203,16 @@ def _clear_margin(ca, n: int, gc, xb, dz, s: dict):
         for o in range(OBSTACLE_SLOTS):
             cx, cy = s["obs"][0, o * n + k], s["obs"][1, o * n + k]
             gaps.append(ca.sqrt((px - cx) ** 2 + (py - cy) ** 2) - reach[SLOTS + o])
-        least = gaps[0]
-        for g in gaps[1:]:
-            least = ca.fmin(least, g)
-        mk = least - ca.sqrt(moved[0, k] ** 2 + moved[1, k] ** 2)
-        margin = mk if margin is None else ca.fmin(margin, mk)
-    return margin
+        margins.append(_least(ca, gaps) - ca.sqrt(moved[0, k] ** 2 + moved[1, k] ** 2))
+    return _least(ca, margins)
+
+
+def _least(ca, values: list):
+    """The least of ``values`` (symbols), as ``fmin(..fmin(fmin(v0, v1), v2).., vn)``."""
+    least = values[0]
+    for v in values[1:]:
+        least = ca.fmin(least, v)
+    return least
 
 
 _SMALL = {"predict": codegen.STEP_IO,
@@ -328,10 +332,7 @@ def _unconstrained(ca, h, f, rows, lo, hi):
     z = -ca.solve(r, ca.solve(r.T, f))
     az = ca.mtimes(rows, z)
     gaps = ca.vertcat(z - lo[:nu], hi[:nu] - z, az - lo[nu:], hi[nu:] - az)
-    least = gaps[0]
-    for i in range(1, gaps.numel()):
-        least = ca.fmin(least, gaps[i])
-    return z, least
+    return z, _least(ca, ca.vertsplit(gaps))
 
 
 def _update_function(ca, spec: Spec, name: str):
