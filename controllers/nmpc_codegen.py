@@ -456,8 +456,5 @@ def load(spec: Spec, library_dir: Path | None = None) -> tuple[GeneratedNMPC | N
     """The generated library of ``spec``: from ``library_dir`` (e.g. an FMU's resources; never
     compiled there), or with ``library_dir`` None from :func:`cache_dir`, generated and
     compiled on first use.  Returns ``(library, "")``, or ``(None, reason)`` when the NumPy
-    path has to be used."""
-    try:
-        return GeneratedNMPC(codegen.find_library(spec, library_dir), spec), ""
-    except CodegenUnavailable as exc:
-        return None, str(exc)
+    path has to be used (:func:`wmr.codegen.load`)."""
+    return codegen.load(GeneratedNMPC, spec, library_dir)

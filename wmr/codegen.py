@@ -341,10 +341,16 @@ class GeneratedPlant:
         return call.res["x"].copy()
 
 
-def load_plant(spec: PlantSpec, library_dir: Path | None = None) -> tuple[GeneratedPlant | None, str]:
-    """The plant's library of ``spec`` (:func:`find_library`): ``(library, "")``, or
-    ``(None, reason)`` when the float path has to be used."""
+def load(bind, spec, library_dir: Path | None = None):
+    """``bind(path, spec)`` of the library of ``spec`` (:func:`find_library`): ``(bound, "")``, or
+    ``(None, reason)`` when it cannot be had (the caller's fallback path runs)."""
     try:
-        return GeneratedPlant(find_library(spec, library_dir), spec), ""
+        return bind(find_library(spec, library_dir), spec), ""
     except CodegenUnavailable as exc:
         return None, str(exc)
+
+
+def load_plant(spec: PlantSpec, library_dir: Path | None = None) -> tuple[GeneratedPlant | None, str]:
+    """The plant's library of ``spec`` (:func:`load`); ``(None, reason)`` when the float path has
+    to be used."""
+    return load(GeneratedPlant, spec, library_dir)
