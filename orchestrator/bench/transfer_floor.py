@@ -33,9 +33,13 @@ from pathlib import Path
 import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
+from pythonfmu import Fmi2Slave
 
 from ..cosim.build import DEFAULT_FMU_DIR, build
+from ..cosim.master import Master
 from ..errors import EXIT_BAD_INPUT, OneLineParser, UsageError
+from ..scenario import load_scenario
+from .bench import hold_system
 
 COUNTS = (1, 10, 50, 100, 200)
 DEFAULT_BENCH = Path("bench.json")
@@ -43,8 +47,6 @@ DEFAULT_BENCH = Path("bench.json")
 
 def _slave(component) -> object:
     """The pythonfmu slave object fmpy's instance ``component`` runs (found among the live objects)."""
-    from pythonfmu import Fmi2Slave
-
     found = [o for o in gc.get_objects() if isinstance(o, Fmi2Slave) and o.instance_name == component]
     if len(found) != 1:
         raise RuntimeError(f"expected one pythonfmu slave named {component!r}, found {len(found)}")
@@ -126,10 +128,6 @@ def floor_share(fits: dict, bench: dict, sets: int, gets: int, calls: dict) -> d
 def paper_transfers(fmus: dict) -> tuple[int, int, dict]:
     """Real values set and got, and set and get calls, in one step of the bench's master section
     (the paper's system with HoldTorque controllers)."""
-    from ..cosim.master import Master
-    from ..scenario import load_scenario
-    from .bench import hold_system
-
     paper = load_scenario("paper")
     system = hold_system(paper, fmus)
     m = Master(system.components, system.connections, paper.simulation.step_size, 1.0, stepping="jacobi")
